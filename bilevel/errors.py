@@ -1,0 +1,65 @@
+"""Exception types raised by bilevel.
+
+Every error a user can trigger with bad input is a ``ValueError`` subclass that names the
+offending field; every lower-level failure is a :class:`SolverError` carrying the status.
+"""
+
+from __future__ import annotations
+
+
+class BilevelError(Exception):
+    """Base class of all errors raised on purpose by bilevel."""
+
+
+class InvalidInputError(BilevelError, ValueError):
+    """Bad user input. ``field`` names the offending input, the message says what is allowed."""
+
+    def __init__(self, field: str, message: str):
+        self.field = field
+        super().__init__(f"{field}: {message}")
+
+
+class InvalidProgramError(InvalidInputError):
+    """A :class:`~bilevel.ConeProgram` whose data is inconsistent (shape, cone, finiteness)."""
+
+
+class ConfigError(InvalidInputError):
+    """A configuration value (TOML study or mapping) that is unknown, mistyped or out of range."""
+
+
+class PluginNotFound(BilevelError, LookupError):
+    """A name that is not in a registry (contact model, solver backend, optimizer)."""
+
+    def __init__(self, kind: str, name: str, available: list[str], hint: str = ""):
+        self.kind = kind
+        self.name = name
+        self.available = list(available)
+        msg = f"unknown {kind} {name!r}; available: {', '.join(sorted(available)) or '(none)'}"
+        if hint:
+            msg += f". {hint}"
+        super().__init__(msg)
+
+    def __str__(self) -> str:  # LookupError would otherwise repr() the message
+        return self.args[0]
+
+
+class SolverNotFound(PluginNotFound):
+    """An unknown or not-installed lower-level solver backend."""
+
+    def __init__(self, name: str, available: list[str], hint: str = ""):
+        super().__init__("solver", name, available, hint)
+
+
+class SolverError(BilevelError, RuntimeError):
+    """The lower-level cone program was not solved to the required accuracy.
+
+    Attributes
+    ----------
+    status : str
+        The :class:`~bilevel.Status` value reported by the backend (or ``"inaccurate"``
+        when refinement could not reach the KKT tolerance).
+    """
+
+    def __init__(self, status: str, message: str = ""):
+        self.status = str(status)
+        super().__init__(message or f"lower-level solve failed with status {self.status!r}")

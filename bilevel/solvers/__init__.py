@@ -1,0 +1,186 @@
+"""Lower-level solver backends behind one call.
+
+``solve(program, solver="clarabel", **settings)`` runs a backend, then refines its answer
+with Newton steps on the KKT conditions (:func:`bilevel.sensitivity.refine`) so that every
+backend returns a point accurate enough to differentiate, and reports the same statuses.
+
+Backends are registered by name (one module each, imported lazily so that ``import
+bilevel`` needs none of the optional solver packages). A name may carry a sub-solver after
+a colon, e.g. ``"qpsolvers:osqp"`` or ``"cvxpy:CLARABEL"``.
+"""
+
+from __future__ import annotations
+
+import importlib
+import time
+from dataclasses import dataclass, field
+from typing import Any, Protocol
+
+import numpy as np
+
+from bilevel.cone_program import ConeProgram
+from bilevel.errors import SolverNotFound
+from bilevel.registry import Registry
+from bilevel.sensitivity import refine
+from bilevel.solution import Solution, Status
+
+__all__ = [
+    "Backend",
+    "BackendSpec",
+    "RawSolution",
+    "available_solvers",
+    "backends",
+    "make_backend",
+    "solve",
+]
+
+#: Relative KKT residual a refined point must reach to be reported as solved.
+KKT_TOLERANCE = 1e-10
+
+
+@dataclass
+class RawSolution:
+    """What a backend returns before refinement."""
+
+    x: np.ndarray
+    z: np.ndarray
+    s: np.ndarray
+    status: Status  # SOLVED here means "the backend says solved"; refinement decides
+    iterations: int = 0
+    backend_status: str = ""
+    timings: dict[str, float] = field(default_factory=dict)
+
+
+class Backend(Protocol):
+    """A solver instance; it may cache work between calls on programs of one structure."""
+
+    name: str
+
+    def solve_raw(self, program: ConeProgram) -> RawSolution: ...
+
+
+@dataclass(frozen=True)
+class BackendSpec:
+    """A registered backend: its module, the class in it, and the pip extra that installs it."""
+
+    module: str
+    cls: str
+    requires: tuple[str, ...] = ()
+    extra: str = ""
+    description: str = ""
+
+    def installed(self) -> bool:
+        return all(importlib.util.find_spec(pkg) is not None for pkg in self.requires)
+
+    def load(self) -> type:
+        return getattr(importlib.import_module(self.module), self.cls)
+
+
+def _not_found(name: str, available: list[str]) -> SolverNotFound:
+    return SolverNotFound(name, available_solvers())
+
+
+backends: Registry[BackendSpec] = Registry("solver", "bilevel.solvers", _not_found)
+backends.register(
+    "clarabel",
+    BackendSpec("bilevel.solvers.clarabel_", "ClarabelBackend", ("clarabel",), "",
+                "Clarabel interior point (native API, default)"),
+)
+
+
+def available_solvers() -> list[str]:
+    """Names of registered backends whose packages are installed."""
+    return [e.name for e in backends.entries() if e.obj.installed()]
+
+
+def make_backend(name: str = "clarabel", **settings: Any) -> Backend:
+    """Instantiate backend ``name`` (``"family"`` or ``"family:sub"``) with ``settings``.
+
+    Raises
+    ------
+    SolverNotFound
+        Unknown name, or a known one whose package is not installed (with the pip extra).
+    """
+    if not isinstance(name, str):
+        raise SolverNotFound(repr(name), available_solvers())
+    family, _, sub = name.partition(":")
+    spec = backends.get(family)
+    if not spec.installed():
+        hint = f"install it with: pip install 'bilevel[{spec.extra}]'" if spec.extra else ""
+        missing = ", ".join(p for p in spec.requires if importlib.util.find_spec(p) is None)
+        raise SolverNotFound(name, available_solvers(), f"missing package(s) {missing}; {hint}")
+    cls = spec.load()
+    return cls(sub, **settings) if sub else cls(**settings)
+
+
+def finish(
+    program: ConeProgram,
+    raw: RawSolution,
+    solver: str,
+    *,
+    polish: bool = True,
+    kkt_tolerance: float = KKT_TOLERANCE,
+) -> Solution:
+    """Refine a backend's answer and decide its status (shared by every backend)."""
+    t0 = time.perf_counter()
+    x, z, s = (np.nan_to_num(v, nan=0.0, posinf=0.0, neginf=0.0) for v in (raw.x, raw.z, raw.s))
+    status = raw.status
+    residual = float("inf")
+    steps = 0
+    if status in (Status.SOLVED, Status.INACCURATE, Status.MAX_ITERATIONS):
+        if polish:
+            x, s, z, residual, steps = refine(program, x, s, z)
+        else:
+            from bilevel.sensitivity import kkt_residual
+
+            residual = kkt_residual(program, x, s, z)
+        if residual <= kkt_tolerance:
+            status = Status.SOLVED
+        elif status is Status.SOLVED:
+            status = Status.INACCURATE
+    timings = dict(raw.timings)
+    timings["refine"] = time.perf_counter() - t0
+    timings["total"] = sum(timings.get(k, 0.0) for k in ("setup", "solve", "refine"))
+    if status is Status.SOLVED:
+        objective = program.objective(x)
+    elif status is Status.DUAL_INFEASIBLE:
+        objective = -np.inf
+    else:
+        objective = np.inf
+    return Solution(
+        x=x, z=z, s=s, status=status, solver=solver, iterations=raw.iterations,
+        objective=objective, kkt_residual=residual, refine_steps=steps, timings=timings,
+        backend_status=raw.backend_status,
+    )
+
+
+def solve(
+    program: ConeProgram,
+    solver: str = "clarabel",
+    *,
+    polish: bool = True,
+    kkt_tolerance: float = KKT_TOLERANCE,
+    **settings: Any,
+) -> Solution:
+    """Solve a :class:`~bilevel.ConeProgram`.
+
+    Parameters
+    ----------
+    program : ConeProgram
+    solver : str
+        Backend name (see :func:`available_solvers`).
+    polish : bool
+        Refine the backend's point by Newton steps on the KKT system (default).
+    kkt_tolerance : float
+        Relative KKT residual below which the result is ``Status.SOLVED``.
+    **settings
+        Forwarded to the backend (for Clarabel: any ``clarabel.DefaultSettings`` field).
+
+    Returns
+    -------
+    Solution
+        Never raises on infeasible/unbounded/failed programs: the status says so.
+    """
+    backend = make_backend(solver, **settings)
+    return finish(program, backend.solve_raw(program), solver,
+                  polish=polish, kkt_tolerance=kkt_tolerance)

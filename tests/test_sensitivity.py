@@ -1,0 +1,175 @@
+"""Refinement and KKT derivatives on random programs with a known solution."""
+
+import numpy as np
+import pytest
+import scipy.sparse as sp
+from programs import random_program
+
+import bilevel
+from bilevel import ConeProgram, KKTSystem, solution_adjoint, solution_derivative
+from bilevel.cone_algebra import jordan_product
+
+SEEDS = range(8)
+
+
+def directions(program, seed, p=3):
+    rng = np.random.default_rng(1000 + seed)
+    n, m = program.n, program.m
+    dP = rng.normal(size=(n, n, p))
+    dP = dP + dP.transpose(1, 0, 2)
+    return dP, rng.normal(size=(n, p)), rng.normal(size=(m, n, p)), rng.normal(size=(m, p))
+
+
+def perturbed(program, t, dP, dq, dA, db):
+    return program.replace(P=program.P + t * dP, q=program.q + t * dq,
+                           A=program.A + t * dA, b=program.b + t * db)
+
+
+def test_generator_covers_every_placement():
+    placements = {p for seed in SEEDS for (_, _, p) in random_program(seed).placements}
+    assert {"zero", "nonneg", "s_interior", "apex", "boundary"} <= placements
+
+
+@pytest.mark.parametrize("seed", SEEDS)
+def test_refined_solution_matches_known_optimum(seed):
+    kp = random_program(seed)
+    sol = bilevel.solve(kp.program)
+    assert sol.solved
+    assert sol.kkt_residual <= 1e-10
+    for got, want in ((sol.x, kp.x), (sol.z, kp.z), (sol.s, kp.s)):
+        np.testing.assert_allclose(got, want, atol=1e-9)
+
+
+def test_refinement_is_needed():
+    """Clarabel's default stopping point is visibly off; refinement fixes it."""
+    errors = []
+    for seed in SEEDS:
+        kp = random_program(seed)
+        raw = bilevel.solve(kp.program, polish=False)
+        errors.append(np.abs(raw.x - kp.x).max())
+    assert max(errors) > 1e-7
+
+
+@pytest.mark.parametrize("seed", SEEDS)
+def test_exact_derivative_matches_known_point_and_finite_differences(seed):
+    kp = random_program(seed)
+    program = kp.program
+    sol = bilevel.solve(program)
+    dP, dq, dA, db = directions(program, seed)
+    d = solution_derivative(program, sol, dP, dq, dA, db)
+    assert not d.degenerate
+    at_known = KKTSystem(program, kp.x, kp.s, kp.z).jacobian(dP, dq, dA, db)
+    for got, want in zip((d.dx, d.dz, d.ds), at_known):
+        np.testing.assert_allclose(got, want, atol=1e-8)
+    eps = 1e-6
+    for k in range(dq.shape[1]):
+        plus = bilevel.solve(perturbed(program, eps, dP[..., k], dq[:, k], dA[..., k], db[:, k]))
+        minus = bilevel.solve(perturbed(program, -eps, dP[..., k], dq[:, k], dA[..., k], db[:, k]))
+        scale = max(1.0, np.abs(d.dx[:, k]).max())
+        np.testing.assert_allclose((plus.x - minus.x) / (2 * eps), d.dx[:, k], atol=1e-5 * scale)
+        np.testing.assert_allclose((plus.z - minus.z) / (2 * eps), d.dz[:, k], atol=1e-5 * scale)
+
+
+@pytest.mark.parametrize("seed", SEEDS)
+def test_adjoint_is_transposed_jacobian(seed):
+    kp = random_program(seed)
+    program = kp.program
+    sol = bilevel.solve(program)
+    rng = np.random.default_rng(seed)
+    gx, gz, gs = rng.normal(size=program.n), rng.normal(size=program.m), rng.normal(size=program.m)
+    for kappa in (0.0, 1e-3):
+        adj = solution_adjoint(program, sol, gx, gz, gs, kappa=kappa)
+        dP, dq, dA, db = directions(program, seed)
+        d = solution_derivative(program, sol, dP, dq, dA, db, kappa=kappa)
+        forward = gx @ d.dx + gz @ d.dz + gs @ d.ds
+        backward = (np.einsum("ij,ijp->p", adj.dP, dP) + adj.dq @ dq
+                    + np.einsum("ij,ijp->p", adj.dA, dA) + adj.db @ db)
+        np.testing.assert_allclose(backward, forward, rtol=1e-9, atol=1e-9)
+
+
+def _diffcp_epigraph(program):
+    """The QP as an SOCP with a linear objective (diffcp's dense mode takes no P)."""
+    n, m = program.n, program.m
+    F = np.linalg.cholesky(program.P).T  # P = F'F; 1/2||Fx||^2 <= t as a rotated cone
+    A = np.zeros((m + n + 2, n + 1))
+    b = np.zeros(m + n + 2)
+    A[:m, :n], b[:m] = program.A, program.b
+    A[m, n], b[m] = -0.5, 0.5
+    A[m + 1 : m + 1 + n, :n] = -F / np.sqrt(2)
+    A[m + 1 + n, n], b[m + 1 + n] = -0.5, -0.5
+    c = np.concatenate([program.q, [1.0]])
+    cones = {
+        "z": sum(c.dim for c in program.cones if c.kind == "zero"),
+        "l": sum(c.dim for c in program.cones if c.kind == "nonneg"),
+        "q": [c.dim for c in program.cones if c.kind == "soc"] + [n + 2],
+    }
+    return A, b, c, cones
+
+
+@pytest.mark.parametrize("seed", range(4))
+def test_derivative_matches_diffcp(seed):
+    diffcp = pytest.importorskip("diffcp")
+    program = random_program(seed).program
+    n, m = program.n, program.m
+    A, b, c, cones = _diffcp_epigraph(program)
+    tight = dict(tol_gap_abs=1e-13, tol_gap_rel=1e-13, tol_feas=1e-13, max_iter=500)
+    _, _, _, derivative, _ = diffcp.solve_and_derivative(
+        sp.csc_matrix(A), b, c, cones, solve_method="Clarabel", mode="dense", **tight)
+    _, dq, dA, db = directions(program, seed, p=1)
+    dA_ep = np.zeros_like(A)
+    dA_ep[:m, :n] = dA[..., 0]
+    db_ep = np.zeros_like(b)
+    db_ep[:m] = db[:, 0]
+    dx_ref, dz_ref, _ = derivative(sp.csc_matrix(dA_ep), db_ep, np.concatenate([dq[:, 0], [0.0]]))
+    d = solution_derivative(program, bilevel.solve(program), None, dq, dA, db)
+    scale = np.abs(d.dx).max()
+    np.testing.assert_allclose(d.dx[:, 0], dx_ref[:n], atol=1e-4 * scale)
+    np.testing.assert_allclose(d.dz[:, 0], dz_ref[:m], atol=1e-4 * scale)
+
+
+@pytest.mark.parametrize("seed", range(4))
+def test_central_point_and_smoothed_derivative_limit(seed):
+    program = random_program(seed).program
+    sol = bilevel.solve(program)
+    dP, dq, dA, db = directions(program, seed)
+    exact = solution_derivative(program, sol, dP, dq, dA, db)
+    gaps = []
+    for kappa in (1e-2, 1e-4, 1e-6, 1e-8):
+        d = solution_derivative(program, sol, dP, dq, dA, db, kappa=kappa)
+        comp = jordan_product(program.layout, d.s, d.z) - kappa * program.layout.identity
+        comp[program.layout.zero] = 0.0
+        assert np.abs(comp).max() <= 1e-10
+        assert np.all(program.layout.identity @ d.s >= 0)
+        gaps.append(np.abs(d.dx - exact.dx).max())
+    # the smoothed derivative tends to the exact one (linearly in kappa here)
+    assert gaps[-1] < 1e-4 * max(1.0, np.abs(exact.dx).max())
+    assert gaps[0] > gaps[1] > gaps[2] > gaps[3]
+
+
+def degenerate_program():
+    """min 1/2 x^2 s.t. x >= 0: optimum x = 0 with s = z = 0 (not strictly complementary)."""
+    return ConeProgram(np.eye(1), np.zeros(1), -np.eye(1), np.zeros(1), [("nonneg", 1)])
+
+
+def test_degenerate_point_is_reported_finite_and_bounded():
+    program = degenerate_program()
+    sol = bilevel.solve(program)
+    assert sol.solved and abs(sol.x[0]) < 1e-9
+    d = solution_derivative(program, sol, dq=np.array([[1.0, -1.0]]))
+    assert d.degenerate
+    assert np.all(np.isfinite(d.dx)) and np.abs(d.dx).max() <= 1.0
+    # the one-sided derivatives are 0 (q up) and -1 (q down); kappa > 0 gives one in between
+    smooth = solution_derivative(program, sol, dq=np.array([[1.0]]), kappa=1e-6)
+    assert not smooth.degenerate
+    assert -1.0 < smooth.dx[0, 0] < 0.0
+
+
+def test_bad_directions_are_rejected():
+    program = random_program(0).program
+    sol = bilevel.solve(program)
+    with pytest.raises(ValueError, match="dq"):
+        solution_derivative(program, sol, dq=np.ones((program.n + 1, 2)))
+    with pytest.raises(ValueError, match="directions"):
+        solution_derivative(program, sol, dq=np.ones((program.n, 2)), db=np.ones((program.m, 3)))
+    with pytest.raises(ValueError, match="kappa"):
+        solution_derivative(program, sol, dq=np.ones((program.n, 1)), kappa=-1.0)
