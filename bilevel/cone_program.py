@@ -53,7 +53,9 @@ class Cone:
         if isinstance(self.dim, bool) or not isinstance(self.dim, (int, np.integer)):
             raise InvalidProgramError("cones", f"cone dimension must be an int, got {self.dim!r}")
         if self.dim < 1:
-            raise InvalidProgramError("cones", f"{self.kind} cone dimension must be >= 1, got {self.dim}")
+            raise InvalidProgramError(
+                "cones", f"{self.kind} cone dimension must be >= 1, got {self.dim}"
+            )
         object.__setattr__(self, "dim", int(self.dim))
 
 

@@ -92,7 +92,8 @@ def kkt_residual(
 
     The maximum of
 
-    - dual: :math:`\|Px + q + A^\top z\|_\infty / \max(1, \|Px\|_\infty, \|q\|_\infty, \|A^\top z\|_\infty)`
+    - dual: :math:`\|Px + q + A^\top z\|_\infty` over
+      :math:`\max(1, \|Px\|_\infty, \|q\|_\infty, \|A^\top z\|_\infty)`
     - primal: :math:`\|Ax + s - b\|_\infty / \max(1, \|Ax\|_\infty, \|b\|_\infty, \|s\|_\infty)`
     - complementarity: :math:`\|s \circ z - \kappa e\|_\infty / \max(1, \|s\|_\infty \|z\|_\infty)`
       (on zero-cone rows: ``|s|``)

@@ -99,8 +99,9 @@ def test_backend_reuses_solver_through_update():
     # a structurally-zero entry of the mask may change without rebuilding
     A2 = A.copy()
     A2[1, 1] = -0.5
-    second = backend.solve_raw(ConeProgram(P, q + np.array([0.5, -0.5]), A2, b, cones, structure=mask))
+    q2 = q + np.array([0.5, -0.5])
+    second = backend.solve_raw(ConeProgram(P, q2, A2, b, cones, structure=mask))
     assert backend._solver is solver_obj
-    fresh = bilevel.make_backend("clarabel").solve_raw(ConeProgram(P, q + np.array([0.5, -0.5]), A2, b, cones))
+    fresh = bilevel.make_backend("clarabel").solve_raw(ConeProgram(P, q2, A2, b, cones))
     np.testing.assert_allclose(second.x, fresh.x, atol=1e-7)
     assert not np.allclose(first.x, second.x)

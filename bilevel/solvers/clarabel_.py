@@ -53,7 +53,9 @@ def _settings(overrides: dict[str, Any]) -> clarabel.DefaultSettings:
         try:
             setattr(settings, key, value)
         except (TypeError, ValueError) as exc:
-            raise InvalidInputError(f"solver.settings.{key}", f"bad value {value!r}: {exc}") from None
+            raise InvalidInputError(
+                f"solver.settings.{key}", f"bad value {value!r}: {exc}"
+            ) from None
     return settings
 
 

@@ -1,0 +1,1 @@
+"""Tasks: geometry, friction and defaults of the systems the dynamics simulate."""
