@@ -88,13 +88,19 @@ def split_complementary(
     return s, z
 
 
-def min_eigenvalue(layout: ConeLayout, v: np.ndarray) -> np.ndarray:
-    """Smallest eigenvalue per cone row group (orthant entries, then SOC blocks)."""
+def min_eigenvalue(layout: ConeLayout, v: np.ndarray, scalar: bool = False):
+    """Smallest eigenvalue per cone row group (orthant entries, then SOC blocks).
+
+    With ``scalar=True`` the minimum over all of them (``inf`` if there are no cone rows).
+    """
     parts = [v[layout.nonneg]]
     for idx in layout.soc.values():
         vb = v[idx]
-        parts.append(vb[:, 0] - np.linalg.norm(vb[:, 1:], axis=1))
-    return np.concatenate(parts) if parts else np.zeros(0)
+        parts.append(vb[:, 0] - np.sqrt(np.einsum("ij,ij->i", vb[:, 1:], vb[:, 1:])))
+    eig = np.concatenate(parts)
+    if scalar:
+        return float(eig.min()) if eig.size else np.inf
+    return eig
 
 
 def max_step(layout: ConeLayout, v: np.ndarray, dv: np.ndarray) -> float:
@@ -106,26 +112,31 @@ def max_step(layout: ConeLayout, v: np.ndarray, dv: np.ndarray) -> float:
         alpha = min(alpha, float(np.min(-v[nn][neg] / dv[nn][neg])))
     for idx in layout.soc.values():
         vb, db = v[idx], dv[idx]
-        # det(v + a dv) = qa a^2 + 2 qb a + qc, with qc > 0 for interior v
+        # det(v + a dv) = qa a^2 + 2 qb a + qc, with qc > 0 for interior v; the first
+        # positive root is where v + a dv leaves the cone
         qa = db[:, 0] ** 2 - np.einsum("ij,ij->i", db[:, 1:], db[:, 1:])
         qb = vb[:, 0] * db[:, 0] - np.einsum("ij,ij->i", vb[:, 1:], db[:, 1:])
         qc = vb[:, 0] ** 2 - np.einsum("ij,ij->i", vb[:, 1:], vb[:, 1:])
-        for a2, b2, c2 in zip(qa, qb, qc):
-            alpha = min(alpha, _first_positive_root(a2, b2, c2))
+        alpha = min(alpha, float(np.min(_first_positive_roots(qa, qb, qc))))
     return alpha
 
 
-def _first_positive_root(qa: float, qb: float, qc: float) -> float:
-    tiny = 1e-300
-    if abs(qa) <= 1e-14 * max(abs(qb), abs(qc), tiny):
-        return -qc / (2 * qb) if qb < 0 else np.inf
+def _first_positive_roots(qa: np.ndarray, qb: np.ndarray, qc: np.ndarray) -> np.ndarray:
+    """Smallest positive root of ``qa a^2 + 2 qb a + qc`` per entry (inf if none)."""
+    out = np.full(qa.shape, np.inf)
+    linear = np.abs(qa) <= 1e-14 * np.maximum(np.maximum(np.abs(qb), np.abs(qc)), 1e-300)
+    lin_root = linear & (qb < 0)
+    out[lin_root] = -qc[lin_root] / (2 * qb[lin_root])
     disc = qb * qb - qa * qc
-    if disc < 0:
-        return np.inf
-    sq = np.sqrt(disc)
-    roots = [(-qb - sq) / qa, (-qb + sq) / qa]
-    positive = [r for r in roots if r > 0]
-    return min(positive) if positive else np.inf
+    quad = ~linear & (disc >= 0)
+    if np.any(quad):
+        sq = np.sqrt(disc[quad])
+        r1 = (-qb[quad] - sq) / qa[quad]
+        r2 = (-qb[quad] + sq) / qa[quad]
+        r1 = np.where(r1 > 0, r1, np.inf)
+        r2 = np.where(r2 > 0, r2, np.inf)
+        out[quad] = np.minimum(r1, r2)
+    return out
 
 
 def project_with_jacobian(layout: ConeLayout, w: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
@@ -145,23 +156,28 @@ def project_with_jacobian(layout: ConeLayout, w: np.ndarray) -> tuple[np.ndarray
     proj[nn] = np.where(pos, w[nn], 0.0)
     jac[nn, nn] = pos.astype(float)
     for d, idx in layout.soc.items():
-        for blk in idx:
-            wb = w[blk]
-            t, tail = wb[0], wb[1:]
-            nrm = float(np.linalg.norm(tail))
-            if nrm <= t:
-                proj[blk] = wb
-                jac[np.ix_(blk, blk)] = np.eye(d)
-            elif nrm <= -t:
-                continue
-            else:
-                u = tail / nrm
-                rho = t / nrm
-                proj[blk] = 0.5 * (nrm + t) * np.concatenate([[1.0], u])
-                block = np.empty((d, d))
-                block[0, 0] = 1.0
-                block[0, 1:] = u
-                block[1:, 0] = u
-                block[1:, 1:] = (1 + rho) * np.eye(d - 1) - rho * np.outer(u, u)
-                jac[np.ix_(blk, blk)] = 0.5 * block
+        wb = w[idx]
+        t, tail = wb[:, 0], wb[:, 1:]
+        nrm = np.sqrt(np.einsum("ij,ij->i", tail, tail))
+        inside = nrm <= t
+        polar = ~inside & (nrm <= -t)
+        mid = ~inside & ~polar
+        blocks = np.zeros((idx.shape[0], d, d))
+        blocks[inside] = np.eye(d)
+        pb = np.where(inside[:, None], wb, 0.0)
+        if np.any(mid):
+            u = tail[mid] / nrm[mid, None]
+            rho = t[mid] / nrm[mid]
+            scale = 0.5 * (nrm[mid] + t[mid])
+            pb[mid, 0] = scale
+            pb[mid, 1:] = scale[:, None] * u
+            bm = np.empty((u.shape[0], d, d))
+            bm[:, 0, 0] = 0.5
+            bm[:, 0, 1:] = 0.5 * u
+            bm[:, 1:, 0] = 0.5 * u
+            bm[:, 1:, 1:] = 0.5 * ((1 + rho)[:, None, None] * np.eye(d - 1)
+                                   - rho[:, None, None] * np.einsum("bi,bj->bij", u, u))
+            blocks[mid] = bm
+        proj[idx] = pb
+        jac[idx[:, :, None], idx[:, None, :]] = blocks
     return proj, jac

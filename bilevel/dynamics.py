@@ -8,7 +8,8 @@ generalized velocity ``v`` and the friction epigraph ``sigma``; ``q+ = q + h v``
 
     \min_{v,\sigma}\ \tfrac12 v^\top H v - v^\top (M v_{prev} + h B u + h f_c)
         + h\,\tau_{max}\,\sigma
-    \quad\text{s.t.}\quad (\sigma, \omega[, \epsilon/r_c]) \in \mathrm{SOC},\quad
+    \quad\text{s.t.}\quad \sigma \ge |\omega|\ \ (\text{or } \sigma \ge
+    \|(\omega, \epsilon/r_c)\|),\quad
     (\phi_i/h + J_{n,i} v,\ \mu_p J_{t,i} v) \in \mathrm{SOC}(2)\ \ \forall i,
 
 with ``H = M + H_c``, ``M = diag(I_box, m_1, m_1, ...)``, ``(H_c, f_c)`` the contact model's
@@ -16,6 +17,12 @@ coupling (FDLC springs), ``tau_max`` the corner-friction torque limit (see
 :mod:`bilevel.tasks.box_rotation`) and ``v_prev = 0`` in ``quasi_dynamic`` mode (state
 ``x = q``) or the previous velocity in ``dynamic`` mode (state ``x = [q, qdot]``). The duals
 of the pusher cones are the contact impulses: normal ``z_0``, tangential ``mu_p z_1``.
+
+Both planar cones are polyhedral in exact arithmetic (``SOC(2)`` is two linear rows), and
+the program is emitted that way: ``sigma +- omega >= 0`` and
+``phi_i/h + J_n v +- mu_p J_t v >= 0``. Every backend, QP solvers included, then solves the
+task, and the cone algebra is elementwise. Only the smoothed friction (``eps > 0``) is a
+genuine ``SOC(3)``. Note that ``kappa`` is then the complementarity of each orthant row.
 
 Jacobians ``A = dx+/dx``, ``B = dx+/du`` come from the KKT derivative of that program
 (:mod:`bilevel.sensitivity`) with analytic data derivatives ``dP, dq, dA, db``.
@@ -29,7 +36,7 @@ from typing import Any
 
 import numpy as np
 
-from bilevel.cone_program import ConeProgram, SecondOrderCone
+from bilevel.cone_program import ConeProgram, NonnegativeCone, SecondOrderCone
 from bilevel.config import Config, resolve
 from bilevel.errors import InvalidInputError, SolverError
 from bilevel.sensitivity import KKTSystem, central_point
@@ -101,13 +108,14 @@ class BoxRotationDynamics:
         self.sigma = nq
         self.friction_dim = 3 if self.friction_smoothing > 0 else 2
         self.m = self.friction_dim + 2 * N
-        self.cones = (SecondOrderCone(self.friction_dim),) + (SecondOrderCone(2),) * N
+        friction_cone = SecondOrderCone(3) if self.friction_dim == 3 else NonnegativeCone(2)
+        self.cones = (friction_cone, NonnegativeCone(2 * N))
         P_mask = np.zeros((self.n, self.n), bool)
         P_mask[0, 0] = True
         P_mask[1:nq, 1:nq] = True
         A_mask = np.zeros((self.m, self.n), bool)
-        A_mask[0, self.sigma] = True
-        A_mask[1, 0] = True
+        A_mask[:2, self.sigma] = True
+        A_mask[:2, 0] = True
         rows = self.friction_dim
         for i in range(N):
             cols = [0, 1 + 2 * i, 2 + 2 * i]
@@ -146,10 +154,12 @@ class BoxRotationDynamics:
         qvec[self.sigma] = h * self.params.friction_torque_limit
         A = np.zeros((self.m, self.n))
         b = np.zeros(self.m)
-        A[0, self.sigma] = -1.0  # s_0 = sigma
-        A[1, 0] = -1.0  # s_1 = omega
-        if self.friction_dim == 3:
+        if self.friction_dim == 3:  # (sigma, omega, eps / r_c) in SOC(3)
+            A[0, self.sigma] = A[1, 0] = -1.0
             b[2] = self.friction_smoothing / self.params.corner_radius
+        else:  # sigma + omega >= 0, sigma - omega >= 0
+            A[:2, self.sigma] = -1.0
+            A[0, 0], A[1, 0] = -1.0, 1.0
         A[self.pusher_rows, :nq] = -rows.G
         b[self.pusher_rows] = rows.g
         program = ConeProgram(P, qvec, A, b, self.cones, structure=self._structure,
@@ -212,7 +222,9 @@ class BoxRotationDynamics:
     def friction_torque(self, x: Any, u: Any) -> float:
         """Corner friction torque on the box during the step [N m]."""
         x, u = self._check(x, u)
-        return float(self._solve(x, u).solution.z[1] / self.h)
+        z = self._solve(x, u).solution.z
+        impulse = z[1] if self.friction_dim == 3 else z[0] - z[1]
+        return float(impulse / self.h)
 
     def jacobians(
         self, x: Any, u: Any, kappa: float | None = None

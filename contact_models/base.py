@@ -11,9 +11,10 @@ The pieces, for pusher positions ``p`` (N, 2) and step ``h``:
   velocities ``v_p`` (2N), with ``dH_c/dp`` (2N, 2N, 2N) and ``df_c/dp`` (2N, 2N);
 - contact cones: for each point, rows ``g_i + G_i v in K_i`` built from the object's
   geometry at that point (signed distance ``phi``, normal and tangential velocity rows
-  ``J_n``, ``J_t``), with derivatives; the default is Anitescu's cone
-  ``(phi/h + J_n v, mu J_t v) in SOC(2)`` whose dual ``(z_0, z_1)`` is the normal impulse
-  and the tangential impulse divided by mu.
+  ``J_n``, ``J_t``), with derivatives; the default is Anitescu's planar cone
+  ``(phi/h + J_n v, mu J_t v) in SOC(2)``, emitted in its exact polyhedral form
+  ``phi/h + J_n v +- mu J_t v >= 0`` (two orthant rows, so QP solvers take it too) with
+  duals ``l+, l-``: normal impulse ``l+ + l-``, tangential impulse ``mu (l+ - l-)``.
 """
 
 from __future__ import annotations
@@ -100,26 +101,25 @@ class ContactModel:
         return Coupling(np.zeros((k, k)), np.zeros(k), np.zeros((k, k, k)), np.zeros((k, k)))
 
     def contact_cones(self, geometry: PointGeometry, h: float, mu: float) -> ConeRows:
-        """Anitescu's relaxed friction cone per point: ``(phi/h + Jn v, mu Jt v) in SOC(2)``."""
-        N = self.n_points
-        nv = geometry.Jn.shape[1]
-        nq = geometry.dphi.shape[1]
-        G = np.empty((2 * N, nv))
-        G[0::2] = geometry.Jn
-        G[1::2] = mu * geometry.Jt
-        g = np.zeros(2 * N)
-        g[0::2] = geometry.phi / h
-        dG = np.empty((2 * N, nv, nq))
-        dG[0::2] = geometry.dJn
-        dG[1::2] = mu * geometry.dJt
-        dg = np.zeros((2 * N, nq))
-        dg[0::2] = geometry.dphi / h
-        return ConeRows(G, g, dG, dg, [("soc", 2)] * N)
+        """Anitescu's relaxed friction cone per point, polyhedral form.
+
+        Rows ``2i, 2i+1``: ``phi_i/h + Jn_i v + mu Jt_i v >= 0`` and
+        ``phi_i/h + Jn_i v - mu Jt_i v >= 0``, i.e. ``(phi/h + Jn v, mu Jt v) in SOC(2)``.
+        """
+        G = np.empty((2 * self.n_points, geometry.Jn.shape[1]))
+        G[0::2] = geometry.Jn + mu * geometry.Jt
+        G[1::2] = geometry.Jn - mu * geometry.Jt
+        g = np.repeat(geometry.phi / h, 2)
+        dG = np.empty((2 * self.n_points,) + geometry.dJn.shape[1:])
+        dG[0::2] = geometry.dJn + mu * geometry.dJt
+        dG[1::2] = geometry.dJn - mu * geometry.dJt
+        dg = np.repeat(geometry.dphi / h, 2, axis=0)
+        return ConeRows(G, g, dG, dg, [("nonneg", 2 * self.n_points)])
 
     def forces_from_duals(self, z: np.ndarray, h: float, mu: float) -> np.ndarray:
-        """(N, 2) normal and tangential contact force [N] from the cone duals of the rows."""
-        z = z.reshape(self.n_points, 2)
-        return np.column_stack([z[:, 0] / h, mu * z[:, 1] / h])
+        """(N, 2) normal and tangential contact force [N] from the duals of the rows."""
+        lam = z.reshape(self.n_points, 2)
+        return np.column_stack([(lam[:, 0] + lam[:, 1]) / h, mu * (lam[:, 0] - lam[:, 1]) / h])
 
     def __repr__(self) -> str:
         return f"{type(self).__name__}(n_points={self.n_points}, width={self.width})"

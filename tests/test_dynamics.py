@@ -157,14 +157,16 @@ def test_no_penetration_beyond_anitescu_term(model):
         sol = dyn.solve(x, u)
         x_next = dyn.step(x, u)
         phi_next = dyn.signed_distance(x_next)
-        # linearised gap after the step: phi + h Jn v = h mu |Jt v| >= 0 (Anitescu)
+        # rows phi/h + Jn v +- mu Jt v >= 0: the linearised gap after the step,
+        # phi + h Jn v = h (s+ + s-)/2 >= h mu |Jt v|, is the Anitescu separation
         slack = sol.s[dyn.pusher_rows].reshape(-1, 2)
-        assert np.all(slack[:, 0] >= np.abs(slack[:, 1]) - 1e-10)
+        assert np.all(slack >= -1e-10)
+        gap = dyn.h * slack.mean(axis=1)
         # the true gap differs from the linearised one h*s_0 (the documented Anitescu
         # separation, 0 when sticking) only at second order in the rotation
         second_order = 1e-9 + dyn.params.box_side * (x_next[0] - x[0]) ** 2
         assert phi_next.min() >= -second_order, (kind, phi_next)
-        np.testing.assert_allclose(phi_next, dyn.h * slack[:, 0], atol=second_order)
+        np.testing.assert_allclose(phi_next, gap, atol=second_order)
 
 
 def test_exact_gradient_vanishes_at_initial_guess_and_smoothed_does_not():
