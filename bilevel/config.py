@@ -95,37 +95,34 @@ class GradientTable(_Table):
     fd_step: float = Field(1e-7, gt=0)
 
 
-class OptimizerTable(_Table):
+class OptimizerTable(BaseModel):
+    """``name``, the continuation schedule and the initial guess; every other key is an
+    option of the named optimizer, checked by that optimizer's ``options_type`` (for
+    ``ilqr``: :class:`bilevel.optimizers.ilqr.ILQROptions`)."""
+
+    model_config = ConfigDict(extra="allow")
     name: str = "ilqr"
-    max_iterations: int = Field(100, ge=1)
-    cost_tolerance: float = Field(1e-6, gt=0)
-    gradient_tolerance: float = Field(1e-6, gt=0)
-    regularization_init: float = Field(1e-6, gt=0)
-    regularization_min: float = Field(1e-9, gt=0)
-    regularization_max: float = Field(1e10, gt=0)
-    regularization_factor: float = Field(10.0, gt=1)
-    line_search_steps: int = Field(10, ge=1)
-    control_lower: float = -100.0
-    control_upper: float = 100.0
-    stall_retries: int = Field(2, ge=0)
-    stall_kappa_factor: float = Field(10.0, gt=1)
     kappa_schedule: list[float] = Field(default_factory=lambda: [1e-3, 1e-5, 1e-7])
     friction_smoothing_schedule: list[float] = Field(default_factory=list)
-    initial_force: float = 1.0  # total force along +x at the initial guess [N]
+    initial_force: float = 1.0  # total force along +x at the initial guess [N], paper: "equal"
 
     @field_validator("kappa_schedule")
     @classmethod
     def _kappas(cls, v: list[float]) -> list[float]:
-        if not v or any(k < 0 for k in v):
+        if not v or any(not (k >= 0) for k in v):
             raise ValueError("must be a non-empty list of values >= 0")
         return v
 
     @field_validator("friction_smoothing_schedule")
     @classmethod
     def _eps(cls, v: list[float]) -> list[float]:
-        if any(e < 0 for e in v):
+        if any(not (e >= 0) for e in v):
             raise ValueError("values must be >= 0")
         return v
+
+    def options(self) -> dict[str, Any]:
+        """The optimizer's own options (the keys not listed above)."""
+        return dict(self.model_extra or {})
 
 
 class CostTable(_Table):
@@ -223,7 +220,32 @@ def resolve(config: Mapping[str, Any] | Config | None = None) -> Config:
 
 
 def _check_plugin_names(cfg: Config) -> None:
+    from bilevel.errors import InvalidInputError, PluginNotFound
+    from bilevel.optimizers import get_optimizer
     from bilevel.solvers import available_solvers, backends
+
+    try:
+        optimizer = get_optimizer(cfg.optimizer.name)
+    except PluginNotFound as exc:
+        raise ConfigError("optimizer.name", str(exc)) from None
+    options_type = getattr(optimizer, "options_type", None)
+    extra = cfg.optimizer.options()
+    if options_type is not None:
+        try:
+            options_type.from_mapping(extra)
+        except ConfigError as exc:
+            raise ConfigError(f"optimizer.{exc.field}", str(exc).split(": ", 1)[-1]) from None
+        except InvalidInputError as exc:
+            raise ConfigError(f"optimizer.{exc.field}", str(exc).split(": ", 1)[-1]) from None
+    elif extra:
+        raise ConfigError(f"optimizer.{sorted(extra)[0]}", "unknown key for this optimizer")
+    smoothing = cfg.optimizer.friction_smoothing_schedule
+    if smoothing and len(smoothing) != len(cfg.optimizer.kappa_schedule):
+        raise ConfigError(
+            "optimizer.friction_smoothing_schedule",
+            f"needs one value per kappa_schedule stage ({len(cfg.optimizer.kappa_schedule)}),"
+            f" got {len(smoothing)}",
+        )
 
     family = cfg.solver.name.partition(":")[0]
     if family not in backends:

@@ -1,0 +1,251 @@
+"""The ``bilevel`` command: run studies, list plugins, redraw figures, check gradients.
+
+Errors print one line (``bilevel: error: ...``) and exit non-zero: 2 for bad input
+(configuration, arguments, files), 1 for a failed solve, 130 when interrupted.
+"""
+
+from __future__ import annotations
+
+import argparse
+import math
+import sys
+import time
+from collections.abc import Sequence
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from bilevel.errors import BilevelError, SolverError
+
+EXIT_INPUT, EXIT_SOLVE, EXIT_INTERRUPT = 2, 1, 130
+
+
+class _Parser(argparse.ArgumentParser):
+    def error(self, message: str) -> None:  # one line, exit code 2
+        raise _UsageError(message)
+
+
+class _UsageError(Exception):
+    pass
+
+
+class _Terminal:
+    """Progress on a TTY (one rewritten line), nothing when output is a log."""
+
+    def __init__(self, stream=None):
+        self.stream = stream or sys.stderr
+        self.live = bool(getattr(self.stream, "isatty", lambda: False)())
+        self.started = time.perf_counter()
+
+    def line(self, text: str) -> None:
+        if self.live:
+            self.stream.write("\r\033[K" + text)
+            self.stream.flush()
+
+    def done(self, text: str) -> None:
+        if self.live:
+            self.stream.write("\r\033[K" + text + "\n")
+            self.stream.flush()
+
+
+class _RunProgress:
+    """``run i of n, iteration, cost, elapsed`` on a terminal."""
+
+    def __init__(self, term: _Terminal):
+        self.term = term
+        self.where = ""
+
+    def run_started(self, index, total, spec) -> None:
+        self.where = f"run {index}/{total} {spec.id}"
+        self.term.line(self.where)
+
+    def iteration(self, spec, stage, iteration, cost, elapsed) -> None:
+        self.term.line(f"{self.where}: stage {stage + 1} iteration {iteration} cost {cost:.4g}"
+                       f" ({time.perf_counter() - self.term.started:.0f} s)")
+
+    def run_finished(self, index, total, spec, row) -> None:
+        self.term.done(f"{self.where}: error {row['final_error_deg']:+.3f} deg, effort "
+                       f"{row['control_effort']:.0f} N^2, {row['iterations']} iterations, "
+                       f"{row['wall_time_s']:.1f} s")
+
+
+def _load_config(path: str | None, overrides: Sequence[str]) -> Any:
+    from bilevel.config import apply_overrides, load, resolve
+
+    return resolve(apply_overrides(load(path), list(overrides)))
+
+
+def _cmd_run(args: argparse.Namespace) -> int:
+    from bilevel.study import run_study
+
+    cfg = _load_config(args.config, args.set)
+    out = Path(args.out) if args.out else None
+    summary = run_study(cfg, out, progress=_RunProgress(_Terminal()),
+                        figures=not args.no_figures)
+    out = out or Path("results") / cfg.study.name
+    _print_table(summary["runs"])
+    print(f"results in {out} ({summary['wall_time_s']:.1f} s)")
+    return 0
+
+
+def _print_table(rows: list[dict[str, Any]]) -> None:
+    cols = [("id", "{}"), ("final_error_deg", "{:+.4f}"), ("control_effort", "{:.1f}"),
+            ("travel_distance", "{:.5f}"), ("goal_reached_step", "{}"),
+            ("zero_force_steps", "{}"), ("mode_switches", "{}"), ("iterations", "{}"),
+            ("lower_level_solves", "{}"), ("wall_time_s", "{:.2f}"), ("converged", "{}")]
+    cells = [[c for c, _ in cols]] + [[f.format(r[c]) for c, f in cols] for r in rows]
+    widths = [max(len(row[i]) for row in cells) for i in range(len(cols))]
+    for row in cells:
+        print("  ".join(cell.rjust(w) for cell, w in zip(row, widths)))
+
+
+def _cmd_list(args: argparse.Namespace) -> int:
+    import contact_models
+    from bilevel.optimizers import optimizers
+    from bilevel.solvers import backends
+
+    print("contact models:")
+    for entry in contact_models.registry.entries():
+        print(f"  {entry.name:<20} {entry.source}")
+    print("solvers:")
+    for entry in backends.entries():
+        state = "installed" if entry.obj.installed() else (
+            f"not installed: pip install 'bilevel[{entry.obj.extra}]'")
+        print(f"  {entry.name:<20} {entry.source}; {state}")
+    print("optimizers:")
+    for entry in optimizers.entries():
+        print(f"  {entry.name:<20} {entry.source}")
+    return 0
+
+
+def _cmd_plot(args: argparse.Namespace) -> int:
+    from bilevel.plots import plot_study
+
+    paths = plot_study(Path(args.results), Path(args.out) if args.out else None)
+    for path in paths:
+        print(path)
+    return 0
+
+
+def _cmd_check_gradients(args: argparse.Namespace) -> int:
+    from bilevel.dynamics import make_dynamics
+    from bilevel.study import initial_controls
+
+    cfg = _load_config(args.config, args.set)
+    rng = np.random.default_rng(cfg.study.seed)
+    worst = 0.0
+    for model in cfg.study.contact_models:
+        data = cfg.to_dict()
+        data["contact_model"]["name"] = model
+        dyn = make_dynamics(data)
+        horizon = min(cfg.task.horizon, args.steps)
+        # the initial guess plus a seeded perturbation, so that the box turns and slides
+        us = initial_controls(dyn, horizon, cfg.optimizer.initial_force)
+        us = us + rng.uniform(-1, 1, us.shape) * np.tile([20.0, 5.0], dyn.n_points) + np.tile(
+            [15.0, 0.0], dyn.n_points) * np.linspace(0, 2, dyn.n_points).repeat(2)
+        print(f"{model} (N = {dyn.n_points}), kappa = {args.kappa:g}: max |A - A_fd|, "
+              "max |B - B_fd| along a rollout (kink: one-sided differences disagree)")
+        x = dyn.x0
+        for t, u in enumerate(us):
+            err_a, err_b, kink = gradient_errors(dyn, x, u, args.kappa, args.eps)
+            if not kink:
+                worst = max(worst, err_a, err_b)
+            print(f"  t={t:2d} yaw={math.degrees(x[0]):7.3f} deg  A {err_a:.2e}  B {err_b:.2e}"
+                  + ("  kink" if kink else ""))
+            x = dyn.step(x, u)
+    print(f"worst error at smooth steps: {worst:.2e}")
+    return 0
+
+
+def gradient_errors(dyn: Any, x: np.ndarray, u: np.ndarray, kappa: float,
+                    eps: float) -> tuple[float, float, bool]:
+    """Max |A - A_fd|, max |B - B_fd| (central differences) and whether the step has a kink
+    at (x, u) (one-sided differences disagree by more than 1e-3 relative)."""
+    A, B = dyn.jacobians(x, u, kappa=kappa)
+    base = dyn.step(x, u)
+    columns, kink = [], False
+    for j in range(dyn.nx + dyn.nu):
+        d = np.zeros(dyn.nx + dyn.nu)
+        d[j] = eps
+        plus = dyn.step(x + d[: dyn.nx], u + d[dyn.nx :])
+        minus = dyn.step(x - d[: dyn.nx], u - d[dyn.nx :])
+        fwd, bwd = (plus - base) / eps, (base - minus) / eps
+        kink |= bool(np.abs(fwd - bwd).max() > 1e-3 * max(1.0, np.abs(fwd).max()))
+        columns.append((plus - minus) / (2 * eps))
+    fd = np.column_stack(columns)
+    return (float(np.abs(A - fd[:, : dyn.nx]).max()), float(np.abs(B - fd[:, dyn.nx :]).max()),
+            kink)
+
+
+def build_parser() -> argparse.ArgumentParser:
+    parser = _Parser(prog="bilevel", description=__doc__.splitlines()[0])
+    sub = parser.add_subparsers(dest="command", parser_class=_Parser, required=True)
+
+    def config_args(p: argparse.ArgumentParser) -> None:
+        p.add_argument("config", nargs="?", help="TOML study file (default: the paper's study)")
+        p.add_argument("--set", action="append", default=[], metavar="KEY=VALUE",
+                       help="override a config key with a TOML value, e.g. study.goals_deg=[20]")
+
+    run = sub.add_parser("run", help="run a study (default: the paper's box-rotation study)")
+    config_args(run)
+    run.add_argument("--out", help="output directory (default: results/<study name>)")
+    run.add_argument("--no-figures", action="store_true", help="skip drawing the figures")
+    run.set_defaults(func=_cmd_run)
+
+    lst = sub.add_parser("list", help="registered contact models, solvers and optimizers")
+    lst.set_defaults(func=_cmd_list)
+
+    plot = sub.add_parser("plot", help="redraw the figures of a results directory")
+    plot.add_argument("results", help="results directory written by `bilevel run`")
+    plot.add_argument("--out", help="figure directory (default: RESULTS/figures)")
+    plot.set_defaults(func=_cmd_plot)
+
+    check = sub.add_parser("check-gradients", help="A, B against finite differences")
+    config_args(check)
+    check.add_argument("--kappa", type=float, default=0.0, help="0 = exact (default)")
+    check.add_argument("--steps", type=int, default=10, help="rollout length")
+    check.add_argument("--eps", type=float, default=1e-7, help="finite-difference step")
+    check.set_defaults(func=_cmd_check_gradients)
+
+    try:
+        from bilevel.validate import command as validate_command
+    except ImportError:  # pragma: no cover - the validate package is part of bilevel
+        validate_command = None
+    if validate_command is not None:
+        val = sub.add_parser("validate", help="execute saved plans open loop in MuJoCo")
+        validate_command.add_arguments(val)
+        val.set_defaults(func=validate_command.run)
+
+    try:
+        from bilevel import bench
+    except ImportError:  # pragma: no cover
+        bench = None
+    if bench is not None:
+        b = sub.add_parser("bench", help="benchmark the lower level and the iLQR solve")
+        bench.add_arguments(b)
+        b.set_defaults(func=bench.run)
+    return parser
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    parser = build_parser()
+    try:
+        args = parser.parse_args(argv)
+        return int(args.func(args) or 0)
+    except _UsageError as exc:
+        print(f"bilevel: error: {exc}", file=sys.stderr)
+        return EXIT_INPUT
+    except SolverError as exc:
+        print(f"bilevel: error: {exc}", file=sys.stderr)
+        return EXIT_SOLVE
+    except (BilevelError, ValueError, OSError) as exc:
+        print(f"bilevel: error: {exc}", file=sys.stderr)
+        return EXIT_INPUT
+    except KeyboardInterrupt:
+        print("bilevel: interrupted", file=sys.stderr)
+        return EXIT_INTERRUPT
+
+
+if __name__ == "__main__":  # pragma: no cover
+    sys.exit(main())
