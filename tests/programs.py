@@ -31,7 +31,7 @@ class KnownProgram:
 def _pair(rng: np.random.Generator, kind: str, dim: int, placement: str):
     if kind == "zero":
         return np.zeros(dim), rng.normal(size=dim)
-    if kind == "nonneg":
+    if kind == "nonneg" or dim == 1:  # SOC(1) is the half line
         s, z = np.zeros(dim), np.zeros(dim)
         active = rng.random(dim) < 0.5
         s[~active] = rng.uniform(0.5, 2.0, size=(~active).sum())
@@ -40,25 +40,35 @@ def _pair(rng: np.random.Generator, kind: str, dim: int, placement: str):
     # second-order cone
     tail = rng.normal(size=dim - 1)
     u = tail / np.linalg.norm(tail)
-    if placement == "s_interior":
-        return np.concatenate([[2.0], 0.5 * rng.uniform(0.2, 1.0) * u]) * rng.uniform(0.5, 2), np.zeros(dim)
-    if placement == "apex":
-        return np.zeros(dim), np.concatenate([[2.0], 0.5 * rng.uniform(0.2, 1.0) * u]) * rng.uniform(0.5, 2)
+    if placement in ("s_interior", "apex"):
+        interior = np.concatenate([[2.0], 0.5 * rng.uniform(0.2, 1.0) * u])
+        interior = interior * rng.uniform(0.5, 2)
+        pair = (interior, np.zeros(dim))
+        return pair if placement == "s_interior" else pair[::-1]
     a, b = rng.uniform(0.5, 2.0, size=2)
     return a * np.concatenate([[1.0], u]), b * np.concatenate([[1.0], -u])
 
 
-def random_program(seed: int, n: int | None = None) -> KnownProgram:
+def random_program(
+    seed: int, n: int | None = None, *, polyhedral_only: bool = False
+) -> KnownProgram:
+    """A program with known solution; cones zero, nonneg and SOC(2..6).
+
+    ``polyhedral_only`` keeps to the cones a QP solver takes exactly: zero, nonneg, SOC(1)
+    and three SOC(2) blocks (whose placements then cover one or both of their linear rows
+    active).
+    """
     rng = np.random.default_rng(seed)
     cones: list[tuple[str, int]] = []
     placements: list[tuple[str, int, str]] = []
     s_parts, z_parts = [], []
     cones.append(("zero", int(rng.integers(1, 3))))
     cones.append(("nonneg", int(rng.integers(1, 4))))
-    for dim in range(2, 7):
+    soc_dims = (1, 2, 2, 2) if polyhedral_only else range(2, 7)
+    for dim in soc_dims:
         cones.append(("soc", dim))
     for kind, dim in cones:
-        placement = PLACEMENTS[int(rng.integers(0, 3))] if kind == "soc" else kind
+        placement = PLACEMENTS[int(rng.integers(0, 3))] if kind == "soc" and dim > 1 else kind
         s, z = _pair(rng, kind, dim, placement)
         s_parts.append(s)
         z_parts.append(z)

@@ -86,6 +86,21 @@ backends.register(
     BackendSpec("bilevel.solvers.clarabel_", "ClarabelBackend", ("clarabel",), "",
                 "Clarabel interior point (native API, default)"),
 )
+backends.register(
+    "proxsuite",
+    BackendSpec("bilevel.solvers.proxsuite_", "ProxsuiteBackend", ("proxsuite",), "proxsuite",
+                "ProxQP dense (native API, warm starts per key; polyhedral cones only)"),
+)
+backends.register(
+    "qpsolvers",
+    BackendSpec("bilevel.solvers.qpsolvers_", "QpsolversBackend", ("qpsolvers",), "qpsolvers",
+                "any QP solver of qpsolvers, as qpsolvers:<name> (polyhedral cones only)"),
+)
+backends.register(
+    "cvxpy",
+    BackendSpec("bilevel.solvers.cvxpy_", "CvxpyBackend", ("cvxpy",), "cvxpy",
+                "reference path through cvxpy, as cvxpy:<SOLVER> (slow; for checking)"),
+)
 
 
 def available_solvers() -> list[str]:
@@ -123,7 +138,9 @@ def finish(
 ) -> Solution:
     """Refine a backend's answer and decide its status (shared by every backend)."""
     t0 = time.perf_counter()
-    x, z, s = (np.nan_to_num(v, nan=0.0, posinf=0.0, neginf=0.0) for v in (raw.x, raw.z, raw.s))
+    x, z, s = (v if np.isfinite(v).all() else np.nan_to_num(v, nan=0.0, posinf=0.0, neginf=0.0)
+               for v in (np.asarray(raw.x, float), np.asarray(raw.z, float),
+                         np.asarray(raw.s, float)))
     status = raw.status
     residual = float("inf")
     steps = 0
