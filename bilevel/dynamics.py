@@ -99,6 +99,7 @@ class BoxRotationDynamics:
         self.solve_count = 0
         self._cache_key: bytes | None = None
         self._cache: _Step | None = None
+        self._geometry_cache: dict[bytes, Any] = {}
         self._build_layout()
 
     # ------------------------------------------------------------------ program layout
@@ -137,14 +138,33 @@ class BoxRotationDynamics:
             raise InvalidInputError("u", "contains non-finite values")
         return x, u
 
-    def _assemble(self, x: np.ndarray, u: np.ndarray):
-        nq, N, h = self.nq, self.n_points, self.h
-        q = x[:nq]
+    def _geometry(self, x: np.ndarray, derivatives: bool):
+        """Contact geometry at ``x``; the last few are cached (rollouts, then the cost's
+        signed-distance term, ask for the same states)."""
+        q = x[: self.nq]
+        key = q.tobytes()
+        hit = self._geometry_cache.get(key)
+        if hit is not None and (hit.dJn is not None or not derivatives):
+            return hit
+        geometry = point_geometry(q[0], q[1:].reshape(self.n_points, 2), self.params,
+                                  derivatives)
+        if len(self._geometry_cache) >= 128:
+            self._geometry_cache.pop(next(iter(self._geometry_cache)))
+        self._geometry_cache[key] = geometry
+        return geometry
+
+    def _pieces(self, x: np.ndarray, derivatives: bool):
+        """Geometry, cone rows and coupling at ``x`` (with data derivatives if asked)."""
+        points = x[1 : self.nq].reshape(self.n_points, 2)
+        geometry = self._geometry(x, derivatives)
+        rows = self.contact_model.contact_cones(geometry, self.h, self.params.mu_pusher)
+        coupling = self.contact_model.coupling(points, self.h, derivatives)
+        return geometry, rows, coupling
+
+    def _assemble(self, x: np.ndarray, u: np.ndarray, derivatives: bool = False):
+        nq, h = self.nq, self.h
         v_prev = x[nq:] if self.mode == "dynamic" else np.zeros(nq)
-        points = q[1:].reshape(N, 2)
-        geometry = point_geometry(q[0], points, self.params)
-        rows = self.contact_model.contact_cones(geometry, h, self.params.mu_pusher)
-        coupling = self.contact_model.coupling(points, h)
+        geometry, rows, coupling = self._pieces(x, derivatives)
         P = np.zeros((self.n, self.n))
         P[:nq, :nq] = self.mass_matrix
         P[1:nq, 1:nq] += coupling.H
@@ -256,6 +276,8 @@ class BoxRotationDynamics:
     def _velocity_derivative(self, x: np.ndarray, step: _Step, kappa: float):
         program, sol = step.program, step.solution
         nq, nx, nu, n, m = self.nq, self.nx, self.nu, self.n, self.m
+        if step.rows.dG is None or step.coupling.dH is None:  # calc_diff: data derivatives
+            step.geometry, step.rows, step.coupling = self._pieces(x, derivatives=True)
         y, s, z = sol.x, sol.s, sol.z
         if kappa > 0:
             y, s, z, _ = central_point(program, y, s, z, kappa)
@@ -304,13 +326,11 @@ class BoxRotationDynamics:
 
     def signed_distance(self, x: Any) -> np.ndarray:
         """(n_points,) signed distance of each point's surface from the box [m]."""
-        x = np.asarray(x, dtype=float)
-        return point_geometry(x[0], self.points(x), self.params).phi
+        return self._geometry(np.asarray(x, dtype=float), derivatives=False).phi
 
     def signed_distance_jacobian(self, x: Any) -> np.ndarray:
         """(n_points, nx) derivative of :meth:`signed_distance`."""
-        x = np.asarray(x, dtype=float)
-        geometry = point_geometry(x[0], self.points(x), self.params)
+        geometry = self._geometry(np.asarray(x, dtype=float), derivatives=True)
         out = np.zeros((self.n_points, self.nx))
         out[:, : self.nq] = geometry.dphi
         return out

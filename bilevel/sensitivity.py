@@ -362,42 +362,47 @@ def refine(
     """
     layout = program.layout
     P, A = _dense(program)
-    n = program.n
+    q, b = program.q, program.b
+    n, m = program.n, program.m
     w = s - z
     w[layout.zero] = -z[layout.zero]
 
-    def unpack(x_: np.ndarray, w_: np.ndarray):
-        proj, jac = project_with_jacobian(layout, w_)
-        return x_, proj, proj - w_, jac
+    def residual(x_: np.ndarray, w_: np.ndarray):
+        # s = Pi(w), z = Pi(w) - w are exactly complementary and in their cones, so only
+        # the dual and primal rows of the KKT residual can be nonzero
+        proj, D = project_with_jacobian(layout, w_)
+        Px, Atz, Ax = P @ x_, A.T @ (proj - w_), A @ x_
+        rd, rp = Px + q + Atz, Ax + proj - b
+        nd = np.abs(np.stack([rd, Px, q, Atz])).max(axis=1)
+        npr = np.abs(np.stack([rp, Ax, b, proj])).max(axis=1)
+        res = max(nd[0] / max(1.0, nd[1], nd[2], nd[3]), npr[0] / max(1.0, npr[1], npr[2], npr[3]))
+        return res, rd, rp, proj, D
 
-    x, s, z, D = unpack(x, w)
-    best = kkt_residual(program, x, s, z)
+    best, rd, rp, proj, D = residual(x, w)
     steps = 0
-    eye = np.eye(program.m)
+    J = np.empty((n + m, n + m))
+    J[n:, :n] = A
     for _ in range(max_steps):
         if best <= tolerance:
             break
-        F = np.concatenate([P @ x + program.q + A.T @ z, A @ x + s - program.b])
-        J = np.block([[P, A.T @ (D - eye)], [A, D]])
+        J[:n, :n] = P
+        J[:n, n:] = A.T @ (D - np.eye(m))
+        J[n:, n:] = D
+        F = -np.concatenate([rd, rp])
         lu, piv, info = _getrf(J)
-        if info == 0:
-            step = _getrs(lu, piv, -F)[0]
-        else:
-            step = np.linalg.lstsq(J, -F, rcond=None)[0]
-        accepted = False
+        step = _getrs(lu, piv, F)[0] if info == 0 else np.linalg.lstsq(J, F, rcond=None)[0]
         for alpha in (1.0, 0.5, 0.25, 0.125, 0.0625):
-            cand = unpack(x + alpha * step[:n], w + alpha * step[n:])
-            res = kkt_residual(program, cand[0], cand[1], cand[2])
-            if res < best:
-                accepted = True
+            x_new, w_new = x + alpha * step[:n], w + alpha * step[n:]
+            trial = residual(x_new, w_new)
+            if trial[0] < best:
                 break
-        if not accepted:
+        else:
             break
-        x, s, z, D = cand
-        w = w + alpha * step[n:]
-        best = res
+        x, w = x_new, w_new
+        best, rd, rp, proj, D = trial
         steps += 1
-    return x, s, z, best, steps
+    s, z = proj, proj - w
+    return x, s, z, kkt_residual(program, x, s, z), steps
 
 
 def central_point(

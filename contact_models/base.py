@@ -34,8 +34,8 @@ class Coupling:
 
     H: np.ndarray  # (2N, 2N)
     f: np.ndarray  # (2N,) force [N]
-    dH: np.ndarray  # (2N, 2N, 2N): dH[:, :, k] = dH/dp_k
-    df: np.ndarray  # (2N, 2N): df[:, k] = df/dp_k
+    dH: np.ndarray | None  # (2N, 2N, 2N): dH[:, :, k] = dH/dp_k; None if not asked for
+    df: np.ndarray | None  # (2N, 2N): df[:, k] = df/dp_k
 
 
 @dataclass
@@ -49,9 +49,9 @@ class PointGeometry:
     phi: np.ndarray  # (N,) signed distance [m]
     Jn: np.ndarray  # (N, nv) normal velocity rows
     Jt: np.ndarray  # (N, nv) tangential velocity rows
-    dphi: np.ndarray  # (N, nq)
-    dJn: np.ndarray  # (N, nv, nq)
-    dJt: np.ndarray  # (N, nv, nq)
+    dphi: np.ndarray | None  # (N, nq); None when derivatives were not asked for
+    dJn: np.ndarray | None  # (N, nv, nq)
+    dJt: np.ndarray | None  # (N, nv, nq)
 
 
 @dataclass
@@ -60,8 +60,8 @@ class ConeRows:
 
     G: np.ndarray  # (r, nv)
     g: np.ndarray  # (r,)
-    dG: np.ndarray  # (r, nv, nq)
-    dg: np.ndarray  # (r, nq)
+    dG: np.ndarray | None  # (r, nv, nq); None when the geometry carries no derivatives
+    dg: np.ndarray | None  # (r, nq)
     cones: list[tuple[str, int]]
 
 
@@ -95,9 +95,11 @@ class ContactModel:
         return np.full(self.n_points, 1.0 / self.n_points)
 
     # -- program pieces --------------------------------------------------------------------
-    def coupling(self, p: np.ndarray, h: float) -> Coupling:
-        """No coupling by default."""
+    def coupling(self, p: np.ndarray, h: float, derivatives: bool = True) -> Coupling:
+        """No coupling by default. ``derivatives=False``: ``dH, df`` may be None."""
         k = 2 * self.n_points
+        if not derivatives:
+            return Coupling(np.zeros((k, k)), np.zeros(k), None, None)
         return Coupling(np.zeros((k, k)), np.zeros(k), np.zeros((k, k, k)), np.zeros((k, k)))
 
     def contact_cones(self, geometry: PointGeometry, h: float, mu: float) -> ConeRows:
@@ -110,6 +112,8 @@ class ContactModel:
         G[0::2] = geometry.Jn + mu * geometry.Jt
         G[1::2] = geometry.Jn - mu * geometry.Jt
         g = np.repeat(geometry.phi / h, 2)
+        if geometry.dJn is None:
+            return ConeRows(G, g, None, None, [("nonneg", 2 * self.n_points)])
         dG = np.empty((2 * self.n_points,) + geometry.dJn.shape[1:])
         dG[0::2] = geometry.dJn + mu * geometry.dJt
         dG[1::2] = geometry.dJn - mu * geometry.dJt

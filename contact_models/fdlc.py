@@ -60,32 +60,38 @@ class FDLC(ContactModel):
             damping=positive(table, "damping", 10.0, allow_zero=True),
         )
 
-    def coupling(self, p: np.ndarray, h: float) -> Coupling:
+    def coupling(self, p: np.ndarray, h: float, derivatives: bool = True) -> Coupling:
         N = self.n_points
         k2 = 2 * N
+        a = np.arange(N - 1)
+        r = p[1:] - p[:-1]  # (E, 2), link e joins points e and e+1
+        length = np.hypot(r[:, 0], r[:, 1])
+        if np.any(length <= 1e-12):
+            e = int(np.argmin(length))
+            raise ConfigError("state", f"FDLC points {e} and {e + 1} coincide")
+        n = r / length[:, None]
+        dn = (np.eye(2) - np.einsum("ei,ej->eij", n, n)) / length[:, None, None]  # dn/dr
+        # each link in its local coordinates [p_a (2), p_b (2)]: D = S n, r = S' p
+        S = np.vstack([-np.eye(2), np.eye(2)])  # (4, 2)
+        D = n @ S.T  # (E, 4)
+        dD = np.einsum("ai,eij,bj->eab", S, dn, S)  # (E, 4, 4): dD/dp_local
+        alpha = self.stiffness * h * h + self.damping * h
+        stretch = self.stiffness * (length - self.rest_length)
+        H_loc = alpha * np.einsum("ea,eb->eab", D, D)
+        f_loc = -stretch[:, None] * D
+        idx = np.stack([2 * a, 2 * a + 1, 2 * a + 2, 2 * a + 3], axis=1)  # (E, 4) global
         H = np.zeros((k2, k2))
         f = np.zeros(k2)
+        np.add.at(H, (idx[:, :, None], idx[:, None, :]), H_loc)
+        np.add.at(f, idx, f_loc)
+        if not derivatives:
+            return Coupling(H, f, None, None)
+        dH_loc = alpha * (np.einsum("eak,eb->eabk", dD, D) + np.einsum("ea,ebk->eabk", D, dD))
+        df_loc = -self.stiffness * np.einsum("ea,eb->eab", D, D) - stretch[:, None, None] * dD
         dH = np.zeros((k2, k2, k2))
         df = np.zeros((k2, k2))
-        alpha = self.stiffness * h * h + self.damping * h
-        for a in range(N - 1):
-            b = a + 1
-            r = p[b] - p[a]
-            length = float(np.hypot(r[0], r[1]))
-            if length <= 1e-12:
-                raise ConfigError("state", f"FDLC points {a} and {b} coincide")
-            n = r / length
-            dn = (np.eye(2) - np.outer(n, n)) / length  # dn/dr
-            S = np.zeros((k2, 2))  # D = S n, r = S' p
-            S[2 * b : 2 * b + 2] = np.eye(2)
-            S[2 * a : 2 * a + 2] = -np.eye(2)
-            D = S @ n
-            H += alpha * np.outer(D, D)
-            f -= self.stiffness * (length - self.rest_length) * D
-            dn_dp = dn @ S.T  # (2, 2N)
-            dD_dp = S @ dn_dp  # (2N, 2N)
-            dH += alpha * (np.einsum("ik,j->ijk", dD_dp, D) + np.einsum("i,jk->ijk", D, dD_dp))
-            df -= self.stiffness * (np.outer(D, n @ S.T) + (length - self.rest_length) * dD_dp)
+        np.add.at(df, (idx[:, :, None], idx[:, None, :]), df_loc)
+        np.add.at(dH, (idx[:, :, None, None], idx[:, None, :, None], idx[:, None, None, :]), dH_loc)
         return Coupling(H, f, dH, df)
 
     def __repr__(self) -> str:

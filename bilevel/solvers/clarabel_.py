@@ -97,33 +97,38 @@ class ClarabelBackend:
     def __init__(self, **settings: Any):
         self._settings = _settings(settings)
         self._solver: Any = None
-        self._key: Any = None
+        self._key_seen: Any = None
         self._patterns: tuple[_Pattern, _Pattern] | None = None
+        self._structure: Any = None
+        self._cones_seen: Any = None
 
-    def _dense_parts(self, program: ConeProgram):
-        P, A = program.dense()
+    def _key(self, program: ConeProgram, P: np.ndarray, A: np.ndarray):
         if program.structure is not None:
             P_mask, A_mask = program.structure
         else:
             P_mask, A_mask = P != 0, A != 0
-        return np.triu(P), A, np.triu(P_mask), A_mask
+        P_mask = np.triu(P_mask)  # the pattern gathers the upper triangle only
+        return (program.cones, P_mask.shape, P_mask.tobytes(), A_mask.shape,
+                A_mask.tobytes()), P_mask, A_mask
 
     def solve_raw(self, program: ConeProgram) -> RawSolution:
         t0 = time.perf_counter()
-        P_up, A, P_mask, A_mask = self._dense_parts(program)
-        key = (program.cones, P_mask.shape, P_mask.tobytes(), A_mask.shape, A_mask.tobytes())
-        if self._solver is not None and key == self._key and self._patterns is not None:
+        P, A = program.dense()
+        same = (program.structure is not None and program.structure is self._structure
+                and program.cones == self._cones_seen)
+        if not same:
+            key, P_mask, A_mask = self._key(program, P, A)
+        if self._solver is not None and (same or key == self._key_seen):
             pp, pa = self._patterns
-            self._solver.update(
-                P=pp.values(P_up), q=program.q, A=pa.values(A), b=program.b
-            )
+            self._solver.update(P=pp.values(P), q=program.q, A=pa.values(A), b=program.b)
         else:
             pp, pa = _Pattern(P_mask), _Pattern(A_mask)
             self._solver = clarabel.DefaultSolver(
-                pp.matrix(P_up), np.asarray(program.q, float), pa.matrix(A),
+                pp.matrix(P), np.asarray(program.q, float), pa.matrix(A),
                 np.asarray(program.b, float), _cones(program), self._settings,
             )
-            self._key, self._patterns = key, (pp, pa)
+            self._key_seen, self._patterns = key, (pp, pa)
+        self._structure, self._cones_seen = program.structure, program.cones
         t1 = time.perf_counter()
         sol = self._solver.solve()
         t2 = time.perf_counter()

@@ -81,36 +81,37 @@ class BoxParameters:
 
 
 def _square_closest(pb: np.ndarray, half: float):
-    """Signed distance, outward normal and d(normal)/d(pb) of points ``pb`` (N, 2)."""
-    N = pb.shape[0]
-    clipped = np.clip(pb, -half, half)
-    d = pb - clipped
-    dist = np.hypot(d[:, 0], d[:, 1])
-    sd = np.empty(N)
-    nb = np.zeros((N, 2))
-    dnb = np.zeros((N, 2, 2))
-    for i in range(N):
-        outside = np.abs(pb[i]) > half
-        if dist[i] > 0 and outside.all():  # corner region
-            nb[i] = d[i] / dist[i]
-            dnb[i] = (np.eye(2) - np.outer(nb[i], nb[i])) / dist[i]
-            sd[i] = dist[i]
-        elif dist[i] > 0:  # face region
-            k = int(np.argmax(outside))
-            nb[i, k] = np.sign(pb[i, k])
-            sd[i] = dist[i]
-        else:  # inside or on the boundary: nearest face
-            gap = np.abs(pb[i]) - half
-            k = int(np.argmax(gap))
-            nb[i, k] = 1.0 if pb[i, k] >= 0 else -1.0
-            sd[i] = gap[k]
+    """Signed distance, outward normal and d(normal)/d(pb) of points ``pb`` (N, 2).
+
+    The face of largest ``|pb_k| - half`` is the outside face in a face region and the
+    nearest face inside; in a corner region (both coordinates outside) the normal points
+    from the corner to the point.
+    """
+    rows = np.arange(pb.shape[0])
+    gap = np.abs(pb) - half
+    k = np.argmax(gap, axis=1)
+    nb = np.zeros_like(pb)
+    nb[rows, k] = np.where(pb[rows, k] >= 0, 1.0, -1.0)
+    sd = gap[rows, k]
+    dnb = np.zeros((pb.shape[0], 2, 2))
+    corner = (gap > 0).all(axis=1)
+    if corner.any():
+        d = pb[corner] - np.sign(pb[corner]) * half
+        dist = np.hypot(d[:, 0], d[:, 1])
+        nc = d / dist[:, None]
+        nb[corner] = nc
+        sd[corner] = dist
+        dnb[corner] = (np.eye(2) - np.einsum("ni,nj->nij", nc, nc)) / dist[:, None, None]
     return sd, nb, dnb
 
 
-def point_geometry(theta: float, points: np.ndarray, params: BoxParameters) -> PointGeometry:
+def point_geometry(
+    theta: float, points: np.ndarray, params: BoxParameters, derivatives: bool = True
+) -> PointGeometry:
     """Contact geometry of the pusher points against the box, with q-derivatives.
 
-    Velocity and configuration layout: ``[theta, p_1 (2), ..., p_N (2)]``.
+    Velocity and configuration layout: ``[theta, p_1 (2), ..., p_N (2)]``. With
+    ``derivatives=False`` (line-search rollouts) ``dphi, dJn, dJt`` are None.
     """
     N = points.shape[0]
     nq = 1 + 2 * N
@@ -120,43 +121,45 @@ def point_geometry(theta: float, points: np.ndarray, params: BoxParameters) -> P
     phi = sd - params.pusher_radius
     n = nb @ R.T
     t = n @ J90.T
-    Jp = points @ J90.T  # J p_i
+    # omega coefficients a_n = -(p x n), a_t = -(p x t) + phi + r_p, and their derivatives:
+    # d(p x n)/dp = -t + dn_dp^T J p ; d(p x n)/dtheta = (J p) . dn_dth (same for t, with n)
+    a_n = -cross(points, n)
+    a_t = -cross(points, t) + phi + params.pusher_radius
+    i = np.arange(N)
+    cols = np.stack([1 + 2 * i, 2 + 2 * i], axis=1)  # (N, 2) coordinates of point i
+    ic = i[:, None]
+    Jn = np.zeros((N, nq))
+    Jt = np.zeros((N, nq))
+    Jn[i, 0], Jt[i, 0] = a_n, a_t
+    Jn[ic, cols], Jt[ic, cols] = n, t
+    if not derivatives:
+        return PointGeometry(phi=phi, Jn=Jn, Jt=Jt, dphi=None, dJn=None, dJt=None)
     # normals: dn/dtheta = J n + R dnb (-J p_b), dn/dp = R dnb R^T
     dn_dp = np.einsum("ab,ibc,dc->iad", R, dnb, R)  # (N, 2, 2)
     dn_dth = n @ J90.T + np.einsum("ab,ibc,ic->ia", R, dnb, -(pb @ J90.T))
     dt_dp = np.einsum("ab,ibc->iac", J90, dn_dp)
     dt_dth = dn_dth @ J90.T
-    # omega coefficients a_n = -(p x n), a_t = -(p x t) + phi + r_p
-    a_n = -cross(points, n)
-    a_t = -cross(points, t) + phi + params.pusher_radius
-    # d(p x n)/dp = -t + dn_dp^T J p ; d(p x n)/dtheta = (J p) . dn_dth
+    Jp = points @ J90.T  # J p_i
     dpxn_dp = -t + np.einsum("iab,ia->ib", dn_dp, Jp)
     dpxt_dp = n + np.einsum("iab,ia->ib", dt_dp, Jp)
     dpxn_dth = np.einsum("ia,ia->i", Jp, dn_dth)
     dpxt_dth = np.einsum("ia,ia->i", Jp, dt_dth)
     dphi_dth = a_n  # d phi / d theta = -(p x n)
-    dphi_dp = n
 
-    Jn = np.zeros((N, nq))
-    Jt = np.zeros((N, nq))
     dphi = np.zeros((N, nq))
+    dphi[i, 0] = dphi_dth
+    dphi[ic, cols] = n
     dJn = np.zeros((N, nq, nq))
     dJt = np.zeros((N, nq, nq))
-    for i in range(N):
-        cols = slice(1 + 2 * i, 3 + 2 * i)
-        Jn[i, 0], Jn[i, cols] = a_n[i], n[i]
-        Jt[i, 0], Jt[i, cols] = a_t[i], t[i]
-        dphi[i, 0], dphi[i, cols] = dphi_dth[i], dphi_dp[i]
-        # omega column
-        dJn[i, 0, 0] = -dpxn_dth[i]
-        dJn[i, 0, cols] = -dpxn_dp[i]
-        dJt[i, 0, 0] = -dpxt_dth[i] + dphi_dth[i]
-        dJt[i, 0, cols] = -dpxt_dp[i] + dphi_dp[i]
-        # point columns
-        dJn[i, cols, 0] = dn_dth[i]
-        dJn[i, cols, cols] = dn_dp[i]
-        dJt[i, cols, 0] = dt_dth[i]
-        dJt[i, cols, cols] = dt_dp[i]
+    dJn[i, 0, 0] = -dpxn_dth
+    dJt[i, 0, 0] = -dpxt_dth + dphi_dth
+    dJn[ic, 0, cols] = -dpxn_dp
+    dJt[ic, 0, cols] = -dpxt_dp + n
+    dJn[ic, cols, 0] = dn_dth
+    dJt[ic, cols, 0] = dt_dth
+    block = (i[:, None, None], cols[:, :, None], cols[:, None, :])
+    dJn[block] = dn_dp
+    dJt[block] = dt_dp
     return PointGeometry(phi=phi, Jn=Jn, Jt=Jt, dphi=dphi, dJn=dJn, dJt=dJt)
 
 
