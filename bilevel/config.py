@@ -103,7 +103,8 @@ class OptimizerTable(BaseModel):
     model_config = ConfigDict(extra="allow")
     name: str = "ilqr"
     kappa_schedule: list[float] = Field(default_factory=lambda: [1e-3, 1e-5, 1e-7])
-    friction_smoothing_schedule: list[float] = Field(default_factory=list)
+    # corner-speed smoothing of the forward model per stage [m/s]; the last stage is exact
+    friction_smoothing_schedule: list[float] = Field(default_factory=lambda: [1e-3, 1e-4, 0.0])
     initial_force: float = 1.0  # total force along +x at the initial guess [N], paper: "equal"
 
     @field_validator("kappa_schedule")
