@@ -8,6 +8,7 @@ from __future__ import annotations
 
 import argparse
 import math
+import os
 import sys
 import time
 from collections.abc import Sequence
@@ -60,11 +61,13 @@ class _RunProgress:
         self.where = f"run {index}/{total} {spec.id}"
         self.term.line(self.where)
 
+
     def iteration(self, spec, stage, iteration, cost, elapsed) -> None:
         self.term.line(f"{self.where}: stage {stage + 1} iteration {iteration} cost {cost:.4g}"
                        f" ({time.perf_counter() - self.term.started:.0f} s)")
 
     def run_finished(self, index, total, spec, row) -> None:
+        self.where = f"run {index}/{total} {spec.id}"
         self.term.done(f"{self.where}: error {row['final_error_deg']:+.3f} deg, effort "
                        f"{row['control_effort']:.0f} N^2, {row['iterations']} iterations, "
                        f"{row['wall_time_s']:.1f} s")
@@ -77,12 +80,23 @@ def _load_config(path: str | None, overrides: Sequence[str]) -> Any:
 
 
 def _cmd_run(args: argparse.Namespace) -> int:
+    from bilevel.executors import make_executor
     from bilevel.study import run_study
 
     cfg = _load_config(args.config, args.set)
     out = Path(args.out) if args.out else None
-    summary = run_study(cfg, out, progress=_RunProgress(_Terminal()),
-                        figures=not args.no_figures)
+    n_runs = len(cfg.study.goals_deg) * len(cfg.study.contact_models)
+    workers = args.workers or min(n_runs, os.cpu_count() or 1)
+    if args.executor == "local" and workers == 1:
+        executor = None  # in this process, with per-iteration progress
+    else:
+        executor = make_executor(args.executor, workers, args.address)
+    try:
+        summary = run_study(cfg, out, progress=_RunProgress(_Terminal()),
+                            figures=not args.no_figures, executor=executor, resume=args.resume)
+    finally:
+        if executor is not None:
+            executor.close()
     out = out or Path("results") / cfg.study.name
     _print_table(summary["runs"])
     print(f"results in {out} ({summary['wall_time_s']:.1f} s)")
@@ -191,6 +205,14 @@ def build_parser() -> argparse.ArgumentParser:
     config_args(run)
     run.add_argument("--out", help="output directory (default: results/<study name>)")
     run.add_argument("--no-figures", action="store_true", help="skip drawing the figures")
+    run.add_argument("--workers", type=int, default=None,
+                     help="parallel runs (default: one per core, at most one per run)")
+    run.add_argument("--executor", choices=["local", "dask"], default="local",
+                     help="local processes (default) or a Dask cluster")
+    run.add_argument("--address", default=None,
+                     help="Dask scheduler tcp://HOST:PORT (default: a local Dask cluster)")
+    run.add_argument("--resume", action="store_true",
+                     help="reuse runs finished by an earlier, interrupted invocation")
     run.set_defaults(func=_cmd_run)
 
     lst = sub.add_parser("list", help="registered contact models, solvers and optimizers")

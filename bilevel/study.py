@@ -176,14 +176,54 @@ def _csv_text(rows: list[dict[str, Any]]) -> str:
     return buffer.getvalue()
 
 
+def _run_task(payload: dict[str, Any], seed: Any) -> tuple[dict[str, Any], dict[str, Any]]:
+    """Executor task: one run from a picklable payload (the planning is deterministic, so
+    the task seed is not needed)."""
+    spec = RunSpec(payload["id"], payload["model"], payload["n_points"], payload["goal_deg"],
+                   resolve(payload["config"]))
+    row, arrays, _ = run_one(spec)
+    return row, arrays
+
+
+def _run_parallel(runs: list[RunSpec], out: Path, executor: Any, seed: int, resume: bool,
+                  progress: StudyProgress) -> list[tuple[dict[str, Any], dict[str, Any]]]:
+    from bilevel.executors import Task, run_tasks
+
+    tasks = [Task(spec.id, {"id": spec.id, "model": spec.model, "n_points": spec.n_points,
+                            "goal_deg": spec.goal_deg, "config": spec.config.to_dict()})
+             for spec in runs]
+    done = {"n": 0}
+
+    def report(finished: int, total: int) -> None:
+        done["n"] = finished
+
+    results = run_tasks(_run_task, tasks, executor=executor, root_seed=seed,
+                        store=out / ".tasks" if resume else None, resume=resume,
+                        progress=report)
+    for index, (spec, (row, _)) in enumerate(zip(runs, results), start=1):
+        progress.run_finished(index, len(runs), spec, row)
+    return results
+
+
 def run_study(
     config: Config | Mapping[str, Any] | None,
     out_dir: str | Path | None = None,
     *,
     progress: StudyProgress | None = None,
     figures: bool = True,
+    executor: Any = None,
+    resume: bool = False,
 ) -> dict[str, Any]:
     """Run every (model, goal) of a study and write the results (module docstring).
+
+    Parameters
+    ----------
+    executor : bilevel.executors.Executor, optional
+        Runs go through it (local processes, Dask); ``None`` runs them in this process,
+        with per-iteration progress. Results do not depend on the executor.
+    resume : bool
+        Keep each finished run in ``out_dir/.tasks`` and reuse it when the same run (same
+        resolved config) is asked for again, e.g. after an interruption.
 
     Returns the summary dict (as written to ``summary.json``).
     """
@@ -197,16 +237,21 @@ def run_study(
     rows = []
     started = time.perf_counter()
     progress = progress or StudyProgress()
-    for index, spec in enumerate(runs, start=1):
-        progress.run_started(index, len(runs), spec)
+    if executor is not None or resume:
+        for row, arrays in _run_parallel(runs, out, executor, cfg.study.seed, resume, progress):
+            bio.write_npz(out / "runs" / f"{row['id']}.npz", **arrays)
+            rows.append(row)
+    else:
+        for index, spec in enumerate(runs, start=1):
+            progress.run_started(index, len(runs), spec)
 
-        def callback(stage, it, cost, elapsed, _spec=spec):
-            progress.iteration(_spec, stage, it, cost, elapsed)
+            def callback(stage, it, cost, elapsed, _spec=spec):
+                progress.iteration(_spec, stage, it, cost, elapsed)
 
-        row, arrays, _ = run_one(spec, callback)
-        bio.write_npz(out / "runs" / f"{spec.id}.npz", **arrays)
-        rows.append(row)
-        progress.run_finished(index, len(runs), spec, row)
+            row, arrays, _ = run_one(spec, callback)
+            bio.write_npz(out / "runs" / f"{spec.id}.npz", **arrays)
+            rows.append(row)
+            progress.run_finished(index, len(runs), spec, row)
     versions, machine = environment()
     summary = {
         "study": cfg.study.name, "seed": cfg.study.seed, "runs": rows,

@@ -1,0 +1,208 @@
+"""``bilevel validate``: execute saved plans in MuJoCo with Monte Carlo perturbations.
+
+Mount with::
+
+    sub = subparsers.add_parser("validate", help="...")
+    bilevel.validate.command.add_arguments(sub)
+    sub.set_defaults(func=bilevel.validate.command.run)
+
+``run(args)`` returns the exit status: 0 on success, 2 for bad input (the message names the
+field and the allowed values), 1 when a trial failed and 130 when interrupted (finished
+trials are kept under ``OUT/tasks``; rerun the same command to resume).
+"""
+
+from __future__ import annotations
+
+import argparse
+import sys
+from collections.abc import Callable
+from pathlib import Path
+from typing import TYPE_CHECKING, Any
+
+from bilevel.errors import BilevelError, InvalidInputError
+from bilevel.executors import EXECUTORS, MissingDependencyError, TaskError, make_executor
+
+if TYPE_CHECKING:
+    from bilevel.validate.model import SimConfig
+
+__all__ = ["add_arguments", "run"]
+
+
+def add_arguments(parser: argparse.ArgumentParser) -> None:
+    """Add the ``validate`` options to ``parser``."""
+    from bilevel.validate.perturb import PERTURBATION_NAMES
+    from bilevel.validate.study import CONTROLLER_CHOICES, PAD_CHOICES, POINT_COUNTS
+
+    parser.add_argument("results_dir", type=Path, metavar="RESULTS_DIR",
+                        help="planner results directory (summary.json, runs/*.npz)")
+    parser.add_argument("--trials", type=int, default=100,
+                        help="Monte Carlo trials per plan, controller and pad (default 100)")
+    parser.add_argument("--controller", choices=CONTROLLER_CHOICES, default="admittance",
+                        help="open-loop controller (default admittance)")
+    parser.add_argument("--pad", choices=PAD_CHOICES, default="matched",
+                        help="executed pad: matched = point pad for point plans and flat pad "
+                        "for FDLC plans (default), or point/flat/all for every plan")
+    parser.add_argument("--out", type=Path, default=None, metavar="DIR",
+                        help="output directory (default RESULTS_DIR/validation)")
+    parser.add_argument("--seed", type=int, default=0, help="root seed (default 0)")
+    parser.add_argument("--perturb", action="append", default=None, metavar="NAME=VALUE",
+                        help="perturbation magnitude, repeatable; names: "
+                        + ", ".join(PERTURBATION_NAMES))
+    parser.add_argument("--no-perturb", action="store_true",
+                        help="execute nominal parameters only (every trial identical)")
+    parser.add_argument("--model", action="append", default=None,
+                        help="only plans of this model (repeatable)")
+    parser.add_argument("--n-points", type=int, action="append", default=None,
+                        help="only plans with this many points (repeatable)")
+    parser.add_argument("--goal", type=float, action="append", default=None,
+                        help="only plans with this goal in degrees (repeatable)")
+    parser.add_argument("--point-count-study", type=int, nargs="*", default=None,
+                        metavar="N", help="FDLC point-count study on one flat pad (default "
+                        f"N = {' '.join(map(str, POINT_COUNTS))}); writes "
+                        "OUT/point_count.{json,csv,png}")
+    sim = parser.add_argument_group("simulation")
+    sim.add_argument("--reference", choices=("control", "contact"), default="control",
+                     help="admittance force reference: planned controls or planned contact "
+                     "forces (default control)")
+    sim.add_argument("--pad-width", type=float, default=None, metavar="M",
+                     help="executed flat-pad width in m (default: the plan's width)")
+    sim.add_argument("--pad-stiffness", type=float, default=None, metavar="N_PER_M",
+                     help="flat-pad total normal stiffness (default 5e4 N/m)")
+    sim.add_argument("--point-stiffness", type=float, default=None, metavar="N_PER_M",
+                     help="point-pad normal stiffness (default 1e5 N/m)")
+    sim.add_argument("--admittance-mass", type=float, default=None, metavar="KG",
+                     help="virtual mass (default: damping x 2 ms for quasi-dynamic plans, "
+                     "the planner's pusher mass for dynamic ones)")
+    sim.add_argument("--admittance-damping", type=float, default=None, metavar="NS_PER_M",
+                     help="virtual damping (default M/h, or 0 for dynamic plans)")
+    sim.add_argument("--pad-yaw", choices=("fixed", "actuated"), default=None,
+                     help="flat pad only translates (fixed, default) or also turns about its "
+                     "centre under the planned moment (actuated)")
+    sim.add_argument("--box-damping", type=float, default=None, metavar="NMS_PER_RAD",
+                     help="hinge viscous damping (default 0; I/h reproduces the "
+                     "quasi-dynamic planner's box)")
+    sim.add_argument("--settle", type=float, default=None, metavar="S",
+                     help="time simulated after the plan before reading the yaw (0.25 s)")
+    ex = parser.add_argument_group("execution")
+    ex.add_argument("--executor", choices=EXECUTORS, default="local",
+                    help="local processes (default) or Dask distributed")
+    ex.add_argument("--workers", type=int, default=None,
+                    help="worker processes (default: CPU count; 1 = serial)")
+    ex.add_argument("--address", default=None, metavar="tcp://HOST:PORT",
+                    help="Dask scheduler address (default: start a local Dask cluster)")
+    ex.add_argument("--no-resume", action="store_true",
+                    help="recompute trials already stored under OUT/tasks")
+    parser.add_argument("--no-figure", action="store_true", help="skip the PNG figure")
+    parser.add_argument("--quiet", action="store_true", help="no progress on stderr")
+
+
+def _progress(quiet: bool) -> Callable[[int, int], None] | None:
+    if quiet:
+        return None
+    last = [-1]
+
+    def report(done: int, total: int) -> None:
+        pct = int(100 * done / max(total, 1))
+        if pct // 10 != last[0] // 10 or done == total:
+            last[0] = pct
+            print(f"validate: {done}/{total} trials ({pct}%)", file=sys.stderr, flush=True)
+
+    return report
+
+
+def _sim_config(args: argparse.Namespace) -> SimConfig:
+    from bilevel.validate.model import SimConfig
+
+    changes: dict[str, Any] = {}
+    for opt, name in (("pad_width", "pad_width"), ("pad_stiffness", "pad_stiffness"),
+                      ("point_stiffness", "point_stiffness"),
+                      ("admittance_mass", "admittance_mass"),
+                      ("admittance_damping", "admittance_damping"), ("settle", "settle_time"),
+                      ("pad_yaw", "pad_yaw"), ("box_damping", "box_damping")):
+        v = getattr(args, opt, None)
+        if v is not None:
+            changes[name] = v
+    changes["reference"] = getattr(args, "reference", "control")
+    return SimConfig(**changes)
+
+
+def _table(rows: list[dict[str, Any]]) -> str:
+    head = f"{'run':<22} {'controller':<10} {'pad':<5} {'goal':>5} {'mean|e|':>8} " \
+           f"{'std e':>7} {'success':>7}"
+    lines = [head, "-" * len(head)]
+    for r in rows:
+        lines.append(f"{r['run_id']:<22} {r['controller']:<10} {r['pad']:<5} "
+                     f"{r['goal_deg']:>5.1f} {r['mean_abs_error_deg']:>8.2f} "
+                     f"{r['std_error_deg']:>7.2f} {r['success_rate']:>7.2f}")
+    return "\n".join(lines)
+
+
+def run(args: argparse.Namespace) -> int:
+    """Run ``bilevel validate`` with parsed ``args``; returns the exit status."""
+    from bilevel.validate.perturb import Perturbations, parse_perturbations
+    from bilevel.validate.study import point_count_study, validate
+
+    try:
+        base = Perturbations.none() if getattr(args, "no_perturb", False) else Perturbations()
+        perturb = parse_perturbations(getattr(args, "perturb", None), base)
+        sim = _sim_config(args)
+        workers = getattr(args, "workers", None)
+        executor_name = getattr(args, "executor", "local")
+        address = getattr(args, "address", None)
+        common = dict(
+            trials=getattr(args, "trials", 100),
+            controller=getattr(args, "controller", "admittance"),
+            perturb=perturb, sim=sim, seed=getattr(args, "seed", 0),
+            resume=not getattr(args, "no_resume", False),
+            figure=not getattr(args, "no_figure", False),
+            progress=_progress(getattr(args, "quiet", False)),
+        )
+        with make_executor(executor_name, workers=workers, address=address) as executor:
+            counts = getattr(args, "point_count_study", None)
+            if counts is not None:
+                from bilevel.validate.study import POINT_COUNTS
+
+                out = args.out if args.out is not None else \
+                    Path(args.results_dir) / "validation" / "point_count"
+                report = point_count_study(args.results_dir, out,
+                                           counts=counts or POINT_COUNTS,
+                                           goals=getattr(args, "goal", None),
+                                           executor=executor, **common)
+            else:
+                report = validate(args.results_dir, args.out,
+                                  models=getattr(args, "model", None),
+                                  n_points=getattr(args, "n_points", None),
+                                  goals=getattr(args, "goal", None),
+                                  pad=getattr(args, "pad", "matched"),
+                                  executor=executor, **common)
+    except KeyboardInterrupt:
+        print("bilevel validate: interrupted; finished trials are stored, rerun to resume",
+              file=sys.stderr)
+        return 130
+    except TaskError as exc:
+        print(f"bilevel validate: {exc}; finished trials are stored, rerun to resume",
+              file=sys.stderr)
+        return 1
+    except (InvalidInputError, MissingDependencyError) as exc:
+        print(f"bilevel validate: error: {exc}", file=sys.stderr)
+        return 2
+    except BilevelError as exc:
+        print(f"bilevel validate: error: {exc}", file=sys.stderr)
+        return 1
+    print(_table(report.rows))
+    missing = report.settings.get("missing_point_counts")
+    if missing:
+        print(f"note: no FDLC plans with N = {missing}", file=sys.stderr)
+    print(f"wrote {len(report.files)} files to {report.out}")
+    return 0
+
+
+def main(argv: list[str] | None = None) -> int:
+    """Stand-alone entry: ``python -m bilevel.validate.command RESULTS_DIR ...``."""
+    parser = argparse.ArgumentParser(prog="bilevel validate", description=__doc__.split("\n")[0])
+    add_arguments(parser)
+    return run(parser.parse_args(argv))
+
+
+if __name__ == "__main__":  # pragma: no cover
+    sys.exit(main())

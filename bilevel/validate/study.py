@@ -1,0 +1,440 @@
+"""The validation study: every plan x controller x pad, nominal and Monte Carlo trials.
+
+For each combination the nominal execution and ``trials`` perturbed executions run as
+executor tasks (keys ``"<run id>/<controller>/<pad>/<trial>"``, seeded from the root seed
+and the key, results stored under ``OUT/tasks`` for resume). With final yaw
+:math:`\\theta_k` of trial k and goal :math:`\\theta_g` (degrees), the error is
+:math:`e_k = \\theta_k - \\theta_g` and the study reports
+
+.. math::
+
+   \\overline{|e|} = \\frac1n \\sum_k |e_k|, \\qquad
+   s_e = \\sqrt{\\frac{1}{n-1} \\sum_k (e_k - \\bar e)^2}, \\qquad
+   \\text{success} = \\frac1n \\#\\{k : |e_k| < 2^\\circ\\}.
+
+Outputs (all written atomically) in ``OUT``: ``validation.json`` and ``validation.csv``
+(one row per plan, controller and pad), ``trials/<run id>__<controller>__<pad>.npz`` (yaw
+over time per trial, perturbation parameters, the nominal run and the plan's yaw) and
+``validation.png``.
+"""
+
+from __future__ import annotations
+
+import csv
+import io
+import json
+import math
+import os
+from collections.abc import Callable, Iterable, Sequence
+from dataclasses import asdict, dataclass, field
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from bilevel.errors import InvalidInputError
+from bilevel.executors import (
+    Executor,
+    ResultStore,
+    Task,
+    atomic_write_bytes,
+    atomic_write_text,
+    require,
+)
+from bilevel.executors import run_tasks as _run_tasks
+from bilevel.validate.execute import CONTROLLERS, execute_plan
+from bilevel.validate.model import SimConfig, import_mujoco
+from bilevel.validate.perturb import Perturbations, PerturbationSample
+from bilevel.validate.plans import Plan, PlanError, load_results
+
+__all__ = [
+    "CONTROLLER_CHOICES",
+    "PAD_CHOICES",
+    "POINT_COUNTS",
+    "ROW_FIELDS",
+    "SUCCESS_DEG",
+    "TrialSpec",
+    "ValidationReport",
+    "point_count_study",
+    "run_trial",
+    "validate",
+    "validate_plans",
+]
+
+#: ``--controller`` values ("both" = admittance and position).
+CONTROLLER_CHOICES = (*CONTROLLERS, "both")
+#: ``--pad`` values: "matched" executes point plans on the point pad and FDLC plans on the
+#: flat pad; "all" executes every plan on both.
+PAD_CHOICES = ("matched", "point", "flat", "all")
+#: Success threshold on the final yaw error (degrees).
+SUCCESS_DEG = 2.0
+#: Default FDLC point counts of the point-count study.
+POINT_COUNTS = (2, 3, 4, 8)
+
+ROW_FIELDS = (
+    "run_id", "model", "n_points", "goal_deg", "controller", "pad", "trials",
+    "mean_abs_error_deg", "std_error_deg", "success_rate", "mean_error_deg",
+    "mean_final_deg", "std_final_deg", "nominal_final_deg", "nominal_error_deg",
+    "planned_final_deg",
+)
+
+
+@dataclass(frozen=True)
+class TrialSpec:
+    """Payload of one trial task: what to execute and how; ``nominal`` ignores ``perturb``."""
+
+    plan: Plan
+    controller: str
+    pad: str
+    sim: SimConfig
+    perturb: Perturbations
+    nominal: bool = False
+
+
+def run_trial(spec: TrialSpec, seed: np.random.SeedSequence) -> dict[str, Any]:
+    """Task function: draw the trial's perturbation from ``seed`` and execute the plan.
+
+    Returns a dict with ``final_yaw_deg``, ``horizon_yaw_deg``, ``time``, ``yaw_deg``,
+    ``pusher``, ``force`` and the executed ``params``.
+    """
+    rng = np.random.default_rng(seed)
+    if spec.nominal:
+        sample = PerturbationSample.nominal()
+    else:
+        sample = spec.perturb.sample(rng, spec.plan.horizon)
+    ex = execute_plan(spec.plan, spec.controller, spec.pad, spec.sim, sample)
+    return {
+        "final_yaw_deg": math.degrees(ex.final_yaw),
+        "horizon_yaw_deg": math.degrees(ex.horizon_yaw),
+        "time": ex.time.astype(np.float64),
+        "yaw_deg": np.degrees(ex.yaw),
+        "pusher": ex.pusher,
+        "force": ex.force,
+        "params": ex.params,
+    }
+
+
+@dataclass
+class ValidationReport:
+    """Rows of ``validation.json`` and the files written."""
+
+    rows: list[dict[str, Any]]
+    out: Path
+    files: list[Path] = field(default_factory=list)
+    settings: dict[str, Any] = field(default_factory=dict)
+
+    def row(self, run_id: str, controller: str, pad: str) -> dict[str, Any]:
+        for r in self.rows:
+            if (r["run_id"], r["controller"], r["pad"]) == (run_id, controller, pad):
+                return r
+        raise KeyError((run_id, controller, pad))
+
+
+def _choice(name: str, value: Any, allowed: Sequence[str]) -> str:
+    if value not in allowed:
+        raise InvalidInputError(name, f"unknown {name} {value!r}; allowed: {', '.join(allowed)}")
+    return value
+
+
+def _pads_for(plan: Plan, pad: str) -> list[str]:
+    if pad == "matched":
+        return ["point" if plan.n_points == 1 else "flat"]
+    if pad == "all":
+        return ["point", "flat"]
+    return [pad]
+
+
+def _controllers(controller: str) -> list[str]:
+    return list(CONTROLLERS) if controller == "both" else [controller]
+
+
+def _combo_key(plan: Plan, controller: str, pad: str) -> str:
+    return f"{plan.run_id}/{controller}/{pad}"
+
+
+def _safe(name: str) -> str:
+    return "".join(c if c.isalnum() or c in "-_." else "_" for c in name)
+
+
+def _save_npz(path: Path, **arrays: Any) -> Path:
+    buf = io.BytesIO()
+    np.savez_compressed(buf, **arrays)
+    return atomic_write_bytes(path, buf.getvalue())
+
+
+def _csv_text(rows: Iterable[dict[str, Any]], fields: Sequence[str]) -> str:
+    buf = io.StringIO()
+    w = csv.DictWriter(buf, fieldnames=list(fields), extrasaction="ignore", lineterminator="\n")
+    w.writeheader()
+    for r in rows:
+        w.writerow({k: (f"{v:.10g}" if isinstance(v, float) else v) for k, v in r.items()})
+    return buf.getvalue()
+
+
+def _json_safe(obj: Any) -> Any:
+    if isinstance(obj, float) and not math.isfinite(obj):
+        return None
+    if isinstance(obj, dict):
+        return {k: _json_safe(v) for k, v in obj.items()}
+    if isinstance(obj, (list, tuple)):
+        return [_json_safe(v) for v in obj]
+    if isinstance(obj, np.generic):
+        return obj.item()
+    return obj
+
+
+def _stack(arrays: list[np.ndarray]) -> np.ndarray:
+    """Stack equal-length traces (they are, for one plan), padding with NaN otherwise."""
+    k = max(a.shape[0] for a in arrays)
+    out = np.full((len(arrays), k, *arrays[0].shape[1:]), np.nan)
+    for i, a in enumerate(arrays):
+        out[i, : a.shape[0]] = a
+    return out
+
+
+def _summarise(plan: Plan, controller: str, pad: str, nominal: dict[str, Any],
+               trials: list[dict[str, Any]]) -> dict[str, Any]:
+    finals = np.array([t["final_yaw_deg"] for t in trials], dtype=float)
+    err = finals - plan.goal_deg
+    n = len(trials)
+    return {
+        "run_id": plan.run_id,
+        "model": plan.model,
+        "n_points": plan.n_points,
+        "goal_deg": float(plan.goal_deg),
+        "controller": controller,
+        "pad": pad,
+        "trials": n,
+        "mean_abs_error_deg": float(np.mean(np.abs(err))) if n else float("nan"),
+        "std_error_deg": float(np.std(err, ddof=1)) if n > 1 else 0.0,
+        "success_rate": float(np.mean(np.abs(err) < SUCCESS_DEG)) if n else float("nan"),
+        "mean_error_deg": float(np.mean(err)) if n else float("nan"),
+        "mean_final_deg": float(np.mean(finals)) if n else float("nan"),
+        "std_final_deg": float(np.std(finals, ddof=1)) if n > 1 else 0.0,
+        "nominal_final_deg": float(nominal["final_yaw_deg"]),
+        "nominal_error_deg": float(nominal["final_yaw_deg"] - plan.goal_deg),
+        "planned_final_deg": float(np.degrees(plan.yaw[-1])),
+    }
+
+
+def validate_plans(
+    plans: Sequence[Plan],
+    out: str | os.PathLike[str],
+    *,
+    trials: int = 100,
+    controller: str = "admittance",
+    pad: str = "matched",
+    perturb: Perturbations | None = None,
+    sim: SimConfig | None = None,
+    seed: int = 0,
+    executor: Executor | None = None,
+    resume: bool = True,
+    figure: bool = True,
+    progress: Callable[[int, int], None] | None = None,
+    name: str = "validation",
+    extra_settings: dict[str, Any] | None = None,
+) -> ValidationReport:
+    """Execute ``plans`` (nominal plus ``trials`` perturbed runs each) and write the outputs.
+
+    Parameters
+    ----------
+    plans : sequence of Plan
+        Plans with unique run ids.
+    out : path-like
+        Output directory.
+    trials : int
+        Monte Carlo trials per plan, controller and pad (>= 1).
+    controller : {"admittance", "position", "both"}
+        Open-loop controller(s).
+    pad : {"matched", "point", "flat", "all"}
+        Executed pad(s); "matched" = point pad for point plans, flat pad for FDLC plans.
+    perturb : Perturbations, optional
+        Perturbation magnitudes (default: :class:`Perturbations` defaults).
+    sim : SimConfig, optional
+        Simulation settings.
+    seed : int
+        Root seed; results depend only on it and the task keys.
+    executor : Executor, optional
+        Where trials run (default: serial in this process).
+    resume : bool
+        Reuse trial results stored under ``out/tasks``.
+    figure : bool
+        Write ``<name>.png`` (needs matplotlib).
+    progress : callable, optional
+        ``progress(done, total)``.
+    name : str
+        Stem of the summary files (``validation`` -> ``validation.json/.csv/.png``).
+    extra_settings : dict, optional
+        Added to the ``settings`` object of the JSON file.
+
+    Returns
+    -------
+    ValidationReport
+    """
+    if isinstance(trials, bool) or not isinstance(trials, int) or trials < 1:
+        raise InvalidInputError("trials", f"must be an integer >= 1, got {trials!r}")
+    _choice("controller", controller, CONTROLLER_CHOICES)
+    _choice("pad", pad, PAD_CHOICES)
+    perturb = perturb or Perturbations()
+    sim = sim or SimConfig()
+    plans = list(plans)
+    if not plans:
+        raise InvalidInputError("plans", "no plans to validate")
+    ids = [p.run_id for p in plans]
+    dup = sorted({i for i in ids if ids.count(i) > 1})
+    if dup:
+        raise InvalidInputError("plans", f"duplicate run ids: {', '.join(dup)}")
+    import_mujoco()  # fail early, with the pip extra named, rather than in every task
+    if figure:
+        require("matplotlib", "mujoco", "the validation figure")
+    out = Path(out)
+    out.mkdir(parents=True, exist_ok=True)
+
+    combos = [(p, c, pd) for p in plans for c in _controllers(controller)
+              for pd in _pads_for(p, pad)]
+    tasks: list[Task] = []
+    for p, c, pd in combos:
+        base = _combo_key(p, c, pd)
+        tasks.append(Task(f"{base}/nominal", TrialSpec(p, c, pd, sim, perturb, nominal=True)))
+        tasks.extend(Task(f"{base}/{i:04d}", TrialSpec(p, c, pd, sim, perturb))
+                     for i in range(trials))
+    results = _run_tasks(run_trial, tasks, executor=executor, root_seed=seed,
+                         store=ResultStore(out / "tasks"), resume=resume, progress=progress)
+
+    rows: list[dict[str, Any]] = []
+    files: list[Path] = []
+    per = trials + 1
+    series: list[dict[str, Any]] = []
+    for j, (p, c, pd) in enumerate(combos):
+        chunk = results[j * per : (j + 1) * per]
+        nominal, trs = chunk[0], chunk[1:]
+        row = _summarise(p, c, pd, nominal, trs)
+        rows.append(row)
+        yaw = _stack([t["yaw_deg"] for t in trs])
+        params = {k: np.array([t["params"][k] for t in trs], dtype=float)
+                  for k in ("mu_pusher", "mu_surface", "pad_width", "pad_offset", "box_side",
+                            "friction_torque", "max_noise")}
+        path = out / "trials" / f"{_safe(p.run_id)}__{c}__{pd}.npz"
+        files.append(_save_npz(
+            path,
+            time=trs[0]["time"],
+            yaw_deg=yaw,
+            final_yaw_deg=np.array([t["final_yaw_deg"] for t in trs]),
+            horizon_yaw_deg=np.array([t["horizon_yaw_deg"] for t in trs]),
+            error_deg=np.array([t["final_yaw_deg"] for t in trs]) - p.goal_deg,
+            pusher=_stack([t["pusher"] for t in trs]),
+            force=_stack([t["force"] for t in trs]),
+            nominal_yaw_deg=nominal["yaw_deg"],
+            nominal_time=nominal["time"],
+            plan_time=np.arange(p.horizon + 1) * p.task.time_step,
+            plan_yaw_deg=np.degrees(p.yaw),
+            goal_deg=np.array(p.goal_deg),
+            meta=np.array(json.dumps({"run_id": p.run_id, "model": p.model,
+                                      "n_points": p.n_points, "controller": c, "pad": pd,
+                                      "seed": seed, "trials": trials})),
+            **{f"param_{k}": v for k, v in params.items()},
+        ))
+        series.append({"row": row, "time": trs[0]["time"], "yaw_deg": yaw,
+                       "plan_time": np.arange(p.horizon + 1) * p.task.time_step,
+                       "plan_yaw_deg": np.degrees(p.yaw)})
+
+    settings = {
+        "trials": trials, "seed": seed, "controller": controller, "pad": pad,
+        "success_threshold_deg": SUCCESS_DEG, "perturbations": perturb.as_dict(),
+        "sim": asdict(sim),
+        **(extra_settings or {}),
+    }
+    doc = {"runs": _json_safe(rows), "settings": _json_safe(settings)}
+    files.append(atomic_write_text(out / f"{name}.json", json.dumps(doc, indent=2) + "\n"))
+    files.append(atomic_write_text(out / f"{name}.csv", _csv_text(rows, ROW_FIELDS)))
+    if figure:
+        from bilevel.validate.figure import experiment_figure
+
+        files.append(experiment_figure(series, out / f"{name}.png"))
+    return ValidationReport(rows=rows, out=out, files=files, settings=settings)
+
+
+def _select(plans: list[Plan], models: Sequence[str] | None, n_points: Sequence[int] | None,
+            goals: Sequence[float] | None) -> list[Plan]:
+    sel = plans
+    if models:
+        sel = [p for p in sel if p.model in models]
+    if n_points:
+        sel = [p for p in sel if p.n_points in n_points]
+    if goals:
+        sel = [p for p in sel if any(abs(p.goal_deg - g) < 1e-9 for g in goals)]
+    return sel
+
+
+def validate(
+    results_dir: str | os.PathLike[str],
+    out: str | os.PathLike[str] | None = None,
+    *,
+    models: Sequence[str] | None = None,
+    n_points: Sequence[int] | None = None,
+    goals: Sequence[float] | None = None,
+    **kwargs: Any,
+) -> ValidationReport:
+    """Validate the plans of a results directory (see :func:`validate_plans`).
+
+    Parameters
+    ----------
+    results_dir : path-like
+        Directory with ``summary.json`` and ``runs/*.npz``.
+    out : path-like, optional
+        Output directory (default ``RESULTS_DIR/validation``).
+    models, n_points, goals : sequences, optional
+        Keep only plans of these models, point counts and goals (degrees).
+    **kwargs
+        Passed to :func:`validate_plans`.
+    """
+    plans = load_results(results_dir)
+    sel = _select(plans, models, n_points, goals)
+    if not sel:
+        avail = ", ".join(f"{p.run_id} ({p.model}, N={p.n_points}, {p.goal_deg:g} deg)"
+                          for p in plans) or "none"
+        raise PlanError(str(results_dir), f"no plan matches the selection (models={models}, "
+                        f"n_points={n_points}, goals={goals}); available: {avail}")
+    out = Path(out) if out is not None else Path(results_dir) / "validation"
+    return validate_plans(sel, out, **kwargs)
+
+
+def point_count_study(
+    results_dir: str | os.PathLike[str],
+    out: str | os.PathLike[str] | None = None,
+    *,
+    counts: Sequence[int] = POINT_COUNTS,
+    goals: Sequence[float] | None = None,
+    **kwargs: Any,
+) -> ValidationReport:
+    """FDLC point-count study: plans with N = ``counts`` points executed on the same pad.
+
+    Every FDLC plan (``model != "point"``) with a point count in ``counts`` runs on the
+    flat pad of one width (``sim.pad_width``, default the plans' 5 mm), so that only the
+    planner's N differs. Writes ``point_count.json/.csv/.png`` in ``out`` (default
+    ``RESULTS_DIR/validation/point_count``) with one row per N and goal.
+
+    Raises
+    ------
+    PlanError
+        No FDLC plan with any of the requested point counts.
+    """
+    plans = load_results(results_dir)
+    counts = [int(c) for c in counts]
+    sel = [p for p in _select(plans, None, counts, goals) if p.model != "point"]
+    if not sel:
+        have = sorted({p.n_points for p in plans if p.model != "point"})
+        raise PlanError(str(results_dir), f"no FDLC plan with n_points in {counts}; FDLC "
+                        f"point counts present: {have or 'none'}")
+    missing = sorted(set(counts) - {p.n_points for p in sel})
+    kwargs["pad"] = "flat"
+    sim = kwargs.get("sim") or SimConfig()
+    if sim.pad_width is None:
+        widths = {p.contact_model.width for p in sel}
+        if len(widths) > 1:
+            # one executed pad for every N: the widest planned pad
+            sim = sim.with_(pad_width=max(widths))
+    kwargs["sim"] = sim
+    out = Path(out) if out is not None else Path(results_dir) / "validation" / "point_count"
+    extra = {"point_counts": counts, "missing_point_counts": missing}
+    return validate_plans(sel, out, name="point_count", extra_settings=extra, **kwargs)
