@@ -38,7 +38,16 @@ class StudyTable(_Table):
     name: str = "box_rotation"
     goals_deg: list[float] = Field(default_factory=lambda: [10.0, 20.0, 30.0, 40.0])
     contact_models: list[str] = Field(default_factory=lambda: ["point", "fdlc"])
+    # optional sweep over contact_model.n_points for models that take it (fdlc)
+    n_points: list[int] | None = None
     seed: int = 0
+
+    @field_validator("n_points")
+    @classmethod
+    def _n_points(cls, v: list[int] | None) -> list[int] | None:
+        if v is not None and (not v or any(n < 1 for n in v)):
+            raise ValueError("must be a non-empty list of integers >= 1")
+        return v
 
     @field_validator("goals_deg")
     @classmethod

@@ -77,16 +77,25 @@ def _run_id(model: str, n_points: int, goal_deg: float) -> str:
 
 
 def plan_runs(config: Config | Mapping[str, Any] | None = None) -> list[RunSpec]:
-    """The runs of a study, in order: for each contact model, each goal."""
+    """The runs of a study, in order: for each contact model (and each of
+    ``study.n_points`` for models that take ``n_points``), each goal."""
+    from contact_models import get_contact_model_class
+
     cfg = resolve(config)
     runs = []
     for model in cfg.study.contact_models:
-        data = cfg.to_dict()
-        data["contact_model"]["name"] = model
-        run_cfg = resolve(data)
-        n_points = make_dynamics(run_cfg).n_points
-        for goal in cfg.study.goals_deg:
-            runs.append(RunSpec(_run_id(model, n_points, goal), model, n_points, goal, run_cfg))
+        takes_n = "n_points" in get_contact_model_class(model).parameters
+        counts = cfg.study.n_points if (takes_n and cfg.study.n_points) else [None]
+        for count in counts:
+            data = cfg.to_dict()
+            data["contact_model"]["name"] = model
+            if count is not None:
+                data["contact_model"]["n_points"] = count
+            run_cfg = resolve(data)
+            n_points = make_dynamics(run_cfg).n_points
+            for goal in cfg.study.goals_deg:
+                runs.append(RunSpec(_run_id(model, n_points, goal), model, n_points, goal,
+                                    run_cfg))
     return runs
 
 

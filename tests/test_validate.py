@@ -272,7 +272,7 @@ def test_actuated_pad_yaw_follows_the_planned_moment(mujoco):
 
     # more force on the lower point: positive moment about the pad centre
     plan = constant_push_plan("fdlc", 2, 10.0, horizon=3, forces=[12.0, 4.0])
-    fixed = execute_plan(plan, "admittance", "flat")
+    fixed = execute_plan(plan, "admittance", "flat", SimConfig(pad_yaw="fixed"))
     turned = execute_plan(plan, "admittance", "flat", SimConfig(pad_yaw="actuated"))
     assert fixed.params["final_pad_yaw"] == 0.0
     assert turned.params["final_pad_yaw"] != 0.0

@@ -39,9 +39,10 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                         help="Monte Carlo trials per plan, controller and pad (default 100)")
     parser.add_argument("--controller", choices=CONTROLLER_CHOICES, default="admittance",
                         help="open-loop controller (default admittance)")
-    parser.add_argument("--pad", choices=PAD_CHOICES, default="matched",
-                        help="executed pad: matched = point pad for point plans and flat pad "
-                        "for FDLC plans (default), or point/flat/all for every plan")
+    parser.add_argument("--pad", choices=PAD_CHOICES, default="flat",
+                        help="executed pad: flat = the same compliant pad of width d for every "
+                        "plan (default; the paper's robot), point, matched (point pad for "
+                        "point plans, flat for FDLC) or all")
     parser.add_argument("--out", type=Path, default=None, metavar="DIR",
                         help="output directory (default RESULTS_DIR/validation)")
     parser.add_argument("--seed", type=int, default=0, help="root seed (default 0)")
@@ -76,8 +77,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     sim.add_argument("--admittance-damping", type=float, default=None, metavar="NS_PER_M",
                      help="virtual damping (default M/h, or 0 for dynamic plans)")
     sim.add_argument("--pad-yaw", choices=("fixed", "actuated"), default=None,
-                     help="flat pad only translates (fixed, default) or also turns about its "
-                     "centre under the planned moment (actuated)")
+                     help="flat pad also turns about its centre under the planned moment, as "
+                     "a robot wrist tracking it (actuated, default), or only translates "
+                     "(fixed)")
     sim.add_argument("--box-damping", type=float, default=None, metavar="NMS_PER_RAD",
                      help="hinge viscous damping (default 0; I/h reproduces the "
                      "quasi-dynamic planner's box)")

@@ -116,8 +116,8 @@ class SimConfig:
         Quasi-dynamic plans: virtual mass = damping x this time (s), so that the pusher
         acts as the planner's damper within a fraction of a planner step.
     pad_yaw : {"fixed", "actuated"}
-        ``fixed``: the pad only translates (two slide joints). ``actuated``: the pad also
-        has a yaw joint about its centre, driven by the planned moment of the point forces
+        ``fixed``: the pad only translates (two slide joints). ``actuated`` (default): the
+        pad also has a yaw joint about its centre, driven by the planned moment of the point forces
         about their centroid (admittance) or by the planned line angle (position), so that
         a flat pad can reproduce an FDLC force distribution.
     box_damping : float
@@ -148,7 +148,7 @@ class SimConfig:
     admittance_mass: float | None = None
     admittance_damping: float | None = None
     admittance_time: float = 2e-3
-    pad_yaw: str = "fixed"
+    pad_yaw: str = "actuated"
     box_damping: float = 0.0
     settle_time: float = 0.25
     record_stride: int = 10
