@@ -126,7 +126,7 @@ def _step_table(model: str, backends: list[str], quick: bool) -> dict[str, Any]:
     base = make_dynamics(spec.config)
 
     def bare(x, u):
-        base._geometry_cache.clear()
+        base.clear_cache()
         _bare_clarabel(base.program(x, u))
 
     out["bare_clarabel_us"] = statistics.median(
@@ -142,13 +142,11 @@ def _step_table(model: str, backends: list[str], quick: bool) -> dict[str, Any]:
             continue
 
         def fresh_step(x, u, dyn=dyn):
-            dyn._cache_key = None
-            dyn._geometry_cache.clear()
+            dyn.clear_cache()
             dyn.step(x, u)
 
         def fresh_jac(x, u, kappa, dyn=dyn):
-            dyn._cache_key = None
-            dyn._geometry_cache.clear()
+            dyn.clear_cache()
             dyn.step(x, u)
             dyn.jacobians(x, u, kappa=kappa)
 

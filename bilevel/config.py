@@ -326,7 +326,9 @@ def dumps_toml(config: Config | Mapping[str, Any]) -> str:
     lines: list[str] = []
 
     def table(prefix: str, mapping: Mapping[str, Any]) -> None:
-        scalars = {k: v for k, v in mapping.items() if not isinstance(v, Mapping)}
+        # TOML has no null: an unset optional key (None) is left out, which reads back as None
+        scalars = {k: v for k, v in mapping.items()
+                   if not isinstance(v, Mapping) and v is not None}
         nested = {k: v for k, v in mapping.items() if isinstance(v, Mapping)}
         lines.append(f"[{prefix}]")
         lines.extend(f"{k} = {_toml_value(v)}" for k, v in scalars.items())

@@ -97,8 +97,10 @@ class BoxRotationDynamics:
         self.kkt_tolerance = config.solver.kkt_tolerance
         self._backend = make_backend(config.solver.name, **config.solver.settings)
         self.solve_count = 0
-        self._cache_key: bytes | None = None
-        self._cache: _Step | None = None
+        # recent solves by (x, u): iLQR linearizes the trajectory its line search just
+        # rolled out, so the last horizon's worth of steps are asked for again
+        self._solves: dict[bytes, _Step] = {}
+        self.cache_size = 4 * (config.task.horizon + 1)
         self._geometry_cache: dict[bytes, Any] = {}
         self._build_layout()
 
@@ -194,8 +196,9 @@ class BoxRotationDynamics:
 
     def _solve(self, x: np.ndarray, u: np.ndarray) -> _Step:
         key = x.tobytes() + u.tobytes()
-        if self._cache_key == key and self._cache is not None:
-            return self._cache
+        hit = self._solves.get(key)
+        if hit is not None:
+            return hit
         program, geometry, coupling, rows = self._assemble(x, u)
         solution = finish(program, self._backend.solve_raw(program), self.solver_name,
                           kkt_tolerance=self.kkt_tolerance)
@@ -207,8 +210,15 @@ class BoxRotationDynamics:
                 f"{solution.kkt_residual:.1e}) at x={x.tolist()}, u={u.tolist()}",
             )
         step = _Step(program, solution, geometry, coupling, rows)
-        self._cache_key, self._cache = key, step
+        if len(self._solves) >= self.cache_size:
+            self._solves.pop(next(iter(self._solves)))  # oldest first
+        self._solves[key] = step
         return step
+
+    def clear_cache(self) -> None:
+        """Forget cached solves and geometry (benchmarks time fresh solves)."""
+        self._solves.clear()
+        self._geometry_cache.clear()
 
     def solve(self, x: Any, u: Any) -> Solution:
         """The step's refined :class:`~bilevel.Solution` (raises SolverError if unsolved)."""

@@ -35,14 +35,12 @@ The stored results are pickles written by this module; only load stores you wrot
 
 from __future__ import annotations
 
-import contextlib
 import dataclasses
 import hashlib
 import json
 import math
 import os
 import pickle
-import tempfile
 from collections.abc import Callable, Iterable, Iterator, Mapping, Sequence
 from dataclasses import dataclass
 from pathlib import Path
@@ -51,6 +49,7 @@ from typing import Any
 import numpy as np
 
 from bilevel.errors import BilevelError, InvalidInputError
+from bilevel.io import write_bytes, write_text
 
 __all__ = [
     "EXECUTORS",
@@ -75,8 +74,6 @@ EXECUTORS = ("local", "dask")
 
 TaskFn = Callable[[Any, np.random.SeedSequence], Any]
 
-_UMASK = os.umask(0o022)  # read the process umask (there is no getter) and restore it
-os.umask(_UMASK)
 
 
 class MissingDependencyError(BilevelError, ImportError):
@@ -108,53 +105,9 @@ def require(module: str, extra: str, purpose: str) -> Any:
 # ----------------------------------------------------------------------------- atomic files
 
 
-def atomic_write_bytes(path: str | os.PathLike[str], data: bytes) -> Path:
-    """Write ``data`` to ``path`` atomically.
-
-    The bytes go to a temporary file in the same directory, which is flushed, ``fsync`` ed
-    and moved over ``path`` with ``os.replace`` (atomic on POSIX and Windows); the directory
-    is ``fsync`` ed afterwards where the platform allows. Readers see either the old file or
-    the complete new one, never a partial write.
-
-    Parameters
-    ----------
-    path : path-like
-        Target file; its parent directory is created if missing.
-    data : bytes
-        File contents.
-
-    Returns
-    -------
-    pathlib.Path
-        The target path.
-    """
-    target = Path(path)
-    target.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(prefix=f".{target.name}.", suffix=".tmp", dir=target.parent)
-    try:
-        with contextlib.suppress(OSError, AttributeError):  # mkstemp makes 0600 files
-            os.fchmod(fd, 0o666 & ~_UMASK)
-        with os.fdopen(fd, "wb") as fh:
-            fh.write(data)
-            fh.flush()
-            os.fsync(fh.fileno())
-        os.replace(tmp, target)
-    except BaseException:
-        with contextlib.suppress(OSError):
-            os.unlink(tmp)
-        raise
-    with contextlib.suppress(OSError, AttributeError):  # directory fsync: POSIX only
-        dfd = os.open(target.parent, os.O_RDONLY)
-        try:
-            os.fsync(dfd)
-        finally:
-            os.close(dfd)
-    return target
-
-
-def atomic_write_text(path: str | os.PathLike[str], text: str) -> Path:
-    """:func:`atomic_write_bytes` for UTF-8 text."""
-    return atomic_write_bytes(path, text.encode("utf-8"))
+# the atomic writers live in bilevel.io; these names are kept for the executor API
+atomic_write_bytes = write_bytes
+atomic_write_text = write_text
 
 
 # ----------------------------------------------------------------------------- hashing, seeds

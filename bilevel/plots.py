@@ -47,12 +47,10 @@ Run-file schema (``runs/<id>.npz``)
 
 from __future__ import annotations
 
-import contextlib
 import json
 import math
 import os
 import re
-import tempfile
 import warnings
 import zipfile
 from collections.abc import Callable, Iterable, Mapping
@@ -63,6 +61,7 @@ from typing import TYPE_CHECKING, Any, BinaryIO
 import numpy as np
 
 from bilevel.errors import InvalidInputError
+from bilevel.io import atomic_open
 
 if TYPE_CHECKING:  # pragma: no cover - typing only
     from matplotlib.axes import Axes
@@ -504,17 +503,8 @@ def load_study(results_dir: str | os.PathLike[str]) -> StudyData:
 
 def _atomic_write(path: Path, write: Callable[[BinaryIO], None]) -> Path:
     """Call ``write(fh)`` on a temporary file next to ``path``, then move it over ``path``."""
-    fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
-    try:
-        with os.fdopen(fd, "wb") as fh:
-            write(fh)
-            fh.flush()
-            os.fsync(fh.fileno())
-        os.replace(tmp, path)
-    except BaseException:
-        with contextlib.suppress(OSError):
-            os.unlink(tmp)
-        raise
+    with atomic_open(path, "wb") as handle:
+        write(handle)
     return path
 
 

@@ -675,4 +675,6 @@ def test_box_rotation_smoke(contact_model):
     assert np.abs(res.controls).max() <= 50.0
     # solves of the exact model are part of the total; the smoothed copy's add to it
     assert 0 < exact_solves < res.lower_level_solves
-    assert res.lower_level_solves >= res.info["step_calls"]
+    # every solve comes from a step or Jacobian call; the dynamics' cache of recent
+    # steps answers some of them without a new solve
+    assert 0 < res.lower_level_solves <= res.info["step_calls"] + res.info["jacobian_calls"]

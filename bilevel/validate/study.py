@@ -37,11 +37,11 @@ from bilevel.executors import (
     Executor,
     ResultStore,
     Task,
-    atomic_write_bytes,
     atomic_write_text,
     require,
 )
 from bilevel.executors import run_tasks as _run_tasks
+from bilevel.io import write_npz
 from bilevel.validate.execute import CONTROLLERS, execute_plan
 from bilevel.validate.model import SimConfig, import_mujoco
 from bilevel.validate.perturb import Perturbations, PerturbationSample
@@ -157,9 +157,7 @@ def _safe(name: str) -> str:
 
 
 def _save_npz(path: Path, **arrays: Any) -> Path:
-    buf = io.BytesIO()
-    np.savez_compressed(buf, **arrays)
-    return atomic_write_bytes(path, buf.getvalue())
+    return write_npz(path, **arrays)
 
 
 def _csv_text(rows: Iterable[dict[str, Any]], fields: Sequence[str]) -> str:
