@@ -8,8 +8,7 @@ generalized velocity ``v`` and the friction epigraph ``sigma``; ``q+ = q + h v``
 
     \min_{v,\sigma}\ \tfrac12 v^\top H v - v^\top (M v_{prev} + h B u + h f_c)
         + h\,\tau_{max}\,\sigma
-    \quad\text{s.t.}\quad \sigma \ge |\omega|\ \ (\text{or } \sigma \ge
-    \|(\omega, \epsilon/r_c)\|),\quad
+    \quad\text{s.t.}\quad \sigma \ge |\omega|,\quad
     (\phi_i/h + J_{n,i} v,\ \mu_p J_{t,i} v) \in \mathrm{SOC}(2)\ \ \forall i,
 
 with ``H = M + H_c``, ``M = diag(I_box, m_1, m_1, ...)``, ``(H_c, f_c)`` the contact model's
@@ -21,8 +20,9 @@ of the pusher cones are the contact impulses: normal ``z_0``, tangential ``mu_p 
 Both planar cones are polyhedral in exact arithmetic (``SOC(2)`` is two linear rows), and
 the program is emitted that way: ``sigma +- omega >= 0`` and
 ``phi_i/h + J_n v +- mu_p J_t v >= 0``. Every backend, QP solvers included, then solves the
-task, and the cone algebra is elementwise. Only the smoothed friction (``eps > 0``) is a
-genuine ``SOC(3)``. Note that ``kappa`` is then the complementarity of each orthant row.
+task, and the cone algebra is elementwise. The smoothed friction of continuation stages
+(:meth:`BoxRotationDynamics.smoothed`) adds a quadratic term and stays a QP. Note that
+``kappa`` is the complementarity of each orthant row.
 
 Jacobians ``A = dx+/dx``, ``B = dx+/du`` come from the KKT derivative of that program
 (:mod:`bilevel.sensitivity`) with analytic data derivatives ``dP, dq, dA, db``.
@@ -30,13 +30,14 @@ Jacobians ``A = dx+/dx``, ``B = dx+/du`` come from the KKT derivative of that pr
 
 from __future__ import annotations
 
+import inspect
 from collections.abc import Mapping
 from dataclasses import dataclass
 from typing import Any
 
 import numpy as np
 
-from bilevel.cone_program import ConeProgram, NonnegativeCone, SecondOrderCone
+from bilevel.cone_program import ConeProgram, NonnegativeCone
 from bilevel.config import Config, resolve
 from bilevel.errors import InvalidInputError, SolverError
 from bilevel.sensitivity import KKTSystem, central_point
@@ -96,6 +97,8 @@ class BoxRotationDynamics:
         self.solver_name = config.solver.name
         self.kkt_tolerance = config.solver.kkt_tolerance
         self._backend = make_backend(config.solver.name, **config.solver.settings)
+        # backends that keep per-key state (ProxQP warm starts) get the time index as key
+        self._keyed_backend = "key" in inspect.signature(self._backend.solve_raw).parameters
         self.solve_count = 0
         # recent solves by (x, u): iLQR linearizes the trajectory its line search just
         # rolled out, so the last horizon's worth of steps are asked for again
@@ -107,25 +110,28 @@ class BoxRotationDynamics:
     # ------------------------------------------------------------------ program layout
     def _build_layout(self) -> None:
         nq, N = self.nq, self.n_points
-        self.n = nq + 1  # v, sigma
-        self.sigma = nq
-        self.friction_dim = 3 if self.friction_smoothing > 0 else 2
-        self.m = self.friction_dim + 2 * N
-        friction_cone = SecondOrderCone(3) if self.friction_dim == 3 else NonnegativeCone(2)
-        self.cones = (friction_cone, NonnegativeCone(2 * N))
+        self.sigma = nq  # friction epigraph variable
+        # smoothed friction: a viscous part a of omega, |omega - a| <= sigma (Huber)
+        self.viscous = nq + 1 if self.friction_smoothing > 0 else None
+        self.n = nq + (2 if self.viscous is not None else 1)
+        self.m = 2 + 2 * N
+        self.cones = (NonnegativeCone(2), NonnegativeCone(2 * N))
         P_mask = np.zeros((self.n, self.n), bool)
         P_mask[0, 0] = True
         P_mask[1:nq, 1:nq] = True
         A_mask = np.zeros((self.m, self.n), bool)
         A_mask[:2, self.sigma] = True
         A_mask[:2, 0] = True
-        rows = self.friction_dim
+        if self.viscous is not None:
+            P_mask[self.viscous, self.viscous] = True
+            A_mask[:2, self.viscous] = True
+        rows = 2
         for i in range(N):
             cols = [0, 1 + 2 * i, 2 + 2 * i]
             A_mask[rows + 2 * i, cols] = True
             A_mask[rows + 2 * i + 1, cols] = True
         self._structure = (P_mask, A_mask)
-        self.pusher_rows = slice(self.friction_dim, self.m)
+        self.pusher_rows = slice(2, self.m)
 
     def _check(self, x: Any, u: Any) -> tuple[np.ndarray, np.ndarray]:
         x = np.asarray(x, dtype=float)
@@ -173,15 +179,17 @@ class BoxRotationDynamics:
         qvec = np.zeros(self.n)
         qvec[:nq] = -(self.mass_matrix @ v_prev)
         qvec[1:nq] -= h * (u + coupling.f)
-        qvec[self.sigma] = h * self.params.friction_torque_limit
+        tau_h = h * self.params.friction_torque_limit
+        qvec[self.sigma] = tau_h
         A = np.zeros((self.m, self.n))
         b = np.zeros(self.m)
-        if self.friction_dim == 3:  # (sigma, omega, eps / r_c) in SOC(3)
-            A[0, self.sigma] = A[1, 0] = -1.0
-            b[2] = self.friction_smoothing / self.params.corner_radius
-        else:  # sigma + omega >= 0, sigma - omega >= 0
-            A[:2, self.sigma] = -1.0
-            A[0, 0], A[1, 0] = -1.0, 1.0
+        # sigma + (omega - a) >= 0, sigma - (omega - a) >= 0  (a = 0 in the exact model)
+        A[:2, self.sigma] = -1.0
+        A[0, 0], A[1, 0] = -1.0, 1.0
+        if self.viscous is not None:
+            eps_omega = self.friction_smoothing / self.params.corner_radius
+            P[self.viscous, self.viscous] = tau_h / eps_omega  # cost tau_h a^2 / (2 eps)
+            A[0, self.viscous], A[1, self.viscous] = 1.0, -1.0
         A[self.pusher_rows, :nq] = -rows.G
         b[self.pusher_rows] = rows.g
         program = ConeProgram(P, qvec, A, b, self.cones, structure=self._structure,
@@ -194,14 +202,17 @@ class BoxRotationDynamics:
         x, u = self._check(x, u)
         return self._assemble(x, u)[0]
 
-    def _solve(self, x: np.ndarray, u: np.ndarray) -> _Step:
+    def _solve(self, x: np.ndarray, u: np.ndarray, t: int | None = None) -> _Step:
         key = x.tobytes() + u.tobytes()
         hit = self._solves.get(key)
         if hit is not None:
             return hit
         program, geometry, coupling, rows = self._assemble(x, u)
-        solution = finish(program, self._backend.solve_raw(program), self.solver_name,
-                          kkt_tolerance=self.kkt_tolerance)
+        if self._keyed_backend and t is not None:
+            raw = self._backend.solve_raw(program, key=t)
+        else:
+            raw = self._backend.solve_raw(program)
+        solution = finish(program, raw, self.solver_name, kkt_tolerance=self.kkt_tolerance)
         self.solve_count += 1
         if not solution.solved:
             raise SolverError(
@@ -229,8 +240,9 @@ class BoxRotationDynamics:
         q_next = x[: self.nq] + self.h * v
         return q_next if self.mode == "quasi_dynamic" else np.concatenate([q_next, v])
 
-    def step(self, x: Any, u: Any) -> np.ndarray:
-        """``x_{t+1}`` from ``(x_t, u_t)``.
+    def step(self, x: Any, u: Any, t: int | None = None) -> np.ndarray:
+        """``x_{t+1}`` from ``(x_t, u_t)``; ``t`` (optional) is the time index, which
+        backends with per-step state use (ProxQP warm-starts from the last solve of step t).
 
         Raises
         ------
@@ -240,7 +252,7 @@ class BoxRotationDynamics:
             Wrong length or non-finite ``x`` or ``u``.
         """
         x, u = self._check(x, u)
-        v = self._solve(x, u).solution.x[: self.nq]
+        v = self._solve(x, u, t).solution.x[: self.nq]
         return self._next_state(x, v)
 
     def contact_forces(self, x: Any, u: Any) -> np.ndarray:
@@ -253,8 +265,7 @@ class BoxRotationDynamics:
         """Corner friction torque on the box during the step [N m]."""
         x, u = self._check(x, u)
         z = self._solve(x, u).solution.z
-        impulse = z[1] if self.friction_dim == 3 else z[0] - z[1]
-        return float(impulse / self.h)
+        return float((z[0] - z[1]) / self.h)
 
     def jacobians(
         self, x: Any, u: Any, kappa: float | None = None
@@ -346,9 +357,15 @@ class BoxRotationDynamics:
         return out
 
     def smoothed(self, friction_smoothing: float) -> BoxRotationDynamics:
-        """A copy whose corner friction is smoothed: ``sigma >= |(omega, eps / r_c)|``.
+        r"""A copy whose corner friction is smoothed (Huber): viscous below the corner
+        speed ``eps`` [m/s], Coulomb above it.
 
-        ``friction_smoothing`` is a corner speed [m/s]; 0 gives the exact model.
+        The friction term ``h tau_max |omega|`` becomes
+        :math:`h\,\tau_{max} \min_a (|\omega - a| + a^2 / (2 \epsilon_\omega))`,
+        :math:`\epsilon_\omega = \epsilon / r_c`, i.e. a friction torque
+        :math:`\tau_{max}\,\mathrm{clip}(\omega / \epsilon_\omega, -1, 1)`: an extra
+        variable ``a`` with a quadratic cost, so the program stays a QP that every backend
+        solves. ``friction_smoothing = 0`` is the exact model.
         """
         data = self.config.to_dict()
         data["task"]["friction_smoothing"] = float(friction_smoothing)

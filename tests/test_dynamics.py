@@ -335,3 +335,41 @@ def test_bad_state_and_control_raise_naming_the_argument():
         dyn.jacobians(dyn.x0, u, kappa=-1.0)
     with pytest.raises(ConfigError):
         make_dynamics("not a mapping")
+
+
+# --------------------------------------------------------------------------- smoothed friction
+def test_smoothed_friction_is_viscous_below_eps_and_coulomb_above():
+    eps = 1e-3  # corner speed [m/s]
+    dyn = make_dynamics(MODELS["point"]).smoothed(eps)
+    eps_omega = eps / dyn.params.corner_radius
+    x = dyn.x0.copy()
+    x[2] = -0.008
+    # below the Coulomb limit the smoothed box creeps, with a viscous friction torque
+    u = np.array([0.5 * TAU_MAX / 0.008, 0.0])
+    omega = (dyn.step(x, u)[0] - x[0]) / dyn.h
+    assert 0 < omega < eps_omega
+    assert dyn.friction_torque(x, u) == pytest.approx(-TAU_MAX * omega / eps_omega, rel=1e-6)
+    # well above it the friction saturates at the Coulomb limit
+    u = np.array([3.0 * TAU_MAX / 0.008, 0.0])
+    omega = (dyn.step(x, u)[0] - x[0]) / dyn.h
+    assert omega > eps_omega
+    assert dyn.friction_torque(x, u) == pytest.approx(-TAU_MAX, rel=1e-6)
+    # smooth there: Jacobians match finite differences, and the exact model is recovered
+    u = np.array([0.5 * TAU_MAX / 0.008, 0.0])
+    A, B = dyn.jacobians(x, u, kappa=0.0)
+    A_fd, B_fd = fd_jacobians(dyn, x, u)
+    np.testing.assert_allclose(A, A_fd, atol=2e-6 * max(1, np.abs(A_fd).max()))
+    np.testing.assert_allclose(B, B_fd, atol=2e-6 * max(1, np.abs(B_fd).max()))
+    assert abs(B[0]).max() > 1e-4  # the smoothed model responds where the exact one sticks
+    exact = make_dynamics(MODELS["point"])
+    assert exact.smoothed(0.0).step(x, u)[0] == exact.step(x, u)[0] == 0.0
+
+
+def test_smoothed_program_stays_a_qp():
+    pytest.importorskip("proxsuite")
+    cfg = MODELS["fdlc2"]
+    clarabel = make_dynamics(cfg).smoothed(1e-4)
+    proxqp = make_dynamics({**cfg, "solver": {"name": "proxsuite"}}).smoothed(1e-4)
+    x, u = scenario(clarabel, "turn")
+    assert {c.kind for c in clarabel.program(x, u).cones} == {"nonneg"}
+    np.testing.assert_allclose(proxqp.step(x, u), clarabel.step(x, u), atol=1e-9)

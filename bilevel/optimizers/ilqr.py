@@ -106,6 +106,7 @@ The result is a replay of the final controls through the exact ``dynamics`` (ope
 
 from __future__ import annotations
 
+import inspect
 import math
 import time
 from collections.abc import Callable, Mapping, Sequence
@@ -393,14 +394,28 @@ def rollout(dynamics, x0: np.ndarray, us: np.ndarray) -> np.ndarray:
     xs = np.empty((T + 1, x0.size))
     xs[0] = x0
     for t in range(T):
-        xs[t + 1] = _checked_step(dynamics, xs[t], us[t])
+        xs[t + 1] = _checked_step(dynamics, xs[t], us[t], t)
         if not np.all(np.isfinite(xs[t + 1])):
             raise SolverError("nonfinite", f"step returned a non-finite state at t={t}")
     return xs
 
 
-def _checked_step(dynamics, x, u) -> np.ndarray:
-    x_next = np.asarray(dynamics.step(x, u), dtype=float)
+def _takes_time(fn) -> bool:
+    """Does ``fn`` accept a ``t`` keyword (the time index, e.g. for per-step warm starts)?"""
+    try:
+        return "t" in inspect.signature(fn).parameters
+    except (TypeError, ValueError):
+        return False
+
+
+def _checked_step(dynamics, x, u, t: int | None = None) -> np.ndarray:
+    if t is not None and getattr(dynamics, "takes_time", None) is None:
+        x_next = dynamics.step(x, u, t=t) if _takes_time(dynamics.step) else dynamics.step(x, u)
+    elif t is not None and dynamics.takes_time:
+        x_next = dynamics.step(x, u, t=t)
+    else:
+        x_next = dynamics.step(x, u)
+    x_next = np.asarray(x_next, dtype=float)
     if x_next.shape != x.shape:
         raise InvalidInputError(
             "dynamics", f"step returned shape {x_next.shape}, expected {x.shape}"
@@ -753,7 +768,7 @@ def closed_loop_rollout(
         us_new[t] = u
         J += cost.stage(x, u, t)
         try:
-            x = _checked_step(dynamics, x, u)
+            x = _checked_step(dynamics, x, u, t)
         except InvalidInputError as exc:
             if exc.field == "dynamics":
                 raise
@@ -807,9 +822,12 @@ class _Counted:
         self.nx, self.nu = int(obj.nx), int(obj.nu)
         self.steps = 0
         self.jacobian_calls = 0
+        self.takes_time = _takes_time(obj.step)
 
-    def step(self, x, u):
+    def step(self, x, u, t=None):
         self.steps += 1
+        if t is not None and self.takes_time:
+            return self.obj.step(x, u, t=t)
         return self.obj.step(x, u)
 
     def jacobians(self, x, u, kappa=None):
@@ -1016,7 +1034,7 @@ def _replay(exact: _Counted, dynamics, x0: np.ndarray, us: np.ndarray):
     fs = []
     try:
         for t in range(T):
-            xs[t + 1] = _checked_step(exact, xs[t], us[t])
+            xs[t + 1] = _checked_step(exact, xs[t], us[t], t)
             if not np.all(np.isfinite(xs[t + 1])):
                 raise SolverError("nonfinite", f"step returned a non-finite state at t={t}")
             if get_forces is not None:
