@@ -42,7 +42,7 @@ from bilevel.config import Config, resolve
 from bilevel.errors import InvalidInputError, SolverError
 from bilevel.sensitivity import KKTSystem, central_point
 from bilevel.solution import Solution
-from bilevel.solvers import finish, make_backend
+from bilevel.solvers import make_backend, solve_with
 from bilevel.tasks.box_rotation import BoxParameters, initial_points, point_geometry
 from contact_models import ContactModel, make_contact_model
 
@@ -208,11 +208,9 @@ class BoxRotationDynamics:
         if hit is not None:
             return hit
         program, geometry, coupling, rows = self._assemble(x, u)
-        if self._keyed_backend and t is not None:
-            raw = self._backend.solve_raw(program, key=t)
-        else:
-            raw = self._backend.solve_raw(program)
-        solution = finish(program, raw, self.solver_name, kkt_tolerance=self.kkt_tolerance)
+        solution = solve_with(self._backend, program, self.solver_name,
+                              kkt_tolerance=self.kkt_tolerance,
+                              key=t if self._keyed_backend else None)
         self.solve_count += 1
         if not solution.solved:
             raise SolverError(

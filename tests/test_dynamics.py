@@ -373,3 +373,18 @@ def test_smoothed_program_stays_a_qp():
     x, u = scenario(clarabel, "turn")
     assert {c.kind for c in clarabel.program(x, u).cones} == {"nonneg"}
     np.testing.assert_allclose(proxqp.step(x, u), clarabel.step(x, u), atol=1e-9)
+
+
+def test_nearly_degenerate_step_is_finished_by_the_tightened_retry():
+    """A step seen in the study: Clarabel's default stopping point projects onto the wrong
+    active set, refinement alone stalls at 1e-5, the tightened re-solve reaches 1e-16."""
+    from bilevel.solvers import finish, make_backend
+
+    dyn = make_dynamics(MODELS["point"]).smoothed(1e-4)
+    x = np.array([0.32305852981334837, -0.009779956951917301, -0.0064112165852567675])
+    u = np.array([20.063959315878513, -4.6279185331465404])
+    program = dyn.program(x, u)
+    alone = finish(program, make_backend("clarabel").solve_raw(program), "clarabel")
+    assert not alone.solved and alone.kkt_residual > 1e-8
+    sol = dyn.solve(x, u)
+    assert sol.solved and sol.kkt_residual <= 1e-10 and sol.timings.get("retry") == 1.0

@@ -32,6 +32,7 @@ __all__ = [
     "backends",
     "make_backend",
     "solve",
+    "solve_with",
 ]
 
 #: Relative KKT residual a refined point must reach to be reported as solved.
@@ -171,6 +172,35 @@ def finish(
     )
 
 
+def solve_with(
+    backend: Backend,
+    program: ConeProgram,
+    solver: str,
+    *,
+    polish: bool = True,
+    kkt_tolerance: float = KKT_TOLERANCE,
+    key: Any = None,
+) -> Solution:
+    """Solve with an existing backend instance, refine, and retry once tighter if needed.
+
+    When refinement cannot reach ``kkt_tolerance`` (seen at nearly degenerate points, where
+    the backend's stopping point projects onto the wrong active set) and the backend offers
+    ``tightened()`` (a copy with tight stopping tolerances), the program is solved again
+    with it and the better refined answer is kept; ``timings["retry"]`` records that.
+    ``key`` is passed to backends whose ``solve_raw`` takes one (per-step warm starts).
+    """
+    raw = backend.solve_raw(program, key=key) if key is not None else backend.solve_raw(program)
+    sol = finish(program, raw, solver, polish=polish, kkt_tolerance=kkt_tolerance)
+    tightened = getattr(backend, "tightened", None)
+    if polish and sol.status is Status.INACCURATE and tightened is not None:
+        retry = finish(program, tightened().solve_raw(program), solver, polish=polish,
+                       kkt_tolerance=kkt_tolerance)
+        if retry.kkt_residual < sol.kkt_residual:
+            retry.timings["retry"] = 1.0
+            sol = retry
+    return sol
+
+
 def solve(
     program: ConeProgram,
     solver: str = "clarabel",
@@ -199,5 +229,4 @@ def solve(
         Never raises on infeasible/unbounded/failed programs: the status says so.
     """
     backend = make_backend(solver, **settings)
-    return finish(program, backend.solve_raw(program), solver,
-                  polish=polish, kkt_tolerance=kkt_tolerance)
+    return solve_with(backend, program, solver, polish=polish, kkt_tolerance=kkt_tolerance)

@@ -94,7 +94,13 @@ class ClarabelBackend:
 
     name = "clarabel"
 
+    #: stopping tolerances of :meth:`tightened`
+    TIGHT = {"tol_gap_abs": 1e-12, "tol_gap_rel": 1e-12, "tol_feas": 1e-12,
+             "tol_ktratio": 1e-9, "max_iter": 400}
+
     def __init__(self, **settings: Any):
+        self._user_settings = dict(settings)
+        self._tight: ClarabelBackend | None = None
         self._settings = _settings(settings)
         self._solver: Any = None
         self._key_seen: Any = None
@@ -110,6 +116,12 @@ class ClarabelBackend:
         P_mask = np.triu(P_mask)  # the pattern gathers the upper triangle only
         return (program.cones, P_mask.shape, P_mask.tobytes(), A_mask.shape,
                 A_mask.tobytes()), P_mask, A_mask
+
+    def tightened(self) -> ClarabelBackend:
+        """A (cached) copy with tight stopping tolerances, for the refinement fallback."""
+        if self._tight is None:
+            self._tight = ClarabelBackend(**{**self._user_settings, **self.TIGHT})
+        return self._tight
 
     def solve_raw(self, program: ConeProgram) -> RawSolution:
         t0 = time.perf_counter()
