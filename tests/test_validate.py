@@ -48,7 +48,7 @@ def test_import_does_not_load_optional_dependencies():
 
 
 def test_task_friction_torque_matches_the_paper():
-    assert TaskParams().friction_torque == pytest.approx(0.13873, abs=1e-5)
+    assert TaskParams().friction_torque_limit == pytest.approx(0.13873, abs=1e-5)
     assert BoxSpec().friction_torque == pytest.approx(TAU_MAX)
 
 

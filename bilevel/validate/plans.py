@@ -29,6 +29,7 @@ import numpy as np
 
 from bilevel.errors import InvalidInputError
 from bilevel.executors import atomic_write_bytes, atomic_write_text
+from bilevel.tasks.box_rotation import BoxParameters
 
 __all__ = [
     "ContactModelParams",
@@ -59,40 +60,8 @@ class PlanError(InvalidInputError):
     """
 
 
-@dataclass(frozen=True)
-class TaskParams:
-    """Physical parameters of the box-rotation task (SI units).
-
-    The rotational friction of the box is Coulomb friction at its four corners, each
-    carrying a quarter of the weight at distance :math:`a/\\sqrt{2}` from the centre:
-
-    .. math:: \\tau_{\\max} = 4 \\cdot \\mu_s \\frac{m g}{4} \\cdot \\frac{a}{\\sqrt 2}
-              = \\frac{\\mu_s m g a}{\\sqrt 2}.
-    """
-
-    box_side: float = 0.02
-    box_mass: float = 1.0
-    mu_surface: float = 1.0
-    mu_pusher: float = 0.5
-    time_step: float = 0.05
-    gravity: float = 9.81
-    pusher_mass: float = 10.0
-    pusher_radius: float = 0.001
-
-    @property
-    def friction_torque(self) -> float:
-        """:math:`\\mu_s m g a / \\sqrt 2` in N m."""
-        return friction_torque(self.mu_surface, self.box_mass, self.gravity, self.box_side)
-
-    @property
-    def box_inertia(self) -> float:
-        """Yaw inertia of the cube, :math:`m a^2 / 6` in kg m^2."""
-        return self.box_mass * self.box_side**2 / 6.0
-
-
-def friction_torque(mu_s: float, mass: float, gravity: float, side: float) -> float:
-    """Coulomb friction torque limit :math:`\\mu_s m g a / \\sqrt 2` of the box (N m)."""
-    return mu_s * mass * gravity * side / math.sqrt(2.0)
+#: The task's physical parameters are the planner's own (one definition for both).
+TaskParams = BoxParameters
 
 
 @dataclass(frozen=True)
