@@ -66,6 +66,11 @@ class _RunProgress:
         self.term.line(f"{self.where}: stage {stage + 1} iteration {iteration} cost {cost:.4g}"
                        f" ({time.perf_counter() - self.term.started:.0f} s)")
 
+    def runs_done(self, done, total) -> None:
+        self.term.line(f"{done}/{total} runs finished, "
+                       f"{time.perf_counter() - self.term.started:.0f} s "
+                       "(--workers 1 shows every iteration)")
+
     def run_finished(self, index, total, spec, row) -> None:
         self.where = f"run {index}/{total} {spec.id}"
         self.term.done(f"{self.where}: error {row['final_error_deg']:+.3f} deg, effort "

@@ -59,6 +59,9 @@ class StudyProgress:
     def run_finished(self, index: int, total: int, spec: RunSpec, row: dict[str, Any]) -> None:
         pass
 
+    def runs_done(self, done: int, total: int) -> None:
+        """Parallel execution: ``done`` of ``total`` runs have finished."""
+
 
 @dataclass(frozen=True)
 class RunSpec:
@@ -201,14 +204,10 @@ def _run_parallel(runs: list[RunSpec], out: Path, executor: Any, seed: int, resu
     tasks = [Task(spec.id, {"id": spec.id, "model": spec.model, "n_points": spec.n_points,
                             "goal_deg": spec.goal_deg, "config": spec.config.to_dict()})
              for spec in runs]
-    done = {"n": 0}
-
-    def report(finished: int, total: int) -> None:
-        done["n"] = finished
-
+    progress.runs_done(0, len(runs))
     results = run_tasks(_run_task, tasks, executor=executor, root_seed=seed,
                         store=out / ".tasks" if resume else None, resume=resume,
-                        progress=report)
+                        progress=progress.runs_done)
     for index, (spec, (row, _)) in enumerate(zip(runs, results), start=1):
         progress.run_finished(index, len(runs), spec, row)
     return results

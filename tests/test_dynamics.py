@@ -258,7 +258,7 @@ def test_random_states_never_return_nonfinite():
     dynamics = {name: make_dynamics(cfg) for name, cfg in MODELS.items()}
     floats = st.floats(-1.0, 1.0, allow_nan=False)
 
-    @settings(max_examples=1500, deadline=None, derandomize=True,
+    @settings(max_examples=3000, deadline=None, derandomize=True,
               suppress_health_check=[HealthCheck.too_slow])
     @given(model=st.sampled_from(list(MODELS)), theta=st.floats(-np.pi / 3, np.pi / 3),
            centre=st.tuples(st.floats(-0.03, -0.0105), st.floats(-0.02, 0.02)),
