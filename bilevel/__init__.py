@@ -31,6 +31,17 @@ from bilevel.solvers import available_solvers, make_backend, solve
 
 __version__ = "0.1.0"
 
+
+def __getattr__(name: str):
+    # the dynamics pull in the config schema and the contact-model plugins, which import
+    # bilevel themselves: load them on first use
+    if name == "make_dynamics":
+        from bilevel.dynamics import make_dynamics
+
+        return make_dynamics
+    raise AttributeError(f"module 'bilevel' has no attribute {name!r}")
+
+
 __all__ = [
     "Cone",
     "ConeProgram",
@@ -46,6 +57,7 @@ __all__ = [
     "central_point",
     "kkt_residual",
     "make_backend",
+    "make_dynamics",
     "refine",
     "solution_adjoint",
     "solution_derivative",

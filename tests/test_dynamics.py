@@ -69,6 +69,13 @@ def test_jacobians_match_finite_differences(model, mode, kind):
         assert np.abs(B).max() > 1e-4  # something actually moves with u
 
 
+def test_public_factory_is_exported():
+    import bilevel
+
+    assert bilevel.make_dynamics is make_dynamics
+    assert "make_dynamics" in bilevel.__all__
+
+
 def test_jacobians_reuse_the_step_solve():
     dyn = make_dynamics(MODELS["fdlc2"])
     x, u = scenario(dyn, "turn")
