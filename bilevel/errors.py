@@ -46,8 +46,12 @@ class PluginNotFound(BilevelError, LookupError):
 class SolverNotFound(PluginNotFound):
     """An unknown or not-installed lower-level solver backend."""
 
-    def __init__(self, name: str, available: list[str], hint: str = ""):
+    def __init__(self, name: str, available: list[str], hint: str = "",
+                 not_installed: bool = False):
         super().__init__("solver", name, available, hint)
+        if not_installed:
+            self.args = (f"solver {name!r} is not installed; installed: "
+                         f"{', '.join(sorted(available)) or '(none)'}. {hint}",)
 
 
 class SolverError(BilevelError, RuntimeError):

@@ -299,8 +299,9 @@ def test_registered_backends_and_extras(monkeypatch):
     monkeypatch.setattr(
         importlib.util, "find_spec", lambda n, *a: None if n == "proxsuite" else real(n, *a)
     )
-    with pytest.raises(SolverNotFound, match=r"bilevel\[proxsuite\]"):
+    with pytest.raises(SolverNotFound, match=r"bilevel\[proxsuite\]") as info:
         make_backend("proxsuite")
+    assert "'proxsuite' is not installed" in str(info.value)  # known, just not installed
 
 
 def test_importing_bilevel_imports_no_optional_backend():

@@ -122,9 +122,10 @@ def make_backend(name: str = "clarabel", **settings: Any) -> Backend:
     family, _, sub = name.partition(":")
     spec = backends.get(family)
     if not spec.installed():
-        hint = f"install it with: pip install 'bilevel[{spec.extra}]'" if spec.extra else ""
+        hint = f"Install it with: pip install 'bilevel[{spec.extra}]'" if spec.extra else ""
         missing = ", ".join(p for p in spec.requires if importlib.util.find_spec(p) is None)
-        raise SolverNotFound(name, available_solvers(), f"missing package(s) {missing}; {hint}")
+        raise SolverNotFound(name, available_solvers(),
+                             f"Missing package(s): {missing}. {hint}", not_installed=True)
     cls = spec.load()
     return cls(sub, **settings) if sub else cls(**settings)
 
