@@ -367,7 +367,11 @@ class BoxRotationDynamics:
         """
         data = self.config.to_dict()
         data["task"]["friction_smoothing"] = float(friction_smoothing)
-        return BoxRotationDynamics(resolve(data))
+        copy = BoxRotationDynamics(resolve(data))
+        # the geometry does not depend on the friction: share it with the exact model, whose
+        # signed distances the cost evaluates at the smoothed model's states
+        copy._geometry_cache = self._geometry_cache
+        return copy
 
     def __repr__(self) -> str:
         return (f"BoxRotationDynamics({self.contact_model!r}, mode={self.mode!r}, "

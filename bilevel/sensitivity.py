@@ -401,8 +401,10 @@ def refine(
         x, w = x_new, w_new
         best, rd, rp, proj, D = trial
         steps += 1
-    s, z = proj, proj - w
-    return x, s, z, kkt_residual(program, x, s, z), steps
+    # complementarity and cone membership are exact after the projection, so the dual and
+    # primal rows are the whole KKT residual (kkt_residual would return the same up to
+    # rounding in SOC blocks)
+    return x, proj, proj - w, best, steps
 
 
 def central_point(

@@ -70,28 +70,31 @@ class FDLC(ContactModel):
             e = int(np.argmin(length))
             raise ConfigError("state", f"FDLC points {e} and {e + 1} coincide")
         n = r / length[:, None]
-        dn = (np.eye(2) - np.einsum("ei,ej->eij", n, n)) / length[:, None, None]  # dn/dr
         # each link in its local coordinates [p_a (2), p_b (2)]: D = S n, r = S' p
-        S = np.vstack([-np.eye(2), np.eye(2)])  # (4, 2)
-        D = n @ S.T  # (E, 4)
-        dD = np.einsum("ai,eij,bj->eab", S, dn, S)  # (E, 4, 4): dD/dp_local
+        D = np.concatenate([-n, n], axis=1)  # (E, 4) = n @ S.T
         alpha = self.stiffness * h * h + self.damping * h
         stretch = self.stiffness * (length - self.rest_length)
         H_loc = alpha * np.einsum("ea,eb->eab", D, D)
         f_loc = -stretch[:, None] * D
-        idx = np.stack([2 * a, 2 * a + 1, 2 * a + 2, 2 * a + 3], axis=1)  # (E, 4) global
+        # link e acts on the contiguous coordinates 2e .. 2e+3 (points e and e+1)
+        blocks = [slice(2 * e, 2 * e + 4) for e in a]
         H = np.zeros((k2, k2))
         f = np.zeros(k2)
-        np.add.at(H, (idx[:, :, None], idx[:, None, :]), H_loc)
-        np.add.at(f, idx, f_loc)
+        for e, blk in enumerate(blocks):
+            H[blk, blk] += H_loc[e]
+            f[blk] += f_loc[e]
         if not derivatives:
             return Coupling(H, f, None, None)
+        dn = (np.eye(2) - np.einsum("ei,ej->eij", n, n)) / length[:, None, None]  # dn/dr
+        S = np.vstack([-np.eye(2), np.eye(2)])  # (4, 2)
+        dD = np.einsum("ai,eij,bj->eab", S, dn, S)  # (E, 4, 4): dD/dp_local
         dH_loc = alpha * (np.einsum("eak,eb->eabk", dD, D) + np.einsum("ea,ebk->eabk", D, dD))
         df_loc = -self.stiffness * np.einsum("ea,eb->eab", D, D) - stretch[:, None, None] * dD
         dH = np.zeros((k2, k2, k2))
         df = np.zeros((k2, k2))
-        np.add.at(df, (idx[:, :, None], idx[:, None, :]), df_loc)
-        np.add.at(dH, (idx[:, :, None, None], idx[:, None, :, None], idx[:, None, None, :]), dH_loc)
+        for e, blk in enumerate(blocks):
+            df[blk, blk] += df_loc[e]
+            dH[blk, blk, blk] += dH_loc[e]
         return Coupling(H, f, dH, df)
 
     def __repr__(self) -> str:
