@@ -195,3 +195,20 @@ def test_console_script_is_installed():
     bad = subprocess.run([BILEVEL, "run", "--set", "task.time_step=0"], capture_output=True,
                          text=True)
     assert bad.returncode == 2 and bad.stderr.count("\n") == 1 and "Traceback" not in bad.stderr
+
+
+def test_resume_reuses_finished_runs(short_config, tmp_path):
+    out = tmp_path / "resumed"
+    args = ["run", str(short_config), "--out", str(out), "--no-figures", "--resume",
+            "--workers", "1", "--set", "study.goals_deg=[4]"]
+    assert main(args) == 0
+    first = json.loads((out / "summary.json").read_text())["runs"]
+    stored = sorted((out / ".tasks").glob("*.pkl"))
+    assert len(stored) == len(first) == 2
+    mtimes = [p.stat().st_mtime_ns for p in stored]
+    (out / "summary.json").unlink()  # as if the first invocation had been interrupted
+    assert main(args) == 0
+    second = json.loads((out / "summary.json").read_text())["runs"]
+    # loaded, not recomputed: even the measured wall times are the stored ones
+    assert second == first
+    assert [p.stat().st_mtime_ns for p in sorted((out / ".tasks").glob("*.pkl"))] == mtimes
