@@ -124,6 +124,9 @@ class QuadraticCost:
                 raise InvalidInputError("x_ref", f"must be (T, {nx}), got shape {xr.shape}")
             self.x_ref = _readonly(xr)
         self._2Q, self._2R, self._2QT = (_readonly(2.0 * m) for m in (self.Q, self.R, self.Q_T))
+        # the weights are checked positive semidefinite: every value is >= 0, which lets the
+        # optimizer stop a line-search rollout early once its partial cost is too high
+        self.nonnegative = True
         self._lux = _readonly(np.zeros((self.nu, nx)))
 
     def _xr(self, t: int) -> np.ndarray:
@@ -210,6 +213,7 @@ class SignedDistancePenalty:
             raise InvalidInputError("weight", f"must be finite and >= 0, got {weight!r}")
         self.phi, self.phi_jacobian, self.weight = phi, phi_jacobian, w
         self.apply_terminal = bool(terminal)
+        self.nonnegative = True  # 1/2 w phi^2 with w >= 0
 
     def _eval(self, x):
         x = np.asarray(x, dtype=float)
@@ -259,7 +263,10 @@ _DERIV_FIELDS = ("lx", "lu", "lxx", "luu", "lux")
 
 
 class SumCost:
-    """The sum of costs: values, gradients and Gauss-Newton Hessians add."""
+    """The sum of costs: values, gradients and Gauss-Newton Hessians add.
+
+    ``nonnegative`` (every stage and terminal value >= 0) holds when it holds for all parts.
+    """
 
     def __init__(self, *costs: Cost):
         if not costs:
@@ -270,6 +277,7 @@ class SumCost:
                     f"costs[{i}]", f"{type(c).__name__} does not implement the Cost protocol"
                 )
         self.costs: tuple[Cost, ...] = tuple(costs)
+        self.nonnegative = all(getattr(c, "nonnegative", False) for c in self.costs)
 
     def stage(self, x, u, t):
         return float(sum(c.stage(x, u, t) for c in self.costs))

@@ -678,3 +678,36 @@ def test_box_rotation_smoke(contact_model):
     # every solve comes from a step or Jacobian call; the dynamics' cache of recent
     # steps answers some of them without a new solve
     assert 0 < res.lower_level_solves <= res.info["step_calls"] + res.info["jacobian_calls"]
+
+
+def test_early_rejection_keeps_the_same_solution():
+    """With a nonnegative cost a trial is stopped once its partial cost exceeds the bound;
+    the accepted iterates, and so the result, are those of full rollouts."""
+    from bilevel.costs import QuadraticCost
+
+    class Pendulum:
+        nx, nu, h = 2, 1, 0.1
+
+        def step(self, x, u):
+            return np.array([x[0] + self.h * x[1], x[1] + self.h * (-9.81 * np.sin(x[0]) + u[0])])
+
+        def jacobians(self, x, u, kappa=None):
+            A = np.array([[1.0, self.h], [-self.h * 9.81 * np.cos(x[0]), 1.0]])
+            return A, np.array([[0.0], [self.h]])
+
+    cost = QuadraticCost(np.diag([1.0, 0.1]), np.eye(1) * 1e-2, np.diag([100.0, 10.0]),
+                         np.array([np.pi, 0.0]))
+    assert cost.nonnegative
+
+    class Opaque:  # the same cost without the nonnegativity promise
+        def __getattr__(self, name):
+            if name == "nonnegative":
+                raise AttributeError(name)
+            return getattr(cost, name)
+
+    kwargs = dict(options={"control_lower": -5.0, "control_upper": 5.0, "max_iterations": 60})
+    fast = ilqr(Pendulum(), cost, np.zeros(2), np.zeros((30, 1)), **kwargs)
+    full = ilqr(Pendulum(), Opaque(), np.zeros(2), np.zeros((30, 1)), **kwargs)
+    np.testing.assert_array_equal(fast.controls, full.controls)
+    assert fast.cost_history == full.cost_history
+    assert fast.info["step_calls"] < full.info["step_calls"]

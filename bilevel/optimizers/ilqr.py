@@ -752,11 +752,15 @@ def closed_loop_rollout(
     alpha: float,
     lower: np.ndarray,
     upper: np.ndarray,
+    reject_above: float = math.inf,
 ) -> Trial:
     """Rollout ``u_t = clip(u_bar_t + alpha k_t + K_t (x_t - x_bar_t))``, ``x_{t+1} = step``.
 
     Calls only ``dynamics.step``. A :class:`~bilevel.errors.BilevelError` from ``step``, a
     non-finite state or a non-finite cost gives a failed :class:`Trial` (never raises them).
+    For a cost whose values are all >= 0, the partial cost only grows along the rollout: once
+    it exceeds ``reject_above`` the trial cannot be accepted, and it stops there with cost
+    ``inf`` and no failure (an early rejection, not a failed solve).
     """
     T, nu = us.shape
     xs_new = np.empty_like(xs)
@@ -767,6 +771,8 @@ def closed_loop_rollout(
         u = np.clip(us[t] + alpha * k[t] + K[t] @ (x - xs[t]), lower, upper)
         us_new[t] = u
         J += cost.stage(x, u, t)
+        if J > reject_above:
+            return Trial(alpha, None, None, math.inf, None, t)
         try:
             x = _checked_step(dynamics, x, u, t)
         except InvalidInputError as exc:
@@ -965,7 +971,15 @@ def _run_stage(
         trials = failed = 0
         for alpha in alphas:
             trials += 1
-            trial = closed_loop_rollout(model, cost, x0, xs, us, bp.k, bp.K, alpha, lower, upper)
+            expected = bp.expected_decrease(alpha)
+            bound = math.inf
+            if getattr(cost, "nonnegative", False):
+                # acceptance needs cost < J and, when a decrease is expected, the Armijo
+                # margin; the small slack keeps the early rejection conservative
+                bound = (J - opts.line_search_armijo * expected if expected > 0 else J)
+                bound += 1e-9 * max(1.0, abs(J))
+            trial = closed_loop_rollout(model, cost, x0, xs, us, bp.k, bp.K, alpha, lower,
+                                        upper, reject_above=bound)
             if trial.failure is not None:
                 failed += 1
                 if len(run.failures) < 20:
@@ -974,7 +988,6 @@ def _run_stage(
                         f"{trial.failure}"
                     )
                 continue
-            expected = bp.expected_decrease(alpha)
             actual = J - trial.cost
             if not (actual > 0 and (expected <= 0 or actual >= opts.line_search_armijo * expected)):
                 continue
