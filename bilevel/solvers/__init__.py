@@ -21,7 +21,7 @@ import numpy as np
 from bilevel.cone_program import ConeProgram
 from bilevel.errors import SolverNotFound
 from bilevel.registry import Registry
-from bilevel.sensitivity import refine
+from bilevel.sensitivity import kkt_residual, refine
 from bilevel.solution import Solution, Status
 
 __all__ = [
@@ -150,8 +150,6 @@ def finish(
         if polish:
             x, s, z, residual, steps = refine(program, x, s, z)
         else:
-            from bilevel.sensitivity import kkt_residual
-
             residual = kkt_residual(program, x, s, z)
         if residual <= kkt_tolerance:
             status = Status.SOLVED
