@@ -20,27 +20,83 @@ from __future__ import annotations
 
 import numpy as np
 
+from bilevel.errors import InvalidInputError
+
 GOAL_TOLERANCE_DEG = 0.5
 ZERO_FORCE_N = 1e-3
 SEPARATED, STICKING, SLIDING = 0, 1, 2
 
 
-def pusher_centres(states: np.ndarray, n_points: int) -> np.ndarray:
-    """(T+1, 2) mean position of the pusher points."""
-    pts = states[:, 1 : 1 + 2 * n_points].reshape(len(states), n_points, 2)
-    return pts.mean(axis=1)
+def cumulative_travel(path: np.ndarray) -> np.ndarray:
+    """Cumulative path length along a polyline.
 
+    Parameters
+    ----------
+    path : ndarray, shape (K, d)
+        Positions at K instants (K >= 1), e.g. the pusher centre in m.
 
-def cumulative_travel(states: np.ndarray, n_points: int) -> np.ndarray:
-    """(T+1,) path length of the pusher centre up to each step [m]."""
-    steps = np.linalg.norm(np.diff(pusher_centres(states, n_points), axis=0), axis=1)
+    Returns
+    -------
+    ndarray, shape (K,)
+        ``out[k] = sum_{j < k} |path[j+1] - path[j]|``; ``out[0] = 0``.
+
+    Raises
+    ------
+    InvalidInputError
+        If ``path`` is not a finite 2-D array with at least one row.
+    """
+    p = np.asarray(path, dtype=np.float64)
+    if p.ndim != 2 or p.shape[0] < 1:
+        raise InvalidInputError("path", f"must have shape (K, d) with K >= 1, got {p.shape}")
+    if not np.all(np.isfinite(p)):
+        raise InvalidInputError("path", "contains NaN or infinite values")
+    steps = np.linalg.norm(np.diff(p, axis=0), axis=1)
     return np.concatenate([[0.0], np.cumsum(steps)])
 
 
-def goal_reached_step(yaw: np.ndarray, goal: float, tol_deg: float = GOAL_TOLERANCE_DEG) -> int:
-    """First index with ``|yaw - goal| < tol`` (radians in, degrees tolerance), -1 if never."""
-    hit = np.flatnonzero(np.abs(yaw - goal) < np.radians(tol_deg))
+def goal_reached_step(yaw_rad: np.ndarray, goal_deg: float,
+                      tol_deg: float = GOAL_TOLERANCE_DEG) -> int:
+    """First state index at which the yaw is within ``tol_deg`` of the goal.
+
+    Parameters
+    ----------
+    yaw_rad : ndarray, shape (K,)
+        Box yaw at every state, in radians.
+    goal_deg : float
+        Goal yaw in degrees.
+    tol_deg : float, optional
+        Strict tolerance: reached when ``|yaw - goal| < tol_deg`` (degrees).
+
+    Returns
+    -------
+    int
+        The first index ``k`` that satisfies the tolerance, or ``-1`` if none does. The
+        goal is "first reached" there even if the yaw leaves the band afterwards.
+    """
+    err = np.abs(np.degrees(np.asarray(yaw_rad, dtype=np.float64)) - float(goal_deg))
+    hit = np.flatnonzero(err < tol_deg)
     return int(hit[0]) if hit.size else -1
+
+
+def pusher_centre(states: np.ndarray, n_points: int) -> np.ndarray:
+    """Pusher centre (mean of the N points) at every state.
+
+    Parameters
+    ----------
+    states : ndarray, shape (K, nx)
+        ``[theta, x_1, y_1, ..., x_N, y_N, (velocities...)]`` per row.
+    n_points : int
+        Number of pusher points N.
+
+    Returns
+    -------
+    ndarray, shape (K, 2)
+    """
+    s = np.asarray(states, dtype=np.float64)
+    if s.ndim != 2 or s.shape[1] < 1 + 2 * n_points:
+        raise InvalidInputError("states", f"shape {s.shape} holds fewer than 1 + 2N = "
+                                f"{1 + 2 * n_points} columns")
+    return s[:, 1 : 1 + 2 * n_points].reshape(len(s), n_points, 2).mean(axis=1)
 
 
 def contact_modes(forces: np.ndarray, mu: float) -> np.ndarray:
@@ -62,7 +118,7 @@ def run_metrics(
 ) -> dict[str, float | int]:
     """The metric row of one run (see the module docstring). ``goal`` in radians."""
     yaw = states[:, 0]
-    reached = goal_reached_step(yaw, goal)
+    reached = goal_reached_step(yaw, np.degrees(goal))
     horizon = len(controls)
     before = reached if reached >= 0 else horizon
     total_normal = forces[..., 0].sum(axis=1)
@@ -71,7 +127,7 @@ def run_metrics(
         "final_error_deg": float(np.degrees(yaw[-1] - goal)),
         "control_effort": float(np.sum(controls * controls)),
         "weighted_control_effort": float(control_weight * np.sum(controls * controls)),
-        "travel_distance": float(cumulative_travel(states, n_points)[-1]),
+        "travel_distance": float(cumulative_travel(pusher_centre(states, n_points))[-1]),
         "goal_reached_step": reached,
         "zero_force_steps": int(np.sum(total_normal[:before] < ZERO_FORCE_N)),
         "mode_switches": int(np.sum(modes[1:] != modes[:-1])),

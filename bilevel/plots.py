@@ -62,6 +62,7 @@ import numpy as np
 
 from bilevel.errors import InvalidInputError
 from bilevel.io import atomic_open
+from bilevel.metrics import GOAL_TOLERANCE_DEG, cumulative_travel, goal_reached_step, pusher_centre
 
 if TYPE_CHECKING:  # pragma: no cover - typing only
     from matplotlib.axes import Axes
@@ -81,7 +82,6 @@ __all__ = [
 ]
 
 #: A goal counts as reached once ``|yaw - goal| < GOAL_TOLERANCE_DEG`` (degrees).
-GOAL_TOLERANCE_DEG = 0.5
 
 #: Study-level figures written by :func:`plot_study` (``force_distribution.png`` only when
 #: a model with >= 2 points is present); per-run ``snapshots_<id>.png/.gif`` come on top.
@@ -107,76 +107,6 @@ _RUN_ARRAYS = ("states", "controls", "contact_forces")
 # ----------------------------------------------------------------------------- numeric helpers
 
 
-def cumulative_travel(path: np.ndarray) -> np.ndarray:
-    """Cumulative path length along a polyline.
-
-    Parameters
-    ----------
-    path : ndarray, shape (K, d)
-        Positions at K instants (K >= 1), e.g. the pusher centre in m.
-
-    Returns
-    -------
-    ndarray, shape (K,)
-        ``out[k] = sum_{j < k} |path[j+1] - path[j]|``; ``out[0] = 0``.
-
-    Raises
-    ------
-    InvalidInputError
-        If ``path`` is not a finite 2-D array with at least one row.
-    """
-    p = np.asarray(path, dtype=np.float64)
-    if p.ndim != 2 or p.shape[0] < 1:
-        raise InvalidInputError("path", f"must have shape (K, d) with K >= 1, got {p.shape}")
-    if not np.all(np.isfinite(p)):
-        raise InvalidInputError("path", "contains NaN or infinite values")
-    steps = np.linalg.norm(np.diff(p, axis=0), axis=1)
-    return np.concatenate([[0.0], np.cumsum(steps)])
-
-
-def goal_reached_step(yaw_rad: np.ndarray, goal_deg: float,
-                      tol_deg: float = GOAL_TOLERANCE_DEG) -> int:
-    """First state index at which the yaw is within ``tol_deg`` of the goal.
-
-    Parameters
-    ----------
-    yaw_rad : ndarray, shape (K,)
-        Box yaw at every state, in radians.
-    goal_deg : float
-        Goal yaw in degrees.
-    tol_deg : float, optional
-        Strict tolerance: reached when ``|yaw - goal| < tol_deg`` (degrees).
-
-    Returns
-    -------
-    int
-        The first index ``k`` that satisfies the tolerance, or ``-1`` if none does. The
-        goal is "first reached" there even if the yaw leaves the band afterwards.
-    """
-    err = np.abs(np.degrees(np.asarray(yaw_rad, dtype=np.float64)) - float(goal_deg))
-    hit = np.flatnonzero(err < tol_deg)
-    return int(hit[0]) if hit.size else -1
-
-
-def pusher_centre(states: np.ndarray, n_points: int) -> np.ndarray:
-    """Pusher centre (mean of the N points) at every state.
-
-    Parameters
-    ----------
-    states : ndarray, shape (K, nx)
-        ``[theta, x_1, y_1, ..., x_N, y_N, (velocities...)]`` per row.
-    n_points : int
-        Number of pusher points N.
-
-    Returns
-    -------
-    ndarray, shape (K, 2)
-    """
-    s = np.asarray(states, dtype=np.float64)
-    if s.ndim != 2 or s.shape[1] < 1 + 2 * n_points:
-        raise InvalidInputError("states", f"shape {s.shape} holds fewer than 1 + 2N = "
-                                f"{1 + 2 * n_points} columns")
-    return s[:, 1 : 1 + 2 * n_points].reshape(len(s), n_points, 2).mean(axis=1)
 
 
 # ----------------------------------------------------------------------------- loaded data

@@ -35,7 +35,12 @@ from bilevel.errors import InvalidInputError, SolverNotFound
 from bilevel.solution import Status
 
 from . import RawSolution
-from .polyhedral import brief_error, dual_infeasibility_direction, polyhedral_form, to_qp
+from .polyhedral import (
+    dual_infeasibility_direction,
+    polyhedral_form,
+    probe_settings,
+    to_qp,
+)
 
 _STATUS = {
     cp.OPTIMAL: Status.SOLVED,
@@ -90,20 +95,8 @@ class CvxpyBackend:
     def _check_settings(self, given: dict[str, Any]) -> None:
         x = cp.Variable(1)
         probe = cp.Problem(cp.Minimize(cp.sum_squares(x)), [x <= 1])
-        defaults = _DEFAULTS.get(self.solver or "", {})
-        try:
-            self._run(probe, self._settings)
-            return
-        except Exception as exc:  # noqa: BLE001 - any rejection: find the setting below
-            error = exc
-        for key, value in given.items():
-            try:
-                self._run(probe, {**defaults, key: value})
-            except Exception as exc:  # noqa: BLE001
-                raise InvalidInputError(
-                    f"solver.settings.{key}", f"rejected by {self.name}: {brief_error(exc)}"
-                ) from None
-        raise InvalidInputError("solver.settings", f"rejected by {self.name}: {brief_error(error)}")
+        probe_settings(lambda s: self._run(probe, s), self._settings, given,
+                       _DEFAULTS.get(self.solver or "", {}), self.name)
 
     def _run(self, problem: cp.Problem, settings: dict[str, Any]) -> None:
         with warnings.catch_warnings():

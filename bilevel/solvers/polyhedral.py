@@ -27,15 +27,17 @@ The row matrices depend only on the cone tuple and are cached (:func:`polyhedral
 
 from __future__ import annotations
 
+from collections.abc import Callable
 from dataclasses import dataclass
 from functools import lru_cache
+from typing import Any
 
 import numpy as np
 import scipy.sparse as sp
 
 from bilevel.cone_algebra import min_eigenvalue
 from bilevel.cone_program import Cone, ConeProgram
-from bilevel.errors import InvalidProgramError
+from bilevel.errors import InvalidInputError, InvalidProgramError
 
 __all__ = [
     "CONIC_BACKENDS_HINT",
@@ -43,6 +45,7 @@ __all__ = [
     "PolyhedralForm",
     "QPData",
     "brief_error",
+    "probe_settings",
     "dual_infeasibility_direction",
     "polyhedral_form",
     "to_qp",
@@ -232,3 +235,30 @@ def brief_error(exc: BaseException) -> str:
     every overload of a function otherwise)."""
     lines = str(exc).strip().splitlines()
     return f"{type(exc).__name__}: {lines[0][:300] if lines else ''}"
+
+
+def probe_settings(
+    run: Callable[[dict[str, Any]], Any],
+    settings: dict[str, Any],
+    given: dict[str, Any],
+    defaults: dict[str, Any],
+    name: str,
+) -> None:
+    """Check a backend's settings on a tiny problem: ``run(settings)`` must not raise.
+
+    If the full ``settings`` are rejected, each user-given key is tried alone on top of the
+    backend's ``defaults`` to name the culprit in the error.
+    """
+    try:
+        run(settings)
+        return
+    except Exception as exc:  # noqa: BLE001 - any rejection: find the setting below
+        error = exc
+    for key, value in given.items():
+        try:
+            run({**defaults, key: value})
+        except Exception as exc:  # noqa: BLE001
+            raise InvalidInputError(
+                f"solver.settings.{key}", f"rejected by {name}: {brief_error(exc)}"
+            ) from None
+    raise InvalidInputError("solver.settings", f"rejected by {name}: {brief_error(error)}")

@@ -37,7 +37,14 @@ from bilevel.errors import InvalidInputError, SolverNotFound
 from bilevel.solution import Status
 
 from . import RawSolution
-from .polyhedral import QPData, brief_error, dual_infeasibility_direction, polyhedral_form, to_qp
+from .polyhedral import (
+    QPData,
+    brief_error,
+    dual_infeasibility_direction,
+    polyhedral_form,
+    probe_settings,
+    to_qp,
+)
 
 #: Settings added for each sub-solver (user settings override them).
 _DEFAULTS: dict[str, dict[str, Any]] = {
@@ -149,20 +156,8 @@ class QpsolversBackend:
             )
         probe = QPData(P=np.eye(1), q=np.zeros(1), A_eq=None, b_eq=None,
                        G=np.ones((1, 1)), h=np.ones(1))
-        try:
-            self._call(probe, self._settings)
-            return
-        except Exception as exc:  # noqa: BLE001 - any rejection: find the setting below
-            error = exc
-        defaults = _DEFAULTS.get(self.solver, {})
-        for key, value in given.items():
-            try:
-                self._call(probe, {**defaults, key: value})
-            except Exception as exc:  # noqa: BLE001
-                raise InvalidInputError(
-                    f"solver.settings.{key}", f"rejected by {self.name}: {brief_error(exc)}"
-                ) from None
-        raise InvalidInputError("solver.settings", f"rejected by {self.name}: {brief_error(error)}")
+        probe_settings(lambda s: self._call(probe, s), self._settings, given,
+                       _DEFAULTS.get(self.solver, {}), self.name)
 
     def _call(self, qp: QPData, settings: dict[str, Any]) -> Any:
         P, A_eq, G = qp.P, qp.A_eq, qp.G

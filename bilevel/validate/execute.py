@@ -370,17 +370,20 @@ def execute_plan(
         rec_f[i] = contact_force_on_box(m, d)[:2]
 
     record(0)
-    r = 1
-    step = 0
+    counter = {"step": 0, "row": 1}
+
+    def advance() -> None:  # one physics step, recorded every `stride` steps
+        mujoco.mj_step(m, d)
+        counter["step"] += 1
+        if counter["step"] % stride == 0:
+            record(counter["row"])
+            counter["row"] += 1
+
     for t in range(T):
         d.qfrc_applied[1:3] = noise[t]
         for j in range(n_sub):
             d.ctrl[:] = cmds[t * n_sub + j]
-            mujoco.mj_step(m, d)
-            step += 1
-            if step % stride == 0:
-                record(r)
-                r += 1
+            advance()
         if not np.all(np.isfinite(d.qpos)):
             raise FloatingPointError(f"simulation of {plan.run_id} diverged at step {t}")
     horizon_yaw = float(d.qpos[0])
@@ -394,11 +397,7 @@ def execute_plan(
     else:
         d.ctrl[:] = cmds[-1]
     for _ in range(n_settle):
-        mujoco.mj_step(m, d)
-        step += 1
-        if step % stride == 0:
-            record(r)
-            r += 1
+        advance()
     if not np.all(np.isfinite(d.qpos)):
         raise FloatingPointError(f"simulation of {plan.run_id} diverged while settling")
     cal = scene.calibration
@@ -423,6 +422,7 @@ def execute_plan(
         "kv": scene.kv,
         "max_noise": float(np.max(np.abs(noise))) if noise.size else 0.0,
     }
+    r = counter["row"]
     return Execution(time=rec_t[:r], yaw=rec_yaw[:r], pusher=rec_p[:r], force=rec_f[:r],
                      final_yaw=float(d.qpos[0]), horizon_yaw=horizon_yaw, params=params)
 

@@ -40,6 +40,7 @@ import numpy as np
 
 from bilevel.errors import InvalidInputError
 from bilevel.executors import require
+from bilevel.tasks.box_rotation import BoxParameters
 
 __all__ = [
     "PAD_KINDS",
@@ -198,8 +199,9 @@ class BoxSpec:
 
     @property
     def friction_torque(self) -> float:
-        """:math:`\\tau_{\\max} = \\mu_s m g a / \\sqrt 2` (N m)."""
-        return self.mu_surface * self.mass * self.gravity * self.side / math.sqrt(2.0)
+        """:math:`\\tau_{\\max} = \\mu_s m g a / \\sqrt 2` (N m), as the planner computes it."""
+        return BoxParameters(box_side=self.side, box_mass=self.mass, mu_surface=self.mu_surface,
+                             gravity=self.gravity).friction_torque_limit
 
 
 @dataclass(frozen=True)
