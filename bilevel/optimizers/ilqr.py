@@ -393,8 +393,9 @@ def rollout(dynamics, x0: np.ndarray, us: np.ndarray) -> np.ndarray:
     T = us.shape[0]
     xs = np.empty((T + 1, x0.size))
     xs[0] = x0
+    step = _stepper(dynamics)
     for t in range(T):
-        xs[t + 1] = _checked_step(dynamics, xs[t], us[t], t)
+        xs[t + 1] = _checked_step(step, xs[t], us[t], t)
         if not np.all(np.isfinite(xs[t + 1])):
             raise SolverError("nonfinite", f"step returned a non-finite state at t={t}")
     return xs
@@ -408,14 +409,19 @@ def _takes_time(fn) -> bool:
         return False
 
 
-def _checked_step(dynamics, x, u, t: int | None = None) -> np.ndarray:
-    if t is not None and getattr(dynamics, "takes_time", None) is None:
-        x_next = dynamics.step(x, u, t=t) if _takes_time(dynamics.step) else dynamics.step(x, u)
-    elif t is not None and dynamics.takes_time:
-        x_next = dynamics.step(x, u, t=t)
-    else:
-        x_next = dynamics.step(x, u)
-    x_next = np.asarray(x_next, dtype=float)
+def _stepper(dynamics) -> Callable[[np.ndarray, np.ndarray, int], Any]:
+    """``step(x, u, t)`` for ``dynamics``: the time index is passed only to a ``step`` that
+    takes ``t``; decided once per rollout, not per step."""
+    takes = getattr(dynamics, "takes_time", None)
+    if takes is None:
+        takes = _takes_time(dynamics.step)
+    if takes:
+        return lambda x, u, t: dynamics.step(x, u, t=t)
+    return lambda x, u, t: dynamics.step(x, u)
+
+
+def _checked_step(step, x, u, t: int) -> np.ndarray:
+    x_next = np.asarray(step(x, u, t), dtype=float)
     if x_next.shape != x.shape:
         raise InvalidInputError(
             "dynamics", f"step returned shape {x_next.shape}, expected {x.shape}"
@@ -767,6 +773,7 @@ def closed_loop_rollout(
     us_new = np.empty_like(us)
     xs_new[0] = x = x0
     J = 0.0
+    step = _stepper(dynamics)
     for t in range(T):
         u = np.clip(us[t] + alpha * k[t] + K[t] @ (x - xs[t]), lower, upper)
         us_new[t] = u
@@ -774,7 +781,7 @@ def closed_loop_rollout(
         if J > reject_above:
             return Trial(alpha, None, None, math.inf, None, t)
         try:
-            x = _checked_step(dynamics, x, u, t)
+            x = _checked_step(step, x, u, t)
         except InvalidInputError as exc:
             if exc.field == "dynamics":
                 raise
@@ -1045,9 +1052,10 @@ def _replay(exact: _Counted, dynamics, x0: np.ndarray, us: np.ndarray):
     xs = np.empty((T + 1, x0.size))
     xs[0] = x0
     fs = []
+    step = _stepper(exact)
     try:
         for t in range(T):
-            xs[t + 1] = _checked_step(exact, xs[t], us[t], t)
+            xs[t + 1] = _checked_step(step, xs[t], us[t], t)
             if not np.all(np.isfinite(xs[t + 1])):
                 raise SolverError("nonfinite", f"step returned a non-finite state at t={t}")
             if get_forces is not None:
