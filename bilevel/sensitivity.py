@@ -64,6 +64,7 @@ from bilevel.solution import Solution
 
 __all__ = [
     "KKTSystem",
+    "SparseDirections",
     "SolutionAdjoint",
     "SolutionDerivative",
     "central_point",
@@ -202,13 +203,19 @@ class KKTSystem:
 
     def jacobian(
         self,
-        dP: np.ndarray | None = None,
+        dP: np.ndarray | SparseDirections | None = None,
         dq: np.ndarray | None = None,
         dA: np.ndarray | None = None,
         db: np.ndarray | None = None,
     ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-        """``(dx, dz, ds)``, each (., p), along p data directions (omitted ones are zero)."""
+        """``(dx, dz, ds)``, each (., p), along p data directions (omitted ones are zero).
+
+        The directions are dense arrays ``dP`` (n, n, p), ``dq`` (n, p), ``dA`` (m, n, p),
+        ``db`` (m, p), or one :class:`SparseDirections` passed as the first argument.
+        """
         n, m = self.program.n, self.program.m
+        if isinstance(dP, SparseDirections):
+            return self.solve_reduced(*dP.contract(self.x, self.z, n, m))
         p = _num_directions(dP, dq, dA, db)
         rhs_x = np.zeros((n, p))
         rhs_b = np.zeros((m, p))
@@ -269,6 +276,72 @@ def _check(arr: np.ndarray, shape: tuple[int, ...], name: str) -> np.ndarray:
     if not np.all(np.isfinite(arr)):
         raise InvalidInputError(name, "contains non-finite entries")
     return arr
+
+
+class SparseDirections:
+    r"""Data derivatives along ``p`` directions in coordinate (COO) form.
+
+    Entry ``e`` of ``dA = (rows, cols, dirs, vals)`` says
+    :math:`\partial A_{r_e c_e} / \partial \theta_{k_e} = v_e` (duplicates add up), and the
+    same for ``dP``, which lists the full symmetric perturbation (both triangles). ``dq``
+    (n, p) and ``db`` (m, p) are dense. Tasks emit their data derivatives this way: a step's
+    ``dA`` with respect to the state touches a few entries per row, where the dense
+    (m, n, p) tensor of :meth:`KKTSystem.jacobian` grows with the cube of the size.
+
+    The contraction with a point ``(x, z)`` gives the right-hand sides of the KKT
+    derivative, ``rhs_x = -dP x - dq - dA' z`` (n, p) and ``rhs_b = db - dA x`` (m, p).
+    """
+
+    __slots__ = ("p", "dP", "dq", "dA", "db")
+
+    def __init__(
+        self,
+        p: int,
+        dP: tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray] | None = None,
+        dq: np.ndarray | None = None,
+        dA: tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray] | None = None,
+        db: np.ndarray | None = None,
+    ):
+        self.p = int(p)
+        self.dP = dP
+        self.dq = dq
+        self.dA = dA
+        self.db = db
+
+    @classmethod
+    def from_dense(
+        cls,
+        dP: np.ndarray | None = None,
+        dq: np.ndarray | None = None,
+        dA: np.ndarray | None = None,
+        db: np.ndarray | None = None,
+    ) -> SparseDirections:
+        """The nonzeros of dense ``dP`` (n, n, p) and ``dA`` (m, n, p)."""
+        p = _num_directions(dP, dq, dA, db)
+
+        def coo(t: np.ndarray | None):
+            if t is None:
+                return None
+            idx = np.nonzero(t)
+            return idx[0], idx[1], idx[2], t[idx]
+
+        return cls(p, coo(dP), dq, coo(dA), db)
+
+    def contract(
+        self, x: np.ndarray, z: np.ndarray, n: int, m: int
+    ) -> tuple[np.ndarray, np.ndarray]:
+        """``(rhs_x, rhs_b)`` at the point ``(x, z)`` (see the class docstring)."""
+        p = self.p
+        rhs_x = np.zeros((n, p)) if self.dq is None else -np.asarray(self.dq, dtype=float)
+        rhs_b = np.zeros((m, p)) if self.db is None else np.array(self.db, dtype=float)
+        if self.dP is not None:
+            r, c, k, v = self.dP
+            np.add.at(rhs_x, (r, k), -v * x[c])
+        if self.dA is not None:
+            r, c, k, v = self.dA
+            np.add.at(rhs_x, (c, k), -v * z[r])
+            np.add.at(rhs_b, (r, k), -v * x[c])
+        return rhs_x, rhs_b
 
 
 @dataclass

@@ -173,3 +173,27 @@ def test_bad_directions_are_rejected():
         solution_derivative(program, sol, dq=np.ones((program.n, 2)), db=np.ones((program.m, 3)))
     with pytest.raises(ValueError, match="kappa"):
         solution_derivative(program, sol, dq=np.ones((program.n, 1)), kappa=-1.0)
+
+
+@pytest.mark.parametrize("seed", SEEDS[:4])
+def test_sparse_directions_give_the_dense_jacobian(seed):
+    """COO data derivatives (how tasks emit them) contract to the dense directions' result."""
+    kp = random_program(seed)
+    program = kp.program
+    sol = bilevel.solve(program)
+    dP, dq, dA, db = directions(program, seed)
+    rng = np.random.default_rng(seed)
+    dA[rng.random(dA.shape) < 0.7] = 0.0  # sparse, like a task's
+    system = KKTSystem(program, sol.x, sol.s, sol.z)
+    dense = system.jacobian(dP, dq, dA, db)
+    coo = system.jacobian(bilevel.SparseDirections.from_dense(dP, dq, dA, db))
+    for got, want in zip(coo, dense):
+        np.testing.assert_allclose(got, want, rtol=1e-12, atol=1e-12)
+    # duplicates add up: dA split into two halves listed separately
+    r, c, k, v = bilevel.SparseDirections.from_dense(dA=dA).dA
+    split = (np.concatenate([r, r]), np.concatenate([c, c]), np.concatenate([k, k]),
+             np.concatenate([0.25 * v, 0.75 * v]))
+    twice = system.jacobian(bilevel.SparseDirections(dq.shape[1], dA=split))
+    once = system.jacobian(dA=dA)
+    for got, want in zip(twice, once):
+        np.testing.assert_allclose(got, want, rtol=1e-12, atol=1e-12)
