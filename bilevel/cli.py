@@ -90,7 +90,7 @@ def _cmd_run(args: argparse.Namespace) -> int:
 
     cfg = _load_config(args.config, args.set)
     out = Path(args.out) if args.out else None
-    n_runs = len(cfg.study.goals_deg) * len(cfg.study.contact_models)
+    n_runs = len(cfg.study.goals) * len(cfg.study.contact_models)
     workers = args.workers or min(n_runs, os.cpu_count() or 1)
     if args.executor == "local" and workers == 1:
         executor = None  # in this process, with per-iteration progress
@@ -149,7 +149,6 @@ def _cmd_plot(args: argparse.Namespace) -> int:
 
 def _cmd_check_gradients(args: argparse.Namespace) -> int:
     from bilevel.dynamics import make_dynamics
-    from bilevel.study import initial_controls
 
     cfg = _load_config(args.config, args.set)
     rng = np.random.default_rng(cfg.study.seed)
@@ -160,7 +159,7 @@ def _cmd_check_gradients(args: argparse.Namespace) -> int:
         dyn = make_dynamics(data)
         horizon = min(cfg.task.horizon, args.steps)
         # the initial guess plus a seeded perturbation, so that the box turns and slides
-        us = initial_controls(dyn, horizon, cfg.optimizer.initial_force)
+        us = dyn.task.initial_controls(horizon, cfg.optimizer.initial_force)
         us = us + rng.uniform(-1, 1, us.shape) * np.tile([20.0, 5.0], dyn.n_points) + np.tile(
             [15.0, 0.0], dyn.n_points) * np.linspace(0, 2, dyn.n_points).repeat(2)
         print(f"{model} (N = {dyn.n_points}), kappa = {args.kappa:g}: max |A - A_fd|, "

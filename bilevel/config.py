@@ -18,9 +18,10 @@ from collections.abc import Mapping
 from pathlib import Path
 from typing import Any, Literal
 
-from pydantic import BaseModel, ConfigDict, Field, ValidationError, field_validator
+from pydantic import BaseModel, ConfigDict, Field, ValidationError, create_model, field_validator
 
-from bilevel.errors import ConfigError
+from bilevel.errors import ConfigError, InvalidInputError
+from bilevel.tasks.base import CostTable, TaskTable
 
 if sys.version_info >= (3, 11):
     import tomllib
@@ -36,7 +37,9 @@ class _Table(BaseModel):
 
 class StudyTable(_Table):
     name: str = "box_rotation"
-    goals_deg: list[float] = Field(default_factory=lambda: [10.0, 20.0, 30.0, 40.0])
+    # goals in the task's form (box_rotation: goal yaw [deg]); default: the task's defaults
+    goals: list[Any] | None = None
+    goals_deg: list[float] | None = None  # box_rotation's spelling of goals [deg]
     contact_models: list[str] = Field(default_factory=lambda: ["point", "fdlc"])
     # optional sweep over contact_model.n_points for models that take it (fdlc)
     n_points: list[int] | None = None
@@ -49,36 +52,12 @@ class StudyTable(_Table):
             raise ValueError("must be a non-empty list of integers >= 1")
         return v
 
-    @field_validator("goals_deg")
-    @classmethod
-    def _goals(cls, v: list[float]) -> list[float]:
-        if not v:
-            raise ValueError("needs at least one goal")
-        for g in v:
-            if not (-180.0 < g < 180.0):
-                raise ValueError(f"goal {g} deg is outside (-180, 180)")
-        return v
-
     @field_validator("contact_models")
     @classmethod
     def _models(cls, v: list[str]) -> list[str]:
         if not v:
             raise ValueError("needs at least one contact model")
         return v
-
-
-class TaskTable(_Table):
-    mode: Literal["quasi_dynamic", "dynamic"] = "quasi_dynamic"
-    box_side: float = Field(0.02, gt=0)  # paper: a = 0.02 m
-    box_mass: float = Field(1.0, gt=0)  # paper: m = 1 kg
-    mu_surface: float = Field(1.0, ge=0)  # paper: mu_s = 1.0 (object-surface, at the corners)
-    mu_pusher: float = Field(0.5, ge=0)  # paper: mu_p = 0.5 (pusher-object)
-    time_step: float = Field(0.05, gt=0)  # paper: h = 0.05 s
-    horizon: int = Field(26, ge=1)  # paper: T = 26
-    gravity: float = Field(9.81, gt=0)
-    pusher_mass: float = Field(10.0, gt=0)  # not in the paper; total, split over the points
-    pusher_radius: float = Field(0.001, ge=0)  # not in the paper
-    friction_smoothing: float = Field(0.0, ge=0)  # corner speed [m/s] added in the corner cone
 
 
 class ContactModelTable(BaseModel):
@@ -135,17 +114,10 @@ class OptimizerTable(BaseModel):
         return dict(self.model_extra or {})
 
 
-class CostTable(_Table):
-    state_yaw_weight: float = Field(1.0, ge=0)  # paper: Q = diag(1, 0.1, ...)
-    state_pusher_weight: float = Field(0.1, ge=0)
-    terminal_yaw_weight: float = Field(1e4, ge=0)  # not in the paper
-    terminal_pusher_weight: float = Field(1.0, ge=0)
-    control_weight: float = Field(1e-4, ge=0)  # paper's R cannot be used as printed
-    sdf_weight: float = Field(1e5, ge=0)  # not in the paper
-    yaw_reference: bool = False
-
-
 class Config(_Table):
+    """A resolved configuration; ``task`` and ``cost`` hold the configured task's own
+    tables (:func:`resolve` validates them with the task's schemas)."""
+
     study: StudyTable = Field(default_factory=StudyTable)
     task: TaskTable = Field(default_factory=TaskTable)
     contact_model: ContactModelTable = Field(default_factory=ContactModelTable)
@@ -161,12 +133,28 @@ class Config(_Table):
 TABLES = tuple(Config.model_fields)
 
 
-def _error_from_pydantic(exc: ValidationError) -> ConfigError:
+_CONFIG_MODELS: dict[type, type[Config]] = {}
+
+
+def config_model(task_cls: Any) -> type[Config]:
+    """The :class:`Config` schema of one task: its ``[task]`` and ``[cost]`` tables."""
+    model = _CONFIG_MODELS.get(task_cls)
+    if model is None:
+        model = create_model(
+            f"Config_{task_cls.name}", __base__=Config,
+            task=(task_cls.Table, Field(default_factory=task_cls.Table)),
+            cost=(task_cls.CostTable, Field(default_factory=task_cls.CostTable)),
+        )
+        _CONFIG_MODELS[task_cls] = model
+    return model
+
+
+def _error_from_pydantic(exc: ValidationError, root: type[BaseModel]) -> ConfigError:
     err = exc.errors()[0]
     loc = ".".join(str(p) for p in err["loc"])
     if err["type"] == "extra_forbidden":
         table_path = err["loc"][:-1]
-        model: type[BaseModel] = Config
+        model: type[BaseModel] = root
         for part in table_path:
             field = model.model_fields.get(str(part))
             ann = field.annotation if field else None
@@ -202,6 +190,35 @@ def _check_contact_model_params(cfg: Config) -> None:
         )
 
 
+def _task_class(table: Any) -> Any:
+    from bilevel.tasks import get_task_class  # registry: built-ins + entry points
+
+    name = table.get("name", "box_rotation") if isinstance(table, Mapping) else "box_rotation"
+    if not isinstance(name, str):
+        raise ConfigError("task.name", f"must be a string, got {name!r}")
+    try:
+        return get_task_class(name)
+    except LookupError as exc:
+        raise ConfigError("task.name", str(exc)) from None
+
+
+def _resolve_goals(cfg: Config, task_cls: Any) -> None:
+    """``study.goals`` in the task's form (from ``goals``, ``goals_deg`` or the default)."""
+    study = cfg.study
+    if study.goals is not None and study.goals_deg is not None:
+        raise ConfigError("study.goals_deg", "give either study.goals or study.goals_deg")
+    field, raw = "study.goals", study.goals
+    if study.goals_deg is not None:
+        field, raw = "study.goals_deg", study.goals_deg
+    elif raw is None:
+        raw = list(task_cls.default_goals)
+    try:
+        goals = task_cls.parse_goals(raw, field)
+    except InvalidInputError as exc:
+        raise ConfigError(exc.field, str(exc).split(": ", 1)[-1]) from None
+    study.goals, study.goals_deg = goals, None
+
+
 def resolve(config: Mapping[str, Any] | Config | None = None) -> Config:
     """Validate ``config`` (every key optional) and return it with defaults filled in.
 
@@ -220,10 +237,13 @@ def resolve(config: Mapping[str, Any] | Config | None = None) -> Config:
             raise ConfigError(str(table), f"unknown table; allowed tables: {', '.join(TABLES)}")
         if not isinstance(value, Mapping):
             raise ConfigError(str(table), f"must be a table, got {type(value).__name__}")
+    task_cls = _task_class(config.get("task", {}))
+    root = config_model(task_cls)
     try:
-        cfg = Config.model_validate(dict(config))
+        cfg = root.model_validate(dict(config))
     except ValidationError as exc:
-        raise _error_from_pydantic(exc) from None
+        raise _error_from_pydantic(exc, root) from None
+    _resolve_goals(cfg, task_cls)
     _check_contact_model_params(cfg)
     _check_plugin_names(cfg)
     return cfg

@@ -375,8 +375,8 @@ def box_rotation_cost(
     Parameters
     ----------
     dynamics
-        Uses only ``nx``, ``nu``, ``x0``, ``mode`` (optional, ``"dynamic"`` means the second
-        half of x are velocities), ``signed_distance(x) -> (n_points,)`` and
+        Uses only ``nx``, ``nu``, ``x0``, ``layout`` (optional: ``layout.yaw`` is the yaw's
+        index, 0 without a layout), ``signed_distance(x) -> (n_points,)`` and
         ``signed_distance_jacobian(x) -> (n_points, nx)``.
     goal_yaw_rad : float
         Goal yaw (absolute, radians).
@@ -408,14 +408,17 @@ def box_rotation_cost(
         if not isinstance(value, (int, float, np.floating, np.integer)) or isinstance(value, bool) \
                 or not np.isfinite(value) or value < 0:
             raise InvalidInputError(name, f"must be a finite number >= 0, got {value!r}")
+    layout = getattr(dynamics, "layout", None)
+    yaw = 0 if layout is None else int(layout.yaw)
     q = np.full(nx, float(state_pusher_weight))
     qT = np.full(nx, float(terminal_pusher_weight))
-    q[0], qT[0] = float(state_yaw_weight), float(terminal_yaw_weight)
+    q[yaw], qT[yaw] = float(state_yaw_weight), float(terminal_yaw_weight)
     # In 'dynamic' mode x = [q, qdot]: every velocity entry (yaw rate included) keeps the
     # pusher weight set above, which is what np.full gave them.
     x_goal = x0.copy()
-    x_goal[0] = goal
-    x_ref = yaw_ramp_reference(x_goal, x0, int(horizon)) if yaw_reference else None
+    x_goal[yaw] = goal
+    x_ref = (yaw_ramp_reference(x_goal, x0, int(horizon), yaw_index=yaw) if yaw_reference
+             else None)
     quad = QuadraticCost(
         Q=np.diag(q), R=float(control_weight) * np.eye(nu), Q_T=np.diag(qT), x_goal=x_goal,
         x_ref=x_ref,

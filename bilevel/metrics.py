@@ -1,6 +1,7 @@
-r"""Per-run metrics of the box-rotation study (formulation section 5).
+r"""Per-run metrics of the pushing studies (formulation section 5).
 
-For states ``x_0..x_T`` (yaw first, then the pusher points), controls ``u_0..u_{T-1}``
+For states ``x_0..x_T`` (where the yaw and the pusher points are comes from the task's
+:class:`~bilevel.tasks.StateLayout`), controls ``u_0..u_{T-1}``
 and per-point contact forces ``f_t`` (N, 2) (normal, tangential):
 
 - ``control_effort`` :math:`= \sum_t u_t^\top u_t` [N^2] and
@@ -21,6 +22,7 @@ from __future__ import annotations
 import numpy as np
 
 from bilevel.errors import InvalidInputError
+from bilevel.tasks.base import StateLayout
 
 GOAL_TOLERANCE_DEG = 0.5
 ZERO_FORCE_N = 1e-3
@@ -78,25 +80,28 @@ def goal_reached_step(yaw_rad: np.ndarray, goal_deg: float,
     return int(hit[0]) if hit.size else -1
 
 
-def pusher_centre(states: np.ndarray, n_points: int) -> np.ndarray:
+def pusher_centre(states: np.ndarray, n_points: int, start: int = 1) -> np.ndarray:
     """Pusher centre (mean of the N points) at every state.
 
     Parameters
     ----------
     states : ndarray, shape (K, nx)
-        ``[theta, x_1, y_1, ..., x_N, y_N, (velocities...)]`` per row.
+        States whose columns ``start .. start + 2N`` are ``x_1, y_1, ..., x_N, y_N``
+        (the box-rotation layout ``[theta, x_1, y_1, ...]`` has ``start = 1``).
     n_points : int
         Number of pusher points N.
+    start : int
+        Column of ``x_1`` (a task's ``layout.pusher[0]``).
 
     Returns
     -------
     ndarray, shape (K, 2)
     """
     s = np.asarray(states, dtype=np.float64)
-    if s.ndim != 2 or s.shape[1] < 1 + 2 * n_points:
-        raise InvalidInputError("states", f"shape {s.shape} holds fewer than 1 + 2N = "
-                                f"{1 + 2 * n_points} columns")
-    return s[:, 1 : 1 + 2 * n_points].reshape(len(s), n_points, 2).mean(axis=1)
+    if s.ndim != 2 or s.shape[1] < start + 2 * n_points:
+        raise InvalidInputError("states", f"shape {s.shape} holds fewer than {start} + 2N = "
+                                f"{start + 2 * n_points} columns")
+    return s[:, start : start + 2 * n_points].reshape(len(s), n_points, 2).mean(axis=1)
 
 
 def contact_modes(forces: np.ndarray, mu: float) -> np.ndarray:
@@ -112,22 +117,24 @@ def run_metrics(
     forces: np.ndarray,
     *,
     goal: float,
-    n_points: int,
+    layout: StateLayout,
     mu_pusher: float,
     control_weight: float,
 ) -> dict[str, float | int]:
-    """The metric row of one run (see the module docstring). ``goal`` in radians."""
-    yaw = states[:, 0]
+    """The metric row of one run (see the module docstring). ``goal`` is the goal yaw in
+    radians; ``layout`` says where the yaw and the pusher points are in a state."""
+    yaw = layout.yaw_of(states)
     reached = goal_reached_step(yaw, np.degrees(goal))
     horizon = len(controls)
     before = reached if reached >= 0 else horizon
     total_normal = forces[..., 0].sum(axis=1)
     modes = contact_modes(forces, mu_pusher)
+    centre = pusher_centre(states, layout.n_points, layout.pusher[0])
     return {
         "final_error_deg": float(np.degrees(yaw[-1] - goal)),
         "control_effort": float(np.sum(controls * controls)),
         "weighted_control_effort": float(control_weight * np.sum(controls * controls)),
-        "travel_distance": float(cumulative_travel(pusher_centre(states, n_points))[-1]),
+        "travel_distance": float(cumulative_travel(centre)[-1]),
         "goal_reached_step": reached,
         "zero_force_steps": int(np.sum(total_normal[:before] < ZERO_FORCE_N)),
         "mode_switches": int(np.sum(modes[1:] != modes[:-1])),

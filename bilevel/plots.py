@@ -63,6 +63,7 @@ import numpy as np
 from bilevel.errors import InvalidInputError
 from bilevel.io import atomic_open
 from bilevel.metrics import GOAL_TOLERANCE_DEG, cumulative_travel, goal_reached_step, pusher_centre
+from bilevel.tasks.base import StateLayout
 
 if TYPE_CHECKING:  # pragma: no cover - typing only
     from matplotlib.axes import Axes
@@ -149,10 +150,20 @@ class RunData:
     contact_forces: np.ndarray
     row: Mapping[str, Any] = field(default_factory=dict)
     source: str = ""
+    layout: StateLayout | None = None  # from the run's meta; None: box-rotation layout
 
     @property
     def key(self) -> tuple[str, int]:
         return (self.model, self.n_points)
+
+    @property
+    def state_layout(self) -> StateLayout:
+        """Where the yaw and the points are in a state (the task's, stored in the run)."""
+        if self.layout is not None:
+            return self.layout
+        nq = 1 + 2 * self.n_points
+        return StateLayout(nq, self.n_points, (0, 1), (1, nq), 0, None,
+                           self.mode == "dynamic")
 
     @property
     def horizon(self) -> int:
@@ -167,23 +178,22 @@ class RunData:
     @property
     def yaw_deg(self) -> np.ndarray:
         """Box yaw (T+1,) in degrees."""
-        return np.degrees(self.states[:, 0])
+        return np.degrees(self.state_layout.yaw_of(self.states))
 
     @property
     def points(self) -> np.ndarray:
         """Pusher points (T+1, N, 2) in m."""
-        n = self.n_points
-        return self.states[:, 1 : 1 + 2 * n].reshape(-1, n, 2)
+        return self.state_layout.points_of(self.states)
 
     @property
     def travel(self) -> np.ndarray:
         """Cumulative travel (T+1,) of the pusher centre in m."""
-        return cumulative_travel(pusher_centre(self.states, self.n_points))
+        return cumulative_travel(self.points.mean(axis=1))
 
     @property
     def reached_step(self) -> int:
         """First state index with ``|yaw - goal| < GOAL_TOLERANCE_DEG``, or -1."""
-        return goal_reached_step(self.states[:, 0], self.goal_deg)
+        return goal_reached_step(self.state_layout.yaw_of(self.states), self.goal_deg)
 
     @property
     def normal_forces(self) -> np.ndarray:
@@ -322,7 +332,15 @@ def _load_run(root: Path, row: Mapping[str, Any], where: str) -> RunData:
         raise InvalidInputError(f"{src}:controls", f"has shape {controls.shape}, expected "
                                 f"(T, 2N) = (T, {2 * n}) with T >= 1")
     T = controls.shape[0]
-    nx = 2 * (1 + 2 * n) if mode == "dynamic" else 1 + 2 * n
+    layout = None
+    if isinstance(meta.get("layout"), Mapping):
+        try:
+            layout = StateLayout.from_dict(meta["layout"])
+        except (KeyError, TypeError, ValueError) as exc:
+            raise InvalidInputError(f"{src}:meta.layout", f"is not a state layout ({exc})") \
+                from None
+    nx = layout.nx if layout is not None else (
+        2 * (1 + 2 * n) if mode == "dynamic" else 1 + 2 * n)
     if states.shape != (T + 1, nx):
         raise InvalidInputError(f"{src}:states", f"has shape {states.shape}, expected "
                                 f"(T+1, nx) = ({T + 1}, {nx}) for N = {n}, mode {mode!r}")
@@ -334,7 +352,8 @@ def _load_run(root: Path, row: Mapping[str, Any], where: str) -> RunData:
             raise InvalidInputError(f"{src}:{k}", "contains NaN or infinite values")
     return RunData(id=run_id, model=model, n_points=n, goal_deg=goal, mode=mode,
                    time_step=h, box_side=side, pusher_radius=radius, states=states,
-                   controls=controls, contact_forces=forces, row=dict(row), source=src)
+                   controls=controls, contact_forces=forces, row=dict(row), source=src,
+                   layout=layout)
 
 
 def _series_order(key: tuple[str, int]) -> tuple[int, str, int]:
@@ -687,7 +706,7 @@ class _Scene:
                            ec="k", lw=1.2)
         ax.add_patch(self.box)
         (self.axis,) = ax.plot([], [], color="k", lw=0.8)  # box +x axis: shows the yaw
-        self.centres = pusher_centre(run.states, run.n_points) * 1e3
+        self.centres = run.points.mean(axis=1) * 1e3
         (self.trace,) = ax.plot([], [], color=color, lw=0.8, alpha=0.6)
         (self.spring,) = ax.plot([], [], color=color, lw=1.0)
         r = max(run.pusher_radius * 1e3, 0.15)
@@ -702,7 +721,7 @@ class _Scene:
 
     def update(self, k: int) -> None:
         run = self.run
-        theta = float(run.states[k, 0])
+        theta = float(run.state_layout.yaw_of(run.states[k]))
         self.box.set_xy(_box_corners(theta, run.box_side) * 1e3)
         h = run.box_side / 2 * 1e3
         self.axis.set_data([0.0, h * math.cos(theta)], [0.0, h * math.sin(theta)])

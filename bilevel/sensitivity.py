@@ -44,7 +44,11 @@ central path.
 
 from __future__ import annotations
 
+import os
+from collections.abc import Iterator
+from contextlib import contextmanager
 from dataclasses import dataclass
+from typing import Any
 
 import numpy as np
 from scipy.linalg.lapack import dgetrf as _getrf
@@ -76,6 +80,29 @@ __all__ = [
 
 #: Pivot ratio of the LU factor below which the KKT matrix is treated as singular.
 SINGULAR_PIVOT_RATIO = 1e-12
+
+_settings: dict[str, Any] = {
+    "compiled": os.environ.get("BILEVEL_COMPILED", "1").strip() not in ("0", "false", "no"),
+}
+
+
+def compiled_enabled() -> bool:
+    """Whether compiled kernels are used (else the plain numpy code)."""
+    return bool(_settings["compiled"])
+
+
+@contextmanager
+def use_compiled(enabled: bool = True) -> Iterator[None]:
+    """Context manager: compiled kernels on (default) or off (the plain numpy reference).
+
+    The default comes from the environment: ``BILEVEL_COMPILED=0`` turns them off.
+    """
+    previous = _settings["compiled"]
+    _settings["compiled"] = bool(enabled)
+    try:
+        yield
+    finally:
+        _settings["compiled"] = previous
 
 
 def _dense(program: ConeProgram) -> tuple[np.ndarray, np.ndarray]:

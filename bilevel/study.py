@@ -18,7 +18,6 @@ from __future__ import annotations
 import csv
 import io
 import json
-import math
 import platform
 import time
 from collections.abc import Callable, Mapping
@@ -31,19 +30,26 @@ import numpy as np
 
 from bilevel import io as bio
 from bilevel.config import Config, dumps_toml, resolve
-from bilevel.costs import box_rotation_cost
 from bilevel.dynamics import make_dynamics
-from bilevel.metrics import run_metrics
 from bilevel.optimizers import get_optimizer
 from bilevel.optimizers.base import ContinuationStage, OptimizerResult
+from bilevel.tasks import get_task_class
+from bilevel.tasks.box_rotation import BoxRotation
 
-__all__ = ["SUMMARY_FIELDS", "RunSpec", "StudyProgress", "plan_runs", "run_one", "run_study"]
+__all__ = ["SUMMARY_FIELDS", "RunSpec", "StudyProgress", "plan_runs", "run_one", "run_study",
+           "summary_fields"]
 
-SUMMARY_FIELDS = (
-    "id", "model", "n_points", "goal_deg", "final_error_deg", "control_effort",
-    "weighted_control_effort", "travel_distance", "goal_reached_step", "zero_force_steps",
-    "mode_switches", "iterations", "lower_level_solves", "wall_time_s", "converged",
-)
+#: summary columns of every task: the run, then the task's goal and metric columns, then these
+RUN_FIELDS = ("id", "model", "n_points")
+SOLVE_FIELDS = ("iterations", "lower_level_solves", "wall_time_s", "converged")
+
+
+def summary_fields(task_cls: Any) -> tuple[str, ...]:
+    """The summary columns of a study of ``task_cls``."""
+    return RUN_FIELDS + tuple(task_cls.goal_fields) + tuple(task_cls.metric_fields) + SOLVE_FIELDS
+
+
+SUMMARY_FIELDS = summary_fields(BoxRotation)  # the default task's
 
 
 class StudyProgress:
@@ -65,18 +71,19 @@ class StudyProgress:
 
 @dataclass(frozen=True)
 class RunSpec:
-    """One (contact model, goal) run of a study with its resolved config."""
+    """One (contact model, goal) run of a study with its resolved config; ``goal`` is in
+    the task's form (box rotation: goal yaw in degrees)."""
 
     id: str
     model: str
     n_points: int
-    goal_deg: float
+    goal: Any
     config: Config
 
 
-def _run_id(model: str, n_points: int, goal_deg: float) -> str:
+def _run_id(model: str, n_points: int, goal_label: str) -> str:
     suffix = str(n_points) if model != "point" else ""
-    return f"{model}{suffix}_goal{goal_deg:g}"
+    return f"{model}{suffix}_{goal_label}"
 
 
 def plan_runs(config: Config | Mapping[str, Any] | None = None) -> list[RunSpec]:
@@ -85,6 +92,7 @@ def plan_runs(config: Config | Mapping[str, Any] | None = None) -> list[RunSpec]
     from contact_models import get_contact_model_class
 
     cfg = resolve(config)
+    task_cls = get_task_class(cfg.task.name)
     runs = []
     for model in cfg.study.contact_models:
         takes_n = "n_points" in get_contact_model_class(model).parameters
@@ -96,16 +104,10 @@ def plan_runs(config: Config | Mapping[str, Any] | None = None) -> list[RunSpec]
                 data["contact_model"]["n_points"] = count
             run_cfg = resolve(data)
             n_points = make_dynamics(run_cfg).n_points
-            for goal in cfg.study.goals_deg:
-                runs.append(RunSpec(_run_id(model, n_points, goal), model, n_points, goal,
-                                    run_cfg))
+            for goal in cfg.study.goals:
+                runs.append(RunSpec(_run_id(model, n_points, task_cls.goal_id(goal)), model,
+                                    n_points, goal, run_cfg))
     return runs
-
-
-def initial_controls(dynamics: Any, horizon: int, total_force: float) -> np.ndarray:
-    """The paper's initial guess: an equal force along +x on every point, (T, nu)."""
-    per_point = np.tile([total_force / dynamics.n_points, 0.0], dynamics.n_points)
-    return np.tile(per_point, (horizon, 1))
 
 
 def _schedule(cfg: Config) -> list[ContinuationStage]:
@@ -120,10 +122,10 @@ def run_one(
     """Solve one run; returns its summary row, its arrays and the optimizer result."""
     cfg = spec.config
     dynamics = make_dynamics(cfg)
+    task = dynamics.task
     horizon = cfg.task.horizon
-    goal = math.radians(spec.goal_deg)
-    cost = box_rotation_cost(dynamics, goal, horizon=horizon, **cfg.cost.model_dump())
-    u_init = initial_controls(dynamics, horizon, cfg.optimizer.initial_force)
+    cost = task.make_cost(dynamics, spec.goal, cfg.cost, horizon)
+    u_init = task.initial_controls(horizon, cfg.optimizer.initial_force)
     optimizer = get_optimizer(cfg.optimizer.name)
     result = optimizer(
         dynamics, cost, dynamics.x0, u_init, schedule=_schedule(cfg),
@@ -132,24 +134,21 @@ def run_one(
     forces = result.contact_forces
     if forces is None:
         forces = np.zeros((horizon, dynamics.n_points, 2))
-    metrics = run_metrics(
-        result.states, result.controls, forces, goal=goal, n_points=dynamics.n_points,
-        mu_pusher=cfg.task.mu_pusher, control_weight=cfg.cost.control_weight,
-    )
+    metrics = task.metrics(result.states, result.controls, forces, spec.goal,
+                           dynamics.layout, cfg.cost)
+    goal_row = task.goal_row(spec.goal)
     row = {
-        "id": spec.id, "model": spec.model, "n_points": spec.n_points,
-        "goal_deg": spec.goal_deg, **metrics,
+        "id": spec.id, "model": spec.model, "n_points": spec.n_points, **goal_row, **metrics,
         "iterations": int(result.iterations),
         "lower_level_solves": int(result.lower_level_solves),
         "wall_time_s": float(result.wall_time_s),
         "converged": bool(result.converged),
     }
     meta = {
-        "id": spec.id, "model": spec.model, "n_points": spec.n_points, "goal_deg": spec.goal_deg,
-        "mode": cfg.task.mode, "time_step": cfg.task.time_step, "box_side": cfg.task.box_side,
-        "pusher_radius": cfg.task.pusher_radius, "mu_pusher": cfg.task.mu_pusher,
-        "stop_reason": result.stop_reason, "config": cfg.to_dict(),
-        "task": cfg.task.model_dump(), "contact_model": cfg.contact_model.model_dump(),
+        "id": spec.id, "model": spec.model, "n_points": spec.n_points, **goal_row,
+        "goal": spec.goal, "task_name": task.name, "mode": cfg.task.mode, **task.meta(),
+        "layout": dynamics.layout.to_dict(), "stop_reason": result.stop_reason,
+        "config": cfg.to_dict(), "contact_model": cfg.contact_model.model_dump(),
     }
     arrays = {
         "states": result.states, "controls": result.controls, "contact_forces": forces,
@@ -178,9 +177,9 @@ def environment() -> tuple[dict[str, str], dict[str, Any]]:
     return versions, machine
 
 
-def _csv_text(rows: list[dict[str, Any]]) -> str:
+def _csv_text(rows: list[dict[str, Any]], fields: tuple[str, ...]) -> str:
     buffer = io.StringIO()
-    writer = csv.DictWriter(buffer, fieldnames=list(SUMMARY_FIELDS), extrasaction="ignore",
+    writer = csv.DictWriter(buffer, fieldnames=list(fields), extrasaction="ignore",
                             lineterminator="\n")
     writer.writeheader()
     for row in rows:
@@ -191,7 +190,7 @@ def _csv_text(rows: list[dict[str, Any]]) -> str:
 def _run_task(payload: dict[str, Any], seed: Any) -> tuple[dict[str, Any], dict[str, Any]]:
     """Executor task: one run from a picklable payload (the planning is deterministic, so
     the task seed is not needed)."""
-    spec = RunSpec(payload["id"], payload["model"], payload["n_points"], payload["goal_deg"],
+    spec = RunSpec(payload["id"], payload["model"], payload["n_points"], payload["goal"],
                    resolve(payload["config"]))
     row, arrays, _ = run_one(spec)
     return row, arrays
@@ -202,7 +201,7 @@ def _run_parallel(runs: list[RunSpec], out: Path, executor: Any, seed: int, resu
     from bilevel.executors import Task, run_tasks
 
     tasks = [Task(spec.id, {"id": spec.id, "model": spec.model, "n_points": spec.n_points,
-                            "goal_deg": spec.goal_deg, "config": spec.config.to_dict()})
+                            "goal": spec.goal, "config": spec.config.to_dict()})
              for spec in runs]
     progress.runs_done(0, len(runs))
     results = run_tasks(_run_task, tasks, executor=executor, root_seed=seed,
@@ -265,7 +264,8 @@ def run_study(
         "study": cfg.study.name, "seed": cfg.study.seed, "runs": rows,
         "wall_time_s": time.perf_counter() - started, "versions": versions, "machine": machine,
     }
-    bio.write_text(out / "summary.csv", _csv_text(rows))
+    fields = summary_fields(get_task_class(cfg.task.name))
+    bio.write_text(out / "summary.csv", _csv_text(rows, fields))
     bio.write_json(out / "summary.json", summary)
     if figures:
         from bilevel.plots import plot_study  # drawn from the saved files only

@@ -3,18 +3,27 @@ r"""What a contact model contributes to one time step's cone program.
 A contact model owns the pusher points: how many there are, where they sit on the pad,
 how their masses are split, what couples them (springs, dampers) and the contact cone of
 each point against the object. It returns program pieces and their derivatives; it never
-solves anything and knows nothing of the solver.
+solves anything and knows neither the task nor the solver.
 
-The pieces, for pusher positions ``p`` (N, 2) and step ``h``:
+Every piece is given in *local coordinates*, the way finite elements are: an entry of a
+piece depends on a handful of generalized coordinates, listed by index in ``cols``. That
+keeps each step's data and its derivatives linear in the number of points N (each spring
+touches 4 coordinates, each contact row the object's coordinates and one point's 2)
+instead of the cube of N of dense tensors. ``dense()`` helpers expand them for tests.
 
-- coupling: a quadratic term ``1/2 v_p' H_c v_p`` and a force ``f_c`` on the pusher
-  velocities ``v_p`` (2N), with ``dH_c/dp`` (2N, 2N, 2N) and ``df_c/dp`` (2N, 2N);
-- contact cones: for each point, rows ``g_i + G_i v in K_i`` built from the object's
-  geometry at that point (signed distance ``phi``, normal and tangential velocity rows
-  ``J_n``, ``J_t``), with derivatives; the default is Anitescu's planar cone
+The pieces, for generalized coordinates ``q`` (velocity ``v`` has the same layout):
+
+- geometry (from the task): for each point ``i``, signed distance ``phi_i`` and the normal
+  and tangential velocity rows ``J_n,i v``, ``J_t,i v`` over the coordinates ``cols[i]``;
+- contact cones (:meth:`ContactModel.contact_cones`): rows ``g_r + G_r v`` in a product of
+  cones, built from the geometry. The default is Anitescu's planar cone
   ``(phi/h + J_n v, mu J_t v) in SOC(2)``, emitted in its exact polyhedral form
   ``phi/h + J_n v +- mu J_t v >= 0`` (two orthant rows, so QP solvers take it too) with
-  duals ``l+, l-``: normal impulse ``l+ + l-``, tangential impulse ``mu (l+ - l-)``.
+  duals ``l+, l-``: normal impulse ``l+ + l-``, tangential impulse ``mu (l+ - l-)``. A
+  model may emit second-order-cone rows instead (``cone_form = "soc"``): the kinds in
+  ``ConeRows.cones`` are what the program gets;
+- coupling (:meth:`ContactModel.coupling`): a quadratic term ``1/2 v_p' H_c v_p`` and a
+  force ``f_c`` on the pusher velocities ``v_p`` (2N), one block per link.
 """
 
 from __future__ import annotations
@@ -29,51 +38,118 @@ from bilevel.errors import ConfigError
 
 
 @dataclass
-class Coupling:
-    """Quadratic coupling on pusher velocities, with derivatives w.r.t. positions."""
-
-    H: np.ndarray  # (2N, 2N)
-    f: np.ndarray  # (2N,) force [N]
-    dH: np.ndarray | None  # (2N, 2N, 2N): dH[:, :, k] = dH/dp_k; None if not asked for
-    df: np.ndarray | None  # (2N, 2N): df[:, k] = df/dp_k
-
-
-@dataclass
 class PointGeometry:
-    """The object's contact geometry at each pusher point, over generalized velocity v.
+    """The object's contact geometry at each pusher point, in local coordinates.
 
-    ``v`` is ``[v_object (n_obj), v_1 (2), ..., v_N (2)]``; derivatives are with respect to
-    the configuration ``q`` with the same layout.
+    Point ``i`` depends on the generalized coordinates ``cols[i]`` (k of them: the object's
+    configuration, then the point's x and y). Derivatives are with respect to the same
+    coordinates: ``dJn[i, a, b] = d Jn[i, a] / d q[cols[i, b]]``.
     """
 
-    phi: np.ndarray  # (N,) signed distance [m]
-    Jn: np.ndarray  # (N, nv) normal velocity rows
-    Jt: np.ndarray  # (N, nv) tangential velocity rows
-    dphi: np.ndarray | None  # (N, nq); None when derivatives were not asked for
-    dJn: np.ndarray | None  # (N, nv, nq)
-    dJt: np.ndarray | None  # (N, nv, nq)
+    phi: np.ndarray  # (N,) signed distance of each point's surface [m]
+    cols: np.ndarray  # (N, k) int: coordinates of point i
+    Jn: np.ndarray  # (N, k) normal velocity row
+    Jt: np.ndarray  # (N, k) tangential velocity row
+    dphi: np.ndarray | None  # (N, k); None when derivatives were not asked for
+    dJn: np.ndarray | None  # (N, k, k)
+    dJt: np.ndarray | None  # (N, k, k)
+
+    @property
+    def n_points(self) -> int:
+        return int(self.phi.shape[0])
+
+    def dense_rows(self, nv: int) -> tuple[np.ndarray, np.ndarray]:
+        """``(Jn, Jt)`` as dense (N, nv) matrices."""
+        return _scatter_rows(self.cols, self.Jn, nv), _scatter_rows(self.cols, self.Jt, nv)
+
+    def dense_dphi(self, nq: int) -> np.ndarray:
+        """``d phi / d q`` as a dense (N, nq) matrix."""
+        return _scatter_rows(self.cols, self.dphi, nq)
 
 
 @dataclass
 class ConeRows:
-    """Rows ``g + G v`` in the product of ``cones``, with derivatives w.r.t. q."""
+    """Rows ``g + G v`` in the product of ``cones``, in local coordinates.
 
-    G: np.ndarray  # (r, nv)
+    Row ``r`` depends on the coordinates ``cols[r]``: ``G[r, a]`` multiplies ``v[cols[r, a]]``
+    and ``dG[r, a, b] = d G[r, a] / d q[cols[r, b]]``, ``dg[r, b] = d g[r] / d q[cols[r, b]]``.
+    ``point[r]`` is the pusher point the row belongs to.
+    """
+
+    cols: np.ndarray  # (r, k) int
+    G: np.ndarray  # (r, k)
     g: np.ndarray  # (r,)
-    dG: np.ndarray | None  # (r, nv, nq); None when the geometry carries no derivatives
-    dg: np.ndarray | None  # (r, nq)
+    dG: np.ndarray | None  # (r, k, k); None when the geometry carries no derivatives
+    dg: np.ndarray | None  # (r, k)
     cones: list[tuple[str, int]]
+    point: np.ndarray  # (r,) int
+
+    @property
+    def n_rows(self) -> int:
+        return int(self.g.shape[0])
+
+    def dense(self, nv: int) -> np.ndarray:
+        """``G`` as a dense (r, nv) matrix."""
+        return _scatter_rows(self.cols, self.G, nv)
+
+
+@dataclass
+class Coupling:
+    """Quadratic coupling on the pusher velocities ``v_p`` (2N), one block per link.
+
+    Link ``e`` acts on ``v_p[cols[e]]``: ``1/2 v' H[e] v - f[e]' v`` with
+    ``dH[e, a, b, c] = d H[e, a, b] / d p[cols[e, c]]`` and ``df[e, a, c] = d f[e, a] /
+    d p[cols[e, c]]`` (``p`` the pusher positions, flattened like ``v_p``).
+    """
+
+    cols: np.ndarray  # (E, k) int, indices into the 2N pusher coordinates
+    H: np.ndarray  # (E, k, k)
+    f: np.ndarray  # (E, k) force [N]
+    dH: np.ndarray | None  # (E, k, k, k); None if not asked for
+    df: np.ndarray | None  # (E, k, k)
+
+    @property
+    def n_links(self) -> int:
+        return int(self.cols.shape[0])
+
+    def dense(self, n: int) -> tuple[np.ndarray, np.ndarray]:
+        """``(H, f)`` summed over the links as a dense (n, n) matrix and (n,) vector."""
+        H = np.zeros((n, n))
+        f = np.zeros(n)
+        for e in range(self.n_links):
+            c = self.cols[e]
+            H[np.ix_(c, c)] += self.H[e]
+            np.add.at(f, c, self.f[e])
+        return H, f
+
+
+def _scatter_rows(cols: np.ndarray, local: np.ndarray, n: int) -> np.ndarray:
+    out = np.zeros((cols.shape[0], n))
+    np.add.at(out, (np.arange(cols.shape[0])[:, None], cols), local)
+    return out
+
+
+def no_coupling(n_points: int, derivatives: bool) -> Coupling:
+    """The empty coupling (independent points)."""
+    cols = np.zeros((0, 4), dtype=np.intp)
+    H, f = np.zeros((0, 4, 4)), np.zeros((0, 4))
+    if not derivatives:
+        return Coupling(cols, H, f, None, None)
+    return Coupling(cols, H, f, np.zeros((0, 4, 4, 4)), np.zeros((0, 4, 4)))
 
 
 class ContactModel:
     """Base class of contact models; subclasses set ``name`` and override what differs.
 
     Subclasses list the config keys they read in ``parameters`` (keys of the
-    ``[contact_model]`` table) and build themselves in :meth:`from_config`.
+    ``[contact_model]`` table) and build themselves in :meth:`from_config`. ``cone_form``
+    declares the form of the contact cones a model emits: ``"polyhedral"`` (orthant rows,
+    every backend) or ``"soc"`` (second-order-cone rows, conic backends only).
     """
 
     name: ClassVar[str] = ""
     parameters: ClassVar[tuple[str, ...]] = ()
+    cone_form: ClassVar[str] = "polyhedral"
 
     def __init__(self, n_points: int, width: float = 0.0):
         self.n_points = int(n_points)
@@ -97,10 +173,7 @@ class ContactModel:
     # -- program pieces --------------------------------------------------------------------
     def coupling(self, p: np.ndarray, h: float, derivatives: bool = True) -> Coupling:
         """No coupling by default. ``derivatives=False``: ``dH, df`` may be None."""
-        k = 2 * self.n_points
-        if not derivatives:
-            return Coupling(np.zeros((k, k)), np.zeros(k), None, None)
-        return Coupling(np.zeros((k, k)), np.zeros(k), np.zeros((k, k, k)), np.zeros((k, k)))
+        return no_coupling(self.n_points, derivatives)
 
     def contact_cones(self, geometry: PointGeometry, h: float, mu: float) -> ConeRows:
         """Anitescu's relaxed friction cone per point, polyhedral form.
@@ -108,17 +181,7 @@ class ContactModel:
         Rows ``2i, 2i+1``: ``phi_i/h + Jn_i v + mu Jt_i v >= 0`` and
         ``phi_i/h + Jn_i v - mu Jt_i v >= 0``, i.e. ``(phi/h + Jn v, mu Jt v) in SOC(2)``.
         """
-        G = np.empty((2 * self.n_points, geometry.Jn.shape[1]))
-        G[0::2] = geometry.Jn + mu * geometry.Jt
-        G[1::2] = geometry.Jn - mu * geometry.Jt
-        g = np.repeat(geometry.phi / h, 2)
-        if geometry.dJn is None:
-            return ConeRows(G, g, None, None, [("nonneg", 2 * self.n_points)])
-        dG = np.empty((2 * self.n_points,) + geometry.dJn.shape[1:])
-        dG[0::2] = geometry.dJn + mu * geometry.dJt
-        dG[1::2] = geometry.dJn - mu * geometry.dJt
-        dg = np.repeat(geometry.dphi / h, 2, axis=0)
-        return ConeRows(G, g, dG, dg, [("nonneg", 2 * self.n_points)])
+        return anitescu_rows(geometry, h, mu)
 
     def forces_from_duals(self, z: np.ndarray, h: float, mu: float) -> np.ndarray:
         """(N, 2) normal and tangential contact force [N] from the duals of the rows."""
@@ -127,6 +190,25 @@ class ContactModel:
 
     def __repr__(self) -> str:
         return f"{type(self).__name__}(n_points={self.n_points}, width={self.width})"
+
+
+def anitescu_rows(geometry: PointGeometry, h: float, mu: float) -> ConeRows:
+    """Rows ``phi_i/h + (Jn_i +- mu Jt_i) v >= 0`` (two per point), with derivatives."""
+    N = geometry.n_points
+    G = np.empty((2 * N, geometry.Jn.shape[1]))
+    G[0::2] = geometry.Jn + mu * geometry.Jt
+    G[1::2] = geometry.Jn - mu * geometry.Jt
+    g = np.repeat(geometry.phi / h, 2)
+    cols = np.repeat(geometry.cols, 2, axis=0)
+    point = np.repeat(np.arange(N), 2)
+    cones = [("nonneg", 2 * N)]
+    if geometry.dJn is None:
+        return ConeRows(cols, G, g, None, None, cones, point)
+    dG = np.empty((2 * N,) + geometry.dJn.shape[1:])
+    dG[0::2] = geometry.dJn + mu * geometry.dJt
+    dG[1::2] = geometry.dJn - mu * geometry.dJt
+    dg = np.repeat(geometry.dphi / h, 2, axis=0)
+    return ConeRows(cols, G, g, dG, dg, cones, point)
 
 
 def positive(table: Mapping[str, Any], key: str, default: float, allow_zero: bool = False) -> float:

@@ -61,9 +61,8 @@ class FDLC(ContactModel):
         )
 
     def coupling(self, p: np.ndarray, h: float, derivatives: bool = True) -> Coupling:
+        """One 4x4 block per link ``(e, e+1)`` over ``[p_e, p_{e+1}]``, with derivatives."""
         N = self.n_points
-        k2 = 2 * N
-        a = np.arange(N - 1)
         r = p[1:] - p[:-1]  # (E, 2), link e joins points e and e+1
         length = np.hypot(r[:, 0], r[:, 1])
         if np.any(length <= 1e-12):
@@ -74,28 +73,18 @@ class FDLC(ContactModel):
         D = np.concatenate([-n, n], axis=1)  # (E, 4) = n @ S.T
         alpha = self.stiffness * h * h + self.damping * h
         stretch = self.stiffness * (length - self.rest_length)
-        H_loc = alpha * np.einsum("ea,eb->eab", D, D)
-        f_loc = -stretch[:, None] * D
-        # link e acts on the contiguous coordinates 2e .. 2e+3 (points e and e+1)
-        blocks = [slice(2 * e, 2 * e + 4) for e in a]
-        H = np.zeros((k2, k2))
-        f = np.zeros(k2)
-        for e, blk in enumerate(blocks):
-            H[blk, blk] += H_loc[e]
-            f[blk] += f_loc[e]
+        H = alpha * np.einsum("ea,eb->eab", D, D)
+        f = -stretch[:, None] * D
+        # link e acts on the contiguous pusher coordinates 2e .. 2e+3 (points e and e+1)
+        cols = 2 * np.arange(N - 1)[:, None] + np.arange(4)[None, :]
         if not derivatives:
-            return Coupling(H, f, None, None)
+            return Coupling(cols, H, f, None, None)
         dn = (np.eye(2) - np.einsum("ei,ej->eij", n, n)) / length[:, None, None]  # dn/dr
         S = np.vstack([-np.eye(2), np.eye(2)])  # (4, 2)
         dD = np.einsum("ai,eij,bj->eab", S, dn, S)  # (E, 4, 4): dD/dp_local
-        dH_loc = alpha * (np.einsum("eak,eb->eabk", dD, D) + np.einsum("ea,ebk->eabk", D, dD))
-        df_loc = -self.stiffness * np.einsum("ea,eb->eab", D, D) - stretch[:, None, None] * dD
-        dH = np.zeros((k2, k2, k2))
-        df = np.zeros((k2, k2))
-        for e, blk in enumerate(blocks):
-            df[blk, blk] += df_loc[e]
-            dH[blk, blk, blk] += dH_loc[e]
-        return Coupling(H, f, dH, df)
+        dH = alpha * (np.einsum("eak,eb->eabk", dD, D) + np.einsum("ea,ebk->eabk", D, dD))
+        df = -self.stiffness * np.einsum("ea,eb->eab", D, D) - stretch[:, None, None] * dD
+        return Coupling(cols, H, f, dH, df)
 
     def __repr__(self) -> str:
         return (f"FDLC(n_points={self.n_points}, width={self.width}, "

@@ -107,7 +107,8 @@ def test_box_holds_below_friction_torque_and_turns_above():
         u = np.array([factor * TAU_MAX / 0.008, 0.0])
         x_next = dyn.step(x, u)
         assert (abs(x_next[0]) > 1e-9) == turns
-        assert dyn.friction_torque(x, u) == pytest.approx(-min(factor, 1.0) * TAU_MAX, rel=1e-6)
+        torque = dyn.readouts(x, u)["friction_torque"]
+        assert torque == pytest.approx(-min(factor, 1.0) * TAU_MAX, rel=1e-6)
     assert dyn.params.friction_torque_limit == pytest.approx(0.1387, abs=1e-4)
 
 
@@ -117,7 +118,7 @@ def test_equal_push_at_face_centre_gives_no_torque(model):
     u = np.tile([30.0, 0.0], dyn.n_points)
     x_next = dyn.step(dyn.x0, u)
     assert abs(x_next[0]) < 1e-10
-    assert abs(dyn.friction_torque(dyn.x0, u)) < 1e-8
+    assert abs(dyn.readouts(dyn.x0, u)["friction_torque"]) < 1e-8
     forces = dyn.contact_forces(dyn.x0, u)
     np.testing.assert_allclose(forces[:, 0], 30.0, rtol=1e-6)  # the box holds the push
 
@@ -355,12 +356,13 @@ def test_smoothed_friction_is_viscous_below_eps_and_coulomb_above():
     u = np.array([0.5 * TAU_MAX / 0.008, 0.0])
     omega = (dyn.step(x, u)[0] - x[0]) / dyn.h
     assert 0 < omega < eps_omega
-    assert dyn.friction_torque(x, u) == pytest.approx(-TAU_MAX * omega / eps_omega, rel=1e-6)
+    torque = dyn.readouts(x, u)["friction_torque"]
+    assert torque == pytest.approx(-TAU_MAX * omega / eps_omega, rel=1e-6)
     # well above it the friction saturates at the Coulomb limit
     u = np.array([3.0 * TAU_MAX / 0.008, 0.0])
     omega = (dyn.step(x, u)[0] - x[0]) / dyn.h
     assert omega > eps_omega
-    assert dyn.friction_torque(x, u) == pytest.approx(-TAU_MAX, rel=1e-6)
+    assert dyn.readouts(x, u)["friction_torque"] == pytest.approx(-TAU_MAX, rel=1e-6)
     # smooth there: Jacobians match finite differences, and the exact model is recovered
     u = np.array([0.5 * TAU_MAX / 0.008, 0.0])
     A, B = dyn.jacobians(x, u, kappa=0.0)

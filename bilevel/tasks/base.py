@@ -1,0 +1,238 @@
+r"""What a task is: the physics of one pushing system, as a cone program per step.
+
+A task owns everything physical about a system: its generalized coordinates ``q`` and
+their layout, the initial configuration, the step's cone program for
+``(q, v_prev, u)`` (crocoddyl's *calc*), its data derivatives (*calc_diff*), readouts of a
+solved step (contact forces, friction), its default cost, goals and initial controls, and
+the metrics it reports. It never solves: :class:`bilevel.dynamics.OptimizationDynamics`
+does that for every task, and owns the solve cache, the Jacobians, the time-stepping modes
+and solve counting.
+
+Conventions every task follows:
+
+- the program's first ``nq`` primal variables are the next generalized velocity ``v``
+  (same layout as ``q``); the dynamics sets ``q+ = q + h v``;
+- the data derivatives are with respect to ``theta = [q, v_prev, u]`` (``v_prev`` only when
+  asked for, in ``dynamic`` mode), as :class:`bilevel.SparseDirections`;
+- the contact model's rows come last among a task's rows, at ``contact_rows``, so that
+  ``contact_model.forces_from_duals(z[contact_rows])`` reads the contact forces.
+
+Register a task like a contact model: built-ins here, third parties through the
+entry-point group ``bilevel.tasks`` (see :mod:`bilevel.tasks`).
+"""
+
+from __future__ import annotations
+
+from collections.abc import Mapping, Sequence
+from dataclasses import dataclass
+from typing import Any, ClassVar, Literal
+
+import numpy as np
+from pydantic import BaseModel, ConfigDict, Field
+
+from bilevel.cone_program import Cone, ConeProgram
+from bilevel.errors import InvalidInputError
+from bilevel.sensitivity import SparseDirections
+from contact_models.base import ContactModel
+
+__all__ = ["CostTable", "StateLayout", "StepData", "Task", "TaskTable"]
+
+
+class TaskTable(BaseModel):
+    """Keys of ``[task]`` that every task reads; a task's own table subclasses it."""
+
+    model_config = ConfigDict(extra="forbid", validate_assignment=True)
+    name: str = "box_rotation"
+    mode: Literal["quasi_dynamic", "dynamic"] = "quasi_dynamic"
+    time_step: float = Field(0.05, gt=0)  # paper: h = 0.05 s
+    horizon: int = Field(26, ge=1)  # paper: T = 26
+    gravity: float = Field(9.81, gt=0)
+    mu_pusher: float = Field(0.5, ge=0)  # paper: mu_p = 0.5 (pusher-object)
+    pusher_mass: float = Field(10.0, gt=0)  # not in the paper; total, split over the points
+    pusher_radius: float = Field(0.001, ge=0)  # not in the paper
+    friction_smoothing: float = Field(0.0, ge=0)  # support-friction smoothing speed [m/s]
+
+
+class CostTable(BaseModel):
+    """Base of a task's ``[cost]`` table."""
+
+    model_config = ConfigDict(extra="forbid", validate_assignment=True)
+
+
+@dataclass(frozen=True)
+class StateLayout:
+    """Where things are in a task's configuration ``q`` and state ``x``.
+
+    ``x = q`` in ``quasi_dynamic`` mode and ``x = [q, v]`` in ``dynamic`` mode (``v`` with
+    the layout of ``q``). Ranges are ``(start, stop)`` pairs so that the layout can be
+    stored as JSON in run files.
+    """
+
+    nq: int
+    n_points: int
+    object: tuple[int, int]  # the object's configuration
+    pusher: tuple[int, int]  # the 2N pusher coordinates, point after point
+    yaw: int  # the object's yaw
+    position: tuple[int, int] | None  # the object's (x, y), None if it does not translate
+    velocity: bool = False  # x carries the velocity (dynamic mode)
+    names: tuple[str, ...] = ()
+
+    @property
+    def nx(self) -> int:
+        return 2 * self.nq if self.velocity else self.nq
+
+    def with_velocity(self, velocity: bool) -> StateLayout:
+        return StateLayout(self.nq, self.n_points, self.object, self.pusher, self.yaw,
+                           self.position, bool(velocity), self.names)
+
+    def yaw_of(self, states: np.ndarray) -> np.ndarray:
+        """Object yaw of one state (nx,) or of states (K, nx)."""
+        return np.asarray(states)[..., self.yaw]
+
+    def points_of(self, states: np.ndarray) -> np.ndarray:
+        """Pusher points (..., N, 2) of one state or of states."""
+        s = np.asarray(states)
+        a, b = self.pusher
+        return s[..., a:b].reshape(s.shape[:-1] + (self.n_points, 2))
+
+    def position_of(self, states: np.ndarray) -> np.ndarray:
+        """Object position (..., 2); zeros for an object that does not translate."""
+        s = np.asarray(states)
+        if self.position is None:
+            return np.zeros(s.shape[:-1] + (2,))
+        a, b = self.position
+        return s[..., a:b]
+
+    def to_dict(self) -> dict[str, Any]:
+        return {"nq": self.nq, "n_points": self.n_points, "object": list(self.object),
+                "pusher": list(self.pusher), "yaw": self.yaw,
+                "position": None if self.position is None else list(self.position),
+                "velocity": self.velocity, "names": list(self.names)}
+
+    @classmethod
+    def from_dict(cls, d: Mapping[str, Any]) -> StateLayout:
+        pos = d.get("position")
+        return cls(int(d["nq"]), int(d["n_points"]), tuple(d["object"]), tuple(d["pusher"]),
+                   int(d["yaw"]), None if pos is None else tuple(pos), bool(d["velocity"]),
+                   tuple(d.get("names", ())))
+
+
+@dataclass
+class StepData:
+    """What a task computed for one program, kept for its derivatives and readouts."""
+
+    q: np.ndarray
+    v_prev: np.ndarray
+    u: np.ndarray
+    pieces: Any  # task-specific (geometry, cone rows, coupling)
+
+
+class Task:
+    """Base class of tasks (see the module docstring for the conventions).
+
+    Subclasses set ``name``, ``Table`` (their ``[task]`` schema, a :class:`TaskTable`),
+    ``CostTable`` (their ``[cost]`` schema) and ``metric_fields``, and implement the
+    methods that raise ``NotImplementedError`` here.
+
+    Attributes set by subclasses: ``nq``, ``nu``, ``n_points``, ``h`` (time step),
+    ``layout`` (:class:`StateLayout`, configuration only), ``q0``, ``n``, ``m``,
+    ``cones``, ``structure`` (``(P_mask, A_mask)``, fixed), ``contact_rows`` (slice),
+    ``contact_model``, ``table``.
+    """
+
+    name: ClassVar[str] = ""
+    Table: ClassVar[type[TaskTable]] = TaskTable
+    CostTable: ClassVar[type[BaseModel]] = CostTable
+    #: summary columns describing a run's goal, then its metrics
+    goal_fields: ClassVar[tuple[str, ...]] = ()
+    metric_fields: ClassVar[tuple[str, ...]] = ()
+
+    nq: int
+    nu: int
+    n_points: int
+    h: float
+    layout: StateLayout
+    q0: np.ndarray
+    n: int
+    m: int
+    cones: tuple[Cone, ...]
+    structure: tuple[np.ndarray, np.ndarray]
+    contact_rows: slice
+    contact_model: ContactModel
+    table: TaskTable
+
+    # ------------------------------------------------------------------ calc / calc_diff
+    def program(self, q: np.ndarray, v_prev: np.ndarray, u: np.ndarray
+                ) -> tuple[ConeProgram, StepData]:
+        """The step's program at ``(q, v_prev, u)`` and the data its derivatives need."""
+        raise NotImplementedError
+
+    def data_derivatives(self, data: StepData, velocity: bool) -> SparseDirections:
+        """``dP, dq, dA, db`` with respect to ``[q, v_prev (if velocity), u]``."""
+        raise NotImplementedError
+
+    # ------------------------------------------------------------------ readouts
+    def contact_forces(self, data: StepData, z: np.ndarray) -> np.ndarray:
+        """(n_points, 2) normal and tangential contact force on each point [N]."""
+        return self.contact_model.forces_from_duals(z[self.contact_rows], self.h,
+                                                    self.table.mu_pusher)
+
+    def readouts(self, data: StepData, x: np.ndarray, z: np.ndarray) -> dict[str, Any]:
+        """Task-specific quantities of a solved step (``x, z`` its primal and dual)."""
+        return {"contact_forces": self.contact_forces(data, z)}
+
+    def signed_distance(self, q: np.ndarray, derivatives: bool = False
+                        ) -> tuple[np.ndarray, np.ndarray | None]:
+        """``(phi, dphi/dq)``: (N,) signed distances of the points' surfaces and (N, nq)."""
+        raise NotImplementedError
+
+    def smoothed(self, friction_smoothing: float) -> Task:
+        """A copy whose support friction is smoothed (continuation); 0 is this model."""
+        raise InvalidInputError(
+            "friction_smoothing", f"task {self.name!r} has no smoothed forward model")
+
+    # ------------------------------------------------------------------ the study
+    #: goals of a study that names none
+    default_goals: ClassVar[tuple[Any, ...]] = ()
+
+    @classmethod
+    def parse_goals(cls, raw: Any, field: str) -> list[Any]:
+        """A study's goals in this task's form, validated (``field`` names them in errors)."""
+        raise NotImplementedError
+
+    @classmethod
+    def goal_id(cls, goal: Any) -> str:
+        """A short, file-name-safe label of a goal (part of the run id)."""
+        raise NotImplementedError
+
+    @classmethod
+    def goal_row(cls, goal: Any) -> dict[str, Any]:
+        """The summary columns ``goal_fields`` of a goal."""
+        raise NotImplementedError
+
+    def make_cost(self, dynamics: Any, goal: Any, cost: BaseModel, horizon: int):
+        """The default upper-level cost for ``goal`` (a :class:`bilevel.optimizers.Cost`)."""
+        raise NotImplementedError
+
+    def initial_controls(self, horizon: int, initial_force: float) -> np.ndarray:
+        """(T, nu): the paper's initial guess, an equal force along +x on every point."""
+        per_point = np.tile([initial_force / self.n_points, 0.0], self.n_points)
+        return np.tile(per_point, (horizon, 1))
+
+    def metrics(self, states: np.ndarray, controls: np.ndarray, forces: np.ndarray,
+                goal: Any, layout: StateLayout, cost: BaseModel) -> dict[str, Any]:
+        """The ``metric_fields`` of one run (replayed states, controls, forces)."""
+        raise NotImplementedError
+
+    def meta(self) -> dict[str, Any]:
+        """Task facts stored in every run file (for plots and validation)."""
+        return {"task": self.table.model_dump(), "layout": self.layout.to_dict()}
+
+    def __repr__(self) -> str:
+        return f"{type(self).__name__}({self.contact_model!r})"
+
+
+def check_sequence(value: Any, field: str) -> Sequence[Any]:
+    if isinstance(value, (str, bytes)) or not isinstance(value, Sequence):
+        raise InvalidInputError(field, f"must be a list, got {value!r}")
+    return value
