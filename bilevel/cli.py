@@ -73,8 +73,11 @@ class _RunProgress:
 
     def run_finished(self, index, total, spec, row) -> None:
         self.where = f"run {index}/{total} {spec.id}"
-        self.term.done(f"{self.where}: error {row['final_error_deg']:+.3f} deg, effort "
-                       f"{row['control_effort']:.0f} N^2, {row['iterations']} iterations, "
+        from bilevel.tasks import get_task_class
+
+        shown = get_task_class(spec.config.task.name).metric_fields[:2]
+        metrics = ", ".join(f"{k} {_cell(k, row[k])}" for k in shown if k in row)
+        self.term.done(f"{self.where}: {metrics}, {row['iterations']} iterations, "
                        f"{row['wall_time_s']:.1f} s")
 
 
@@ -103,17 +106,31 @@ def _cmd_run(args: argparse.Namespace) -> int:
         if executor is not None:
             executor.close()
     out = out or Path("results") / cfg.study.name
-    _print_table(summary["runs"])
+    from bilevel.tasks import get_task_class
+
+    _print_table(summary["runs"], get_task_class(cfg.task.name).metric_fields)
     print(f"results in {out} ({summary['wall_time_s']:.1f} s)")
     return 0
 
 
-def _print_table(rows: list[dict[str, Any]]) -> None:
-    cols = [("id", "{}"), ("final_error_deg", "{:+.4f}"), ("control_effort", "{:.1f}"),
-            ("travel_distance", "{:.5f}"), ("goal_reached_step", "{}"),
-            ("zero_force_steps", "{}"), ("mode_switches", "{}"), ("iterations", "{}"),
-            ("lower_level_solves", "{}"), ("wall_time_s", "{:.2f}"), ("converged", "{}")]
-    cells = [[c for c, _ in cols]] + [[f.format(r[c]) for c, f in cols] for r in rows]
+#: how the summary table prints some columns (others: integers as they are, floats .6g)
+_FORMATS = {"final_error_deg": "{:+.4f}", "control_effort": "{:.1f}",
+            "travel_distance": "{:.5f}", "wall_time_s": "{:.2f}"}
+
+
+def _cell(key: str, value: Any) -> str:
+    if key in _FORMATS:
+        return _FORMATS[key].format(value)
+    if isinstance(value, float):
+        return f"{value:.6g}"
+    return str(value)
+
+
+def _print_table(rows: list[dict[str, Any]], metric_fields: Sequence[str]) -> None:
+    skip = {"weighted_control_effort"}
+    cols = (["id"] + [k for k in metric_fields if k not in skip]
+            + ["iterations", "lower_level_solves", "wall_time_s", "converged"])
+    cells = [cols] + [[_cell(c, r[c]) for c in cols] for r in rows]
     widths = [max(len(row[i]) for row in cells) for i in range(len(cols))]
     for row in cells:
         print("  ".join(cell.rjust(w) for cell, w in zip(row, widths)))
@@ -121,9 +138,13 @@ def _print_table(rows: list[dict[str, Any]]) -> None:
 
 def _cmd_list(args: argparse.Namespace) -> int:
     import contact_models
+    from bilevel import tasks
     from bilevel.optimizers import optimizers
     from bilevel.solvers import backends
 
+    print("tasks:")
+    for entry in tasks.registry.entries():
+        print(f"  {entry.name:<20} {entry.source}")
     print("contact models:")
     for entry in contact_models.registry.entries():
         print(f"  {entry.name:<20} {entry.source}")

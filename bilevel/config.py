@@ -36,7 +36,7 @@ class _Table(BaseModel):
 
 
 class StudyTable(_Table):
-    name: str = "box_rotation"
+    name: str | None = None  # output directory results/<name>; default: the task's name
     # goals in the task's form (box_rotation: goal yaw [deg]); default: the task's defaults
     goals: list[Any] | None = None
     goals_deg: list[float] | None = None  # box_rotation's spelling of goals [deg]
@@ -244,6 +244,8 @@ def resolve(config: Mapping[str, Any] | Config | None = None) -> Config:
     except ValidationError as exc:
         raise _error_from_pydantic(exc, root) from None
     _resolve_goals(cfg, task_cls)
+    if cfg.study.name is None:
+        cfg.study.name = task_cls.name
     _check_contact_model_params(cfg)
     _check_plugin_names(cfg)
     return cfg
