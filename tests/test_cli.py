@@ -165,28 +165,42 @@ def test_check_gradients_reports_small_errors(capsys):
 
 
 def test_a_run_killed_midway_leaves_no_summary(short_config, tmp_path):
+    """Killed after the first run's file is written, while the second run is being solved.
+
+    Serial in-process runs (``--workers 1``) write each run file when that run finishes; the
+    first (point, converges in ~0.5 s) is quick and the second (fdlc with 6 points, ~3.5 s)
+    is slow, so the kill lands between the two files.
+    """
     out = tmp_path / "killed"
     out.mkdir()
     (out / "summary.json").write_text("{}")  # a stale summary must not survive
     env = {**os.environ, "MPLBACKEND": "Agg"}
     proc = subprocess.Popen(
         [sys.executable, "-m", "bilevel.cli", "run", str(short_config), "--out", str(out),
-         "--set", "optimizer.max_iterations=200", "--set", "task.horizon=26",
+         "--workers", "1", "--set", "study.goals_deg=[60]", "--set", "contact_model.n_points=6",
+         "--set", "optimizer.max_iterations=200",
          "--set", "optimizer.kappa_schedule=[1e-3, 1e-5, 1e-7]",
          "--set", "optimizer.friction_smoothing_schedule=[1e-3, 1e-4, 0.0]"],
         env=env, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL,
     )
-    deadline = time.time() + 120
-    while time.time() < deadline and not (out / "config.toml").exists():
-        time.sleep(0.05)
-    time.sleep(0.5)
-    assert proc.poll() is None, "the run finished before it could be killed"
-    proc.send_signal(signal.SIGKILL)
-    proc.wait()
+    first = out / "runs" / "point_goal60.npz"
+    try:
+        deadline = time.time() + 120
+        while time.time() < deadline and not first.exists() and proc.poll() is None:
+            time.sleep(0.02)
+        assert first.exists(), "the first run file never appeared"
+        assert proc.poll() is None, "the run finished before it could be killed"
+    finally:
+        proc.kill()
+        proc.wait()
     assert not (out / "summary.json").exists()
     assert not (out / "summary.csv").exists()
-    for path in (out / "runs").glob("*.npz") if (out / "runs").exists() else []:
-        np.load(path)["controls"]  # any run file that exists is complete
+    # the finished run's file is complete; the killed run left none, not even a temporary
+    assert sorted(p.name for p in (out / "runs").iterdir()) == ["point_goal60.npz"]
+    with np.load(first) as data:
+        assert data["states"].shape == (7, 3) and data["controls"].shape == (6, 2)
+        assert np.all(np.isfinite(data["controls"]))
+        assert json.loads(str(data["meta"]))["goal_deg"] == 60.0
 
 
 def test_console_script_is_installed():
