@@ -1,15 +1,20 @@
-"""Every installed backend gives the same box-task step, forces and Jacobians."""
+"""Every installed backend gives the box task's step and forces, before and after refinement.
+
+Each backend's own answer (``solve_raw``, before the shared KKT refinement) must already be
+close to Clarabel's refined point, so that refinement cannot hide a wrong conversion whose
+answer lands in its basin; the refined point must then agree to round-off. The Jacobians
+are not compared here: they are a function of the program and the refined point alone
+(:class:`bilevel.KKTSystem`), computed by the same code for every backend, so agreement of
+the points already implies it. Derivatives are checked against finite differences and
+diffcp in ``test_sensitivity.py`` and ``test_dynamics.py``.
+"""
 
 import numpy as np
 import pytest
 
-from bilevel import SolverError, available_solvers
+from bilevel import SolverError, Status, available_solvers
 from bilevel.dynamics import make_dynamics
-
-# qpsolvers back ends that need a positive definite P (the box program's P is singular in
-# the friction epigraph variable) or that fail on some of its steps here: where they fail
-# they must say so by status, and where they answer they must agree.
-NEEDS_DEFINITE_P = {"qpsolvers:quadprog", "qpsolvers:ecos", "qpsolvers:highs"}
+from bilevel.solvers import make_backend
 
 
 def installed_backends():
@@ -36,28 +41,68 @@ SCENARIOS = {
     "fdlc_stick": ({"contact_model": {"name": "fdlc"}}, [4.0, 1.0, 6.0, 1.0], 0.0),
 }
 
+_DEFINITE_P = "needs P positive definite; the friction epigraph variable has no curvature"
+_HIGHS = ("HiGHS's QP solver declares the turning step unbounded (the friction epigraph "
+          "variable has no curvature) and qpsolvers passes on no status")
+#: (backend, scenario) pairs whose step fails, with the reason and what the backend reports.
+KNOWN_FAILURES = {
+    **{("qpsolvers:quadprog", s): (f"quadprog {_DEFINITE_P}", "ProblemError")
+       for s in SCENARIOS},
+    **{("qpsolvers:ecos", s): (f"qpsolvers' ECOS wrapper {_DEFINITE_P}", "ProblemError")
+       for s in SCENARIOS},
+    ("qpsolvers:highs", "point_turn"): (_HIGHS, "gives qpsolvers no status"),
+    ("qpsolvers:highs", "fdlc_turn"): (_HIGHS, "gives qpsolvers no status"),
+}
 
-@pytest.mark.parametrize("backend", installed_backends())
-@pytest.mark.parametrize("scenario", list(SCENARIOS))
-def test_backend_matches_clarabel_on_the_box_task(backend, scenario):
+
+def _cases():
+    for scenario in SCENARIOS:
+        for backend in installed_backends():
+            known = KNOWN_FAILURES.get((backend, scenario))
+            marks = [] if known is None else [
+                pytest.mark.xfail(raises=SolverError, strict=True, reason=known[0])]
+            yield pytest.param(backend, scenario, marks=marks, id=f"{scenario}-{backend}")
+
+
+def _state(scenario):
     config, u, y_offset = SCENARIOS[scenario]
-    u = np.asarray(u)
     reference = make_dynamics(config)
     x = reference.x0.copy()
     x[2] += y_offset
+    return config, reference, x, np.asarray(u)
+
+
+@pytest.mark.parametrize(("backend", "scenario"), list(_cases()))
+def test_backend_matches_clarabel_on_the_box_task(backend, scenario):
+    config, reference, x, u = _state(scenario)
+    want = reference.solve(x, u)
+    # the backend's own answer: interior-point and first-order backends stop up to 2e-5 of
+    # the solution's scale away (DAQP, regularized because P is singular: 5e-4 on
+    # fdlc_turn); a wrong conversion (a sign, a dual mapping) is off by O(1) of it
+    raw = make_backend(backend).solve_raw(reference.program(x, u))
+    if raw.status is Status.SOLVED:
+        for got, ref in ((raw.x, want.x), (raw.z, want.z), (raw.s, want.s)):
+            np.testing.assert_allclose(got, ref, rtol=0, atol=3e-3 * np.abs(ref).max() + 1e-6)
     dyn = make_dynamics({**config, "solver": {"name": backend}})
-    try:
-        x_next = dyn.step(x, u)
-    except SolverError as err:
-        # allowed only for the solvers that need P > 0, and then reported by status
-        assert backend in NEEDS_DEFINITE_P, (backend, err.status)
-        assert err.status in {"numerical_error", "inaccurate", "primal_infeasible",
-                              "dual_infeasible", "max_iterations"}
-        return
-    np.testing.assert_allclose(x_next, reference.step(x, u), atol=1e-6)
+    x_next = dyn.step(x, u)  # raises SolverError where the backend fails (KNOWN_FAILURES)
+    assert raw.status is Status.SOLVED, (raw.status, raw.backend_status)
+    sol = dyn.solve(x, u)
+    assert sol.solver == backend
+    for got, ref in ((sol.x, want.x), (sol.z, want.z), (sol.s, want.s)):
+        np.testing.assert_allclose(got, ref, rtol=0, atol=1e-9)
+    np.testing.assert_allclose(x_next, reference.step(x, u), rtol=0, atol=1e-10)
     np.testing.assert_allclose(dyn.contact_forces(x, u), reference.contact_forces(x, u),
-                               atol=1e-6)
-    for kappa in (0.0, 1e-5):
-        for got, want in zip(dyn.jacobians(x, u, kappa=kappa),
-                             reference.jacobians(x, u, kappa=kappa)):
-            np.testing.assert_allclose(got, want, atol=1e-6)
+                               rtol=0, atol=1e-8)
+
+
+@pytest.mark.parametrize(("backend", "scenario"),
+                         [k for k in KNOWN_FAILURES if k[0] in installed_backends()])
+def test_known_failures_are_reported_by_status(backend, scenario):
+    config, reference, x, u = _state(scenario)
+    _, text = KNOWN_FAILURES[(backend, scenario)]
+    raw = make_backend(backend).solve_raw(reference.program(x, u))
+    assert raw.status is Status.NUMERICAL_ERROR and text in raw.backend_status, raw
+    dyn = make_dynamics({**config, "solver": {"name": backend}})
+    with pytest.raises(SolverError) as info:
+        dyn.step(x, u)
+    assert info.value.status == "numerical_error"
