@@ -1,4 +1,4 @@
-"""Every installed backend against known solutions, the Clarabel derivative and each other.
+"""Every installed backend against known solutions, before and after refinement.
 
 Backends are collected from what is installed: ``clarabel``; ``proxsuite``; every solver
 ``qpsolvers`` finds (``qpsolvers:<name>``); and through cvxpy the conic solvers CLARABEL,
@@ -7,6 +7,11 @@ SCS, ECOS plus one QP-only solver (OSQP, which goes through the polyhedral conve
 Status expectations on infeasible/unbounded programs are exact; backends that cannot tell
 are listed in ``INFEASIBLE_UNDETECTED`` / ``UNBOUNDED_UNDETECTED`` with the reason, and for
 those only "not solved" is required.
+
+Derivatives are not compared across backends: the KKT derivative is a function of the
+program and the refined point alone, computed by the same code whatever the backend, so it
+agrees exactly when the points do (they are compared to 1e-8 here). Derivatives are checked
+against finite differences, the known point and diffcp in ``test_sensitivity.py``.
 """
 
 from __future__ import annotations
@@ -72,28 +77,13 @@ UNBOUNDED_UNDETECTED = {
 SEEDS = range(4)
 
 
-def _directions(program: ConeProgram, seed: int, p: int = 3):
-    rng = np.random.default_rng(1000 + seed)
-    n, m = program.n, program.m
-    dP = rng.normal(size=(n, n, p))
-    dP = 0.5 * (dP + dP.transpose(1, 0, 2))
-    return {"dP": dP, "dq": rng.normal(size=(n, p)), "dA": rng.normal(size=(m, n, p)),
-            "db": rng.normal(size=(m, p))}
-
-
 @cache
-def _reference(seed: int, polyhedral_only: bool):
-    """Known program, Clarabel's solution and derivative along fixed directions."""
-    known = random_program(seed, polyhedral_only=polyhedral_only)
-    sol = bilevel.solve(known.program, solver="clarabel")
-    assert sol.solved
-    deriv = bilevel.solution_derivative(known.program, sol, **_directions(known.program, seed))
-    assert not deriv.degenerate
-    return known, deriv
+def _known(seed: int, polyhedral_only: bool):
+    return random_program(seed, polyhedral_only=polyhedral_only)
 
 
 def _check_against_reference(name: str, program: ConeProgram, seed: int, polyhedral_only: bool):
-    known, ref = _reference(seed, polyhedral_only)
+    known = _known(seed, polyhedral_only)
     # the backend's own answer, before refinement, must already be close: refinement would
     # otherwise hide a wrong conversion whose answer lands in its basin. Interior-point
     # backends stop up to ~1e-4 away (Clarabel itself: 9e-5 on these programs); a wrong
@@ -108,22 +98,17 @@ def _check_against_reference(name: str, program: ConeProgram, seed: int, polyhed
     np.testing.assert_allclose(sol.x, known.x, atol=1e-8, rtol=0)
     np.testing.assert_allclose(sol.z, known.z, atol=1e-8, rtol=0)
     np.testing.assert_allclose(sol.s, known.s, atol=1e-8, rtol=0)
-    deriv = bilevel.solution_derivative(program, sol, **_directions(program, seed))
-    for got, want in ((deriv.dx, ref.dx), (deriv.dz, ref.dz), (deriv.ds, ref.ds)):
-        np.testing.assert_allclose(got, want, atol=1e-6, rtol=1e-6)
 
 
 @pytest.mark.parametrize("seed", SEEDS)
 @pytest.mark.parametrize("name", ALL)
 def test_polyhedral_program_known_solution_and_derivative(name, seed):
-    known, _ = _reference(seed, True)
-    _check_against_reference(name, known.program, seed, True)
+    _check_against_reference(name, _known(seed, True).program, seed, True)
 
 
 @pytest.mark.parametrize("name", ALL)
 def test_sparse_polyhedral_program(name):
-    known, _ = _reference(0, True)
-    p = known.program
+    p = _known(0, True).program
     sparse = ConeProgram(sp.csc_array(p.P), p.q, sp.csc_array(p.A), p.b, p.cones)
     _check_against_reference(name, sparse, 0, True)
 
@@ -131,9 +116,9 @@ def test_sparse_polyhedral_program(name):
 @pytest.mark.parametrize("seed", SEEDS)
 @pytest.mark.parametrize("name", [n for n in CONIC if n != "clarabel"])
 def test_soc_program_known_solution_and_derivative(name, seed):
-    known, _ = _reference(seed, False)
-    assert max(c.dim for c in known.program.cones) == 6
-    _check_against_reference(name, known.program, seed, False)
+    program = _known(seed, False).program
+    assert max(c.dim for c in program.cones) == 6
+    _check_against_reference(name, program, seed, False)
 
 
 @pytest.mark.parametrize("name", POLYHEDRAL)
@@ -176,12 +161,20 @@ def test_unbounded_program_status(name):
     _check_status(name, _unbounded(), Status.DUAL_INFEASIBLE, UNBOUNDED_UNDETECTED)
 
 
-def test_undetected_lists_are_backend_names():
-    # keeps the exception lists honest: each entry is a real, collected backend name
-    for name in {**INFEASIBLE_UNDETECTED, **UNBOUNDED_UNDETECTED}:
-        family, _, sub = name.partition(":")
-        assert family in backends
-        assert sub
+UNDETECTED = sorted({(name, "infeasible") for name in INFEASIBLE_UNDETECTED}
+                    | {(name, "unbounded") for name in UNBOUNDED_UNDETECTED})
+
+
+@pytest.mark.parametrize(("name", "kind"), UNDETECTED)
+def test_undetected_lists_name_backends_that_miss_the_status(name, kind):
+    """Keeps the exception lists honest: a misspelt entry would exempt nothing and a backend
+    that learnt to tell would stay exempt."""
+    assert name in ALL, f"{name!r} is not a backend this suite collects: {ALL}"
+    assert make_backend(name).name == name  # and the registry resolves it
+    program, status = ((_infeasible(), Status.PRIMAL_INFEASIBLE) if kind == "infeasible"
+                       else (_unbounded(), Status.DUAL_INFEASIBLE))
+    sol = bilevel.solve(program, solver=name)
+    assert sol.status is not status, f"{name} reports {status}: remove it from the list"
 
 
 @pytest.mark.skipif(not _installed("qpsolvers"), reason="qpsolvers not installed")
