@@ -1,5 +1,6 @@
 """Refinement and KKT derivatives on random programs with a known solution."""
 
+import diffcp
 import numpy as np
 import pytest
 import scipy.sparse as sp
@@ -106,25 +107,54 @@ def _diffcp_epigraph(program):
     return A, b, c, cones
 
 
+def _cholesky_derivative(L, dP):
+    """``dL`` for ``P = L L'`` (L lower) along a symmetric ``dP``: ``L Phi(L^-1 dP L^-T)``,
+    ``Phi`` = the lower triangle with the diagonal halved."""
+    Li = np.linalg.inv(L)
+    X = Li @ dP @ Li.T
+    return L @ (np.tril(X) - 0.5 * np.diag(np.diag(X)))
+
+
+#: Largest error seen against diffcp on seeds 0-3, relative to the direction's largest
+#: |dx|: 1.7e-6 (seed 1, db); the others 4e-9 to 6.5e-7. It is diffcp's: its own Clarabel
+#: solve of the epigraph form stops 1e-8 to 3e-7 from the known optimum.
+DIFFCP_RTOL = 5e-6
+
+
 @pytest.mark.parametrize("seed", range(4))
 def test_derivative_matches_diffcp(seed):
-    diffcp = pytest.importorskip("diffcp")
+    """All four data directions against diffcp, on the epigraph form of the QP.
+
+    diffcp's dense mode takes no quadratic objective, so ``P = F'F`` moves into a rotated
+    cone; a ``dP`` direction becomes ``dF`` (the derivative of the Cholesky factor) there.
+    Direction k perturbs one of ``P, q, A, b`` only, so that each term is held to a
+    tolerance relative to its own effect.
+    """
     program = random_program(seed).program
     n, m = program.n, program.m
     A, b, c, cones = _diffcp_epigraph(program)
     tight = dict(tol_gap_abs=1e-13, tol_gap_rel=1e-13, tol_feas=1e-13, max_iter=500)
     _, _, _, derivative, _ = diffcp.solve_and_derivative(
         sp.csc_matrix(A), b, c, cones, solve_method="Clarabel", mode="dense", **tight)
-    _, dq, dA, db = directions(program, seed, p=1)
-    dA_ep = np.zeros_like(A)
-    dA_ep[:m, :n] = dA[..., 0]
-    db_ep = np.zeros_like(b)
-    db_ep[:m] = db[:, 0]
-    dx_ref, dz_ref, _ = derivative(sp.csc_matrix(dA_ep), db_ep, np.concatenate([dq[:, 0], [0.0]]))
-    d = solution_derivative(program, bilevel.solve(program), None, dq, dA, db)
-    scale = np.abs(d.dx).max()
-    np.testing.assert_allclose(d.dx[:, 0], dx_ref[:n], atol=1e-4 * scale)
-    np.testing.assert_allclose(d.dz[:, 0], dz_ref[:m], atol=1e-4 * scale)
+    dP, dq, dA, db = directions(program, seed, p=4)
+    for k, data in enumerate((dP, dq, dA, db)):
+        keep = data[..., k].copy()
+        data[...] = 0.0
+        data[..., k] = keep  # direction k: P, q, A or b alone
+    d = solution_derivative(program, bilevel.solve(program), dP, dq, dA, db)
+    L = np.linalg.cholesky(program.P)
+    for k in range(4):
+        dA_ep = np.zeros_like(A)
+        dA_ep[:m, :n] = dA[..., k]
+        dA_ep[m + 1 : m + 1 + n, :n] = -_cholesky_derivative(L, dP[..., k]).T / np.sqrt(2)
+        db_ep = np.zeros_like(b)
+        db_ep[:m] = db[:, k]
+        dx_ref, dz_ref, _ = derivative(sp.csc_matrix(dA_ep), db_ep,
+                                       np.concatenate([dq[:, k], [0.0]]))
+        scale = np.abs(d.dx[:, k]).max()
+        assert scale > 0.1  # each direction moves the solution
+        np.testing.assert_allclose(d.dx[:, k], dx_ref[:n], rtol=0, atol=DIFFCP_RTOL * scale)
+        np.testing.assert_allclose(d.dz[:, k], dz_ref[:m], rtol=0, atol=DIFFCP_RTOL * scale)
 
 
 @pytest.mark.parametrize("seed", range(4))
@@ -157,11 +187,18 @@ def test_degenerate_point_is_reported_finite_and_bounded():
     assert sol.solved and abs(sol.x[0]) < 1e-9
     d = solution_derivative(program, sol, dq=np.array([[1.0, -1.0]]))
     assert d.degenerate
-    assert np.all(np.isfinite(d.dx)) and np.abs(d.dx).max() <= 1.0
-    # the one-sided derivatives are 0 (q up) and -1 (q down); kappa > 0 gives one in between
-    smooth = solution_derivative(program, sol, dq=np.array([[1.0]]), kappa=1e-6)
-    assert not smooth.degenerate
-    assert -1.0 < smooth.dx[0, 0] < 0.0
+    # K = [[1, -1], [0, 0]] (s = z = 0): the least-squares (minimum-norm) solution of
+    # dx - dz = -dq is dx = -dq/2, dz = dq/2, halfway between the one-sided derivatives
+    # 0 (q up) and -1 (q down)
+    np.testing.assert_allclose(d.dx, [[-0.5, 0.5]], rtol=0, atol=1e-12)
+    np.testing.assert_allclose(d.dz, [[0.5, -0.5]], rtol=0, atol=1e-12)
+    # on the central path x = s = z = sqrt(kappa), K = [[1, -1], [z, s]] is regular and
+    # dx = -dq/2 for every kappa
+    for kappa in (1e-2, 1e-6, 1e-10):
+        smooth = solution_derivative(program, sol, dq=np.array([[1.0]]), kappa=kappa)
+        assert not smooth.degenerate
+        np.testing.assert_allclose(smooth.dx, [[-0.5]], rtol=0, atol=1e-9)
+        np.testing.assert_allclose(smooth.dz, [[0.5]], rtol=0, atol=1e-9)
 
 
 def test_bad_directions_are_rejected():
@@ -197,3 +234,29 @@ def test_sparse_directions_give_the_dense_jacobian(seed):
     once = system.jacobian(dA=dA)
     for got, want in zip(twice, once):
         np.testing.assert_allclose(got, want, rtol=1e-12, atol=1e-12)
+
+
+@pytest.mark.parametrize("seed", SEEDS[:4])
+def test_sparse_program_gives_the_dense_derivative_and_adjoint(seed):
+    """The same program with scipy.sparse ``P`` and ``A`` (large programs take the sparse
+    path): the same refined point, derivative and adjoint, exact and smoothed."""
+    program = random_program(seed).program
+    sparse = ConeProgram(sp.csc_array(program.P), program.q, sp.csc_array(program.A),
+                         program.b, program.cones)
+    sol, sol_sparse = bilevel.solve(program), bilevel.solve(sparse)
+    np.testing.assert_allclose(sol_sparse.x, sol.x, rtol=0, atol=1e-10)
+    dirs = directions(program, seed)
+    rng = np.random.default_rng(seed)
+    g = rng.normal(size=program.n), rng.normal(size=program.m), rng.normal(size=program.m)
+    for kappa in (0.0, 1e-3):
+        want = solution_derivative(program, sol, *dirs, kappa=kappa)
+        got = solution_derivative(sparse, sol_sparse, *dirs, kappa=kappa)
+        scale = np.abs(want.dx).max()
+        for a, b in ((got.dx, want.dx), (got.dz, want.dz), (got.ds, want.ds)):
+            np.testing.assert_allclose(a, b, rtol=0, atol=1e-9 * scale)
+        adj, adj_sparse = (solution_adjoint(p, s_, *g, kappa=kappa)
+                           for p, s_ in ((program, sol), (sparse, sol_sparse)))
+        for name in ("dP", "dq", "dA", "db"):
+            want_g = getattr(adj, name)
+            np.testing.assert_allclose(np.asarray(getattr(adj_sparse, name)), want_g, rtol=0,
+                                       atol=1e-9 * np.abs(want_g).max())
