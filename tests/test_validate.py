@@ -268,15 +268,41 @@ def test_execution_is_deterministic_and_rejects_bad_choices(mujoco):
 
 
 def test_actuated_pad_yaw_follows_the_planned_moment(mujoco):
-    from bilevel.validate import execute_plan
+    """The pad turns by the planned moment over its contact's rotational stiffness.
 
-    # more force on the lower point: positive moment about the pad centre
-    plan = constant_push_plan("fdlc", 2, 10.0, horizon=3, forces=[12.0, 4.0])
-    fixed = execute_plan(plan, "admittance", "flat", SimConfig(pad_yaw="fixed"))
-    turned = execute_plan(plan, "admittance", "flat", SimConfig(pad_yaw="actuated"))
-    assert fixed.params["final_pad_yaw"] == 0.0
-    assert turned.params["final_pad_yaw"] != 0.0
-    assert turned.yaw[-1] != fixed.yaw[-1]
+    The flat pad's n spheres at offsets r_i along it each press with stiffness K/n; a pad yaw
+    psi changes their penetrations by r_i psi, which resists it with the moment
+    (K/n) sum r_i^2 psi as long as every sphere stays pressed (|r_i psi| < F/K). With the
+    admittance's yaw time constant (D_psi / k_rot = 10 ms) well inside a 50 ms step, the pad
+    yaw at the end of the plan (no settling) is the last step's moment over that stiffness.
+    """
+    from bilevel.validate import execute_plan
+    from bilevel.validate.execute import planned_moment
+
+    sim = SimConfig(pad_yaw="actuated", settle_time=0.0)
+    width = 0.005  # the plan's FDLC pad width
+    r = np.linspace(-width / 2, width / 2, sim.pad_spheres)
+    k_rot = sim.pad_stiffness / sim.pad_spheres * np.sum(r**2)  # 0.125 N m/rad
+
+    def pad_yaw(forces, settings=sim):
+        plan = constant_push_plan("fdlc", 2, 10.0, horizon=3, forces=forces)
+        ex = execute_plan(plan, "admittance", "flat", settings)
+        assert abs(ex.final_yaw) < 1e-7  # 16 N near the centre: the box holds
+        return ex.params["final_pad_yaw"], planned_moment(plan)
+
+    # more force on the lower point: a positive moment (5 mN m) about the pad centre
+    turned, moment = pad_yaw([9.0, 7.0])
+    assert moment[0] == pytest.approx(0.005, rel=1e-12)
+    expected = moment[-1] / k_rot  # 0.0397 rad
+    assert width / 2 * expected < 16.0 / sim.pad_stiffness  # every sphere stays pressed
+    assert turned == pytest.approx(expected, rel=1e-2)  # measured: 0.12% off
+    # mirrored forces turn it the other way by as much; equal forces do not turn it
+    mirrored, _ = pad_yaw([7.0, 9.0])
+    assert mirrored == pytest.approx(-turned, rel=1e-4)
+    equal, _ = pad_yaw([8.0, 8.0])
+    assert abs(equal) < 1e-9 * abs(turned)
+    fixed, _ = pad_yaw([9.0, 7.0], SimConfig(pad_yaw="fixed", settle_time=0.0))
+    assert fixed == 0.0
 
 
 # ----------------------------------------------------------------------------- the study
