@@ -156,24 +156,64 @@ def test_free_point_moves_by_force_over_mass(mode):
     assert x_next[0] == 0.0 or abs(x_next[0]) < 1e-12
 
 
+def left_face_gap(theta, points, a=0.02, r_p=0.001):
+    """Signed distance of points in the left face's region: ``n(theta) . p - a/2 - r_p``
+    with the face normal ``n = R(theta) (-1, 0)``, and ``dn/dtheta``."""
+    n = np.array([-np.cos(theta), -np.sin(theta)])
+    return points @ n - a / 2 - r_p, np.array([np.sin(theta), -np.cos(theta)])
+
+
 @pytest.mark.parametrize("model", list(MODELS))
-def test_no_penetration_beyond_anitescu_term(model):
+@pytest.mark.parametrize("kind", ["stick", "slide", "turn"])
+def test_no_penetration_beyond_anitescu_term(model, kind):
+    """The true gap after the step is the linearised one plus the exact rotation remainder.
+
+    The rows ``phi/h + Jn v +- mu Jt v = s+-`` make the linearised gap
+    ``phi + h Jn v = h (s+ + s-)/2 >= h mu |Jt v|`` (the Anitescu separation, 0 when
+    sticking). The true gap at ``q+ = q + h v``, computed here by hand for the left face,
+    differs from it by ``phi(q+) - phi(q) - h dphi/dq v``, nonzero only when the box turns;
+    only a negative remainder could make the points penetrate (here the turns separate them).
+    """
     dyn = make_dynamics(MODELS[model])
-    for kind in ("stick", "slide", "turn"):
-        x, u = scenario(dyn, kind)
-        sol = dyn.solve(x, u)
-        x_next = dyn.step(x, u)
-        phi_next = dyn.signed_distance(x_next)
-        # rows phi/h + Jn v +- mu Jt v >= 0: the linearised gap after the step,
-        # phi + h Jn v = h (s+ + s-)/2 >= h mu |Jt v|, is the Anitescu separation
-        slack = sol.s[dyn.pusher_rows].reshape(-1, 2)
-        assert np.all(slack >= -1e-10)
-        gap = dyn.h * slack.mean(axis=1)
-        # the true gap differs from the linearised one h*s_0 (the documented Anitescu
-        # separation, 0 when sticking) only at second order in the rotation
-        second_order = 1e-9 + dyn.params.box_side * (x_next[0] - x[0]) ** 2
-        assert phi_next.min() >= -second_order, (kind, phi_next)
-        np.testing.assert_allclose(phi_next, gap, atol=second_order)
+    x, u = scenario(dyn, kind)
+    sol = dyn.solve(x, u)
+    x_next = dyn.step(x, u)
+    h, N = dyn.h, dyn.n_points
+    v = (x_next - x) / h
+    omega, v_points = v[0], v[1:].reshape(N, 2)
+    points, points_next = dyn.points(x), dyn.points(x_next)
+    for theta, p in ((x[0], points), (x_next[0], points_next)):  # in the face region
+        along = p @ np.array([-np.sin(theta), np.cos(theta)])
+        assert np.all(np.abs(along) < 0.01)
+    phi, dn = left_face_gap(x[0], points)
+    true_gap, _ = left_face_gap(x_next[0], points_next)
+    n = np.array([-np.cos(x[0]), -np.sin(x[0])])
+    linear_gap = phi + h * (v_points @ n + omega * (points @ dn))
+    remainder = true_gap - linear_gap
+    np.testing.assert_allclose(dyn.signed_distance(x_next), true_gap, rtol=0, atol=1e-15)
+    slack = sol.s[dyn.pusher_rows].reshape(-1, 2)
+    assert np.all(slack >= -1e-12)
+    np.testing.assert_allclose(h * slack.mean(axis=1), linear_gap, rtol=0, atol=1e-12)
+    # Anitescu: the rows differ by 2 mu Jt v (the relative tangential velocity against the
+    # box point, by hand), and at a pressed point one row is active, so that the
+    # linearised gap is exactly h mu |Jt v|: 0 when sticking, a separation when sliding
+    t = np.array([-n[1], n[0]])
+    jt_v = v_points @ t - omega * (points[:, 0] * t[1] - points[:, 1] * t[0]) + omega * (
+        phi + dyn.params.pusher_radius)
+    mu = dyn.params.mu_pusher
+    np.testing.assert_allclose((slack[:, 0] - slack[:, 1]) / 2, mu * jt_v, rtol=0, atol=1e-12)
+    pressed = dyn.contact_forces(x, u)[:, 0] > 1e-6
+    assert pressed.all()  # every scenario pushes with every point
+    np.testing.assert_allclose(linear_gap, h * mu * np.abs(jt_v), rtol=0, atol=1e-12)
+    if kind == "stick":
+        np.testing.assert_allclose(jt_v, 0.0, atol=1e-12)
+    if kind == "turn":  # the rotation leaves the points 0.02 to 0.7 mm off the face
+        assert remainder.min() > 1e-5
+    else:
+        np.testing.assert_allclose(remainder, 0.0, atol=1e-15)
+    # penetration only by a negative remainder: none in these steps
+    assert np.all(true_gap >= np.minimum(remainder, 0.0) - 1e-12)
+    assert true_gap.min() >= -1e-12
 
 
 def test_exact_gradient_vanishes_at_initial_guess_and_smoothed_does_not():
