@@ -216,6 +216,44 @@ def test_no_penetration_beyond_anitescu_term(model, kind):
     assert true_gap.min() >= -1e-12
 
 
+#: Box-frame positions [m] of points in every region of the 20 mm square (1 mm pusher
+#: radius): the four face regions, the four corner regions (both coordinates outside, where
+#: the normal turns with the point) and one point inside the box (nearest face: left).
+REGIONS = {
+    "left": (-0.0125, 0.003), "right": (0.013, -0.004), "top": (0.002, 0.0115),
+    "bottom": (-0.005, -0.014), "corner++": (0.012, 0.0135), "corner-+": (-0.0115, 0.012),
+    "corner--": (-0.013, -0.0125), "corner+-": (0.0122, -0.011), "inside": (-0.0085, 0.001),
+}
+
+
+@pytest.mark.parametrize("mode", ["quasi_dynamic", "dynamic"])
+@pytest.mark.parametrize("theta", [0.0, 0.7, -2.0])
+def test_signed_distance_jacobian_matches_finite_differences(theta, mode):
+    """The real geometry (nonlinear in the yaw, the corner normals in the points too)."""
+    dyn = make_dynamics(with_mode({"contact_model": {"name": "fdlc", "n_points": len(REGIONS)}},
+                                  mode))
+    R = np.array([[np.cos(theta), -np.sin(theta)], [np.sin(theta), np.cos(theta)]])
+    x = np.zeros(dyn.nx)
+    x[0] = theta
+    x[1 : dyn.nq] = (np.array(list(REGIONS.values())) @ R.T).ravel()
+    phi = dyn.signed_distance(x)
+    a, r_p = 0.02, 0.001
+    pb = np.array(list(REGIONS.values()))
+    corner = np.hypot(np.abs(pb[:, 0]) - a / 2, np.abs(pb[:, 1]) - a / 2) - r_p
+    face = np.max(np.abs(pb), axis=1) - a / 2 - r_p
+    want = np.where((np.abs(pb) > a / 2).all(axis=1), corner, face)
+    np.testing.assert_allclose(phi, want, rtol=0, atol=1e-15)  # the regions are as named
+    J = dyn.signed_distance_jacobian(x)
+    assert J.shape == (dyn.n_points, dyn.nx)
+    eps = 1e-7
+    J_fd = np.column_stack([(dyn.signed_distance(x + e) - dyn.signed_distance(x - e)) / (2 * eps)
+                            for e in eps * np.eye(dyn.nx)])
+    np.testing.assert_allclose(J, J_fd, rtol=0, atol=1e-8)
+    assert np.abs(J[:, 0]).min() > 5e-4  # every point's gap moves with the yaw
+    if mode == "dynamic":
+        assert not J[:, dyn.nq :].any()  # velocities do not move the gap
+
+
 def test_exact_gradient_vanishes_at_initial_guess_and_smoothed_does_not():
     for cfg in (MODELS["point"], MODELS["fdlc2"]):
         dyn = make_dynamics(cfg)
