@@ -653,11 +653,11 @@ def test_bad_inputs_name_the_field():
 
 @pytest.mark.parametrize("contact_model", ["point", "fdlc"])
 def test_box_rotation_smoke(contact_model):
-    dynamics = pytest.importorskip("bilevel.dynamics")
     from bilevel.costs import box_rotation_cost
+    from bilevel.dynamics import make_dynamics
 
     cfg = {} if contact_model == "point" else {"contact_model": {"name": "fdlc", "n_points": 2}}
-    dyn = dynamics.make_dynamics(cfg)
+    dyn = make_dynamics(cfg)
     T, N = 26, dyn.n_points
     u0 = np.zeros((T, dyn.nu))
     u0[:, 0::2] = 1.0 / N  # the paper's initial guess: equal force along +x on each point
