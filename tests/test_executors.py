@@ -156,21 +156,60 @@ def test_failing_task_is_named():
         run_tasks(always_fails, [Task("bad/1", None)])
 
 
-def test_local_and_dask_executors_give_identical_results():
-    pytest.importorskip("distributed")
+#: A real study small enough for a test: two runs (point, FDLC) of 4 steps.
+TINY_STUDY = {
+    "study": {"name": "tiny", "goals_deg": [5.0], "contact_models": ["point", "fdlc"],
+              "seed": 3},
+    "task": {"horizon": 4},
+    "optimizer": {"kappa_schedule": [1e-3, 1e-6], "friction_smoothing_schedule": [1e-3, 0.0],
+                  "max_iterations": 5},
+}
+
+
+def _study_numbers(summary: dict, out: Path) -> tuple[list[dict], list[dict]]:
+    rows = [{k: v for k, v in r.items() if k != "wall_time_s"} for r in summary["runs"]]
+    arrays = []
+    for row in rows:
+        with np.load(out / "runs" / f"{row['id']}.npz") as data:
+            arrays.append({k: data[k] for k in data.files if k != "meta"})
+    return rows, arrays
+
+
+def test_local_and_dask_executors_give_identical_results(tmp_path):
+    from bilevel.study import run_study
+
     tasks = _tasks(6)
     serial = run_tasks(noisy_square, tasks, root_seed=3)
+    serial_study = _study_numbers(run_study(TINY_STUDY, tmp_path / "serial", figures=False),
+                                  tmp_path / "serial")
     with LocalExecutor(workers=2) as ex:
         pooled = run_tasks(noisy_square, tasks, root_seed=3, executor=ex)
-    with make_executor("dask", workers=2, processes=False) as ex:
+        pooled_study = _study_numbers(
+            run_study(TINY_STUDY, tmp_path / "pooled", figures=False, executor=ex),
+            tmp_path / "pooled")
+    with make_executor("dask", workers=2) as ex:  # a local cluster of worker processes
         dasked = run_tasks(noisy_square, tasks, root_seed=3, executor=ex)
+        dask_study = _study_numbers(
+            run_study(TINY_STUDY, tmp_path / "dask", figures=False, executor=ex),
+            tmp_path / "dask")
+    # really ran in other processes
+    assert os.getpid() not in {r["pid"] for r in pooled} | {r["pid"] for r in dasked}
     assert _strip(serial) == _strip(pooled) == _strip(dasked)
-    assert {r["pid"] for r in pooled} != {os.getpid()}  # really ran in worker processes
     assert [r["square"] for r in serial] == [float(i) ** 2 for i in range(6)]
     # a different root seed changes the streams, not the deterministic part
     other = run_tasks(noisy_square, tasks, root_seed=4)
     assert [r["square"] for r in other] == [r["square"] for r in serial]
     assert _strip(other) != _strip(serial)
+    # the study: the same summary rows and the same arrays, bit for bit
+    rows, arrays = serial_study
+    assert [r["id"] for r in rows] == ["point_goal5", "fdlc2_goal5"]
+    assert all(r["lower_level_solves"] > 0 for r in rows)
+    for other_rows, other_arrays in (pooled_study, dask_study):
+        assert other_rows == rows
+        for got, want in zip(other_arrays, arrays, strict=True):
+            assert got.keys() == want.keys()
+            for key in want:
+                np.testing.assert_array_equal(got[key], want[key], err_msg=key)
 
 
 @pytest.mark.parametrize("workers", [1, 2])
