@@ -1,8 +1,9 @@
 """Every installed backend against known solutions, before and after refinement.
 
-Backends are collected from what is installed: ``clarabel``; ``proxsuite``; every solver
-``qpsolvers`` finds (``qpsolvers:<name>``); and through cvxpy the conic solvers CLARABEL,
-SCS, ECOS plus one QP-only solver (OSQP, which goes through the polyhedral conversion).
+Backends: ``clarabel``; ``proxsuite``; every solver ``qpsolvers`` finds
+(``qpsolvers:<name>``); and through cvxpy the conic solvers CLARABEL, SCS, ECOS plus one
+QP-only solver (OSQP, which goes through the polyhedral conversion). The test dependencies
+install all of them (checked by ``test_the_test_dependencies_bring_every_backend``).
 
 Status expectations on infeasible/unbounded programs are exact; backends that cannot tell
 are listed in ``INFEASIBLE_UNDETECTED`` / ``UNBOUNDED_UNDETECTED`` with the reason, and for
@@ -21,8 +22,10 @@ import subprocess
 import sys
 from functools import cache
 
+import cvxpy
 import numpy as np
 import pytest
+import qpsolvers
 import scipy.sparse as sp
 from programs import random_program
 
@@ -31,36 +34,26 @@ from bilevel import ConeProgram, InvalidInputError, SolverNotFound, Status
 from bilevel.solvers import backends, make_backend
 from bilevel.solvers.polyhedral import NonPolyhedralConeError, polyhedral_form, to_qp
 
-
-def _installed(module: str) -> bool:
-    return importlib.util.find_spec(module) is not None
-
-
-def _qpsolvers_names() -> list[str]:
-    if not _installed("qpsolvers"):
-        return []
-    import qpsolvers
-
-    return [f"qpsolvers:{s}" for s in qpsolvers.available_solvers]
-
-
-def _cvxpy_names(wanted: tuple[str, ...]) -> list[str]:
-    if not _installed("cvxpy"):
-        return []
-    import cvxpy
-
-    return [f"cvxpy:{s}" for s in wanted if s in cvxpy.installed_solvers()]
-
+#: Sub-solvers the ``qpsolvers`` extra installs, or that come with the other test
+#: dependencies (clarabel, scs and ecos with cvxpy, proxqp with proxsuite).
+QPSOLVERS_EXPECTED = {"clarabel", "daqp", "ecos", "highs", "osqp", "piqp", "proxqp", "quadprog",
+                      "scs"}
+QPSOLVERS = [f"qpsolvers:{s}" for s in qpsolvers.available_solvers]
 
 #: Backends that take any SOC dimension.
-CONIC = ["clarabel", *_cvxpy_names(("CLARABEL", "SCS", "ECOS"))]
+CONIC = ["clarabel", "cvxpy:CLARABEL", "cvxpy:SCS", "cvxpy:ECOS"]
 #: Backends limited to polyhedral cones (zero, nonneg, SOC(1), SOC(2)).
-POLYHEDRAL = (
-    (["proxsuite"] if _installed("proxsuite") else [])
-    + _qpsolvers_names()
-    + _cvxpy_names(("OSQP",))
-)
+POLYHEDRAL = ["proxsuite", *QPSOLVERS, "cvxpy:OSQP"]
 ALL = CONIC + POLYHEDRAL
+
+
+def test_the_test_dependencies_bring_every_backend():
+    """``.[test]`` installs every optional backend, so that none drops out of the lists
+    above (and out of the suite) unnoticed."""
+    assert QPSOLVERS_EXPECTED <= set(qpsolvers.available_solvers), qpsolvers.available_solvers
+    assert {"CLARABEL", "SCS", "ECOS", "OSQP"} <= set(cvxpy.installed_solvers())
+    assert {"clarabel", "proxsuite", "qpsolvers", "cvxpy"} <= set(bilevel.available_solvers())
+
 
 #: Backends that report an infeasible program only as "not solved", and why.
 INFEASIBLE_UNDETECTED = {
@@ -177,10 +170,7 @@ def test_undetected_lists_name_backends_that_miss_the_status(name, kind):
     assert sol.status is not status, f"{name} reports {status}: remove it from the list"
 
 
-@pytest.mark.skipif(not _installed("qpsolvers"), reason="qpsolvers not installed")
 def test_unknown_qpsolvers_subsolver_lists_installed():
-    import qpsolvers
-
     with pytest.raises(SolverNotFound) as info:
         make_backend("qpsolvers:no_such_solver")
     assert info.value.available == [f"qpsolvers:{s}" for s in qpsolvers.available_solvers]
@@ -190,10 +180,7 @@ def test_unknown_qpsolvers_subsolver_lists_installed():
         make_backend("qpsolvers")  # a sub-solver is required
 
 
-@pytest.mark.skipif(not _installed("cvxpy"), reason="cvxpy not installed")
 def test_unknown_cvxpy_solver_lists_installed():
-    import cvxpy
-
     with pytest.raises(SolverNotFound) as info:
         bilevel.solve(_infeasible(), solver="cvxpy:NO_SUCH_SOLVER")
     for s in cvxpy.installed_solvers():
@@ -215,15 +202,12 @@ def test_unknown_setting_is_named(name):
      ("qpsolvers:proxqp", {"max_iter": 1}), ("cvxpy:SCS", {"max_iters": 1})],
 )
 def test_settings_are_forwarded(name, settings):
-    if name not in ALL:
-        pytest.skip(f"{name} not installed")
     program = random_program(0, polyhedral_only=True).program
     assert make_backend(name).solve_raw(program).status is Status.SOLVED
     raw = make_backend(name, **settings).solve_raw(program)
     assert raw.status in (Status.MAX_ITERATIONS, Status.INACCURATE), raw.backend_status
 
 
-@pytest.mark.skipif(not _installed("proxsuite"), reason="proxsuite not installed")
 def test_proxsuite_warm_start_per_key():
     base = random_program(2, n=20, polyhedral_only=True).program
     rng = np.random.default_rng(0)

@@ -11,27 +11,18 @@ diffcp in ``test_sensitivity.py`` and ``test_dynamics.py``.
 
 import numpy as np
 import pytest
+import qpsolvers
 
-from bilevel import SolverError, Status, available_solvers
+from bilevel import SolverError, Status
 from bilevel.dynamics import make_dynamics
 from bilevel.solvers import make_backend
 
 
 def installed_backends():
-    names = []
-    installed = set(available_solvers())
-    if "proxsuite" in installed:
-        names.append("proxsuite")
-    if "cvxpy" in installed:
-        import cvxpy
-
-        have = cvxpy.installed_solvers()
-        names += [f"cvxpy:{s}" for s in ("CLARABEL", "SCS", "ECOS") if s in have]
-    if "qpsolvers" in installed:
-        import qpsolvers
-
-        names += [f"qpsolvers:{s}" for s in qpsolvers.available_solvers]
-    return names
+    """Every backend but the reference (the test dependencies install them all; see
+    ``test_backends.py::test_the_test_dependencies_bring_every_backend``)."""
+    return (["proxsuite"] + [f"cvxpy:{s}" for s in ("CLARABEL", "SCS", "ECOS")]
+            + [f"qpsolvers:{s}" for s in qpsolvers.available_solvers])
 
 
 SCENARIOS = {

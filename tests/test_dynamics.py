@@ -1,5 +1,6 @@
 """The box-rotation dynamics: Jacobians, physics, an independent cvxpy step, bad input."""
 
+import cvxpy as cp
 import numpy as np
 import pytest
 
@@ -272,7 +273,6 @@ def cvxpy_step(config, x, u):
     Anitescu cones at the points; the contact force is recovered from the pusher rows of
     the stationarity condition, independent of any dual sign convention.
     """
-    cp = pytest.importorskip("cvxpy")
     a, m_box, mu_s, mu_p, h, g = 0.02, 1.0, 1.0, 0.5, 0.05, 9.81
     r_p, m_pusher = 0.001, 10.0
     cm = config["contact_model"]
@@ -451,7 +451,6 @@ def test_smoothed_friction_is_viscous_below_eps_and_coulomb_above():
 
 
 def test_smoothed_program_stays_a_qp():
-    pytest.importorskip("proxsuite")
     cfg = MODELS["fdlc2"]
     clarabel = make_dynamics(cfg).smoothed(1e-4)
     proxqp = make_dynamics({**cfg, "solver": {"name": "proxsuite"}}).smoothed(1e-4)

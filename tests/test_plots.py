@@ -22,9 +22,6 @@ from bilevel.plots import (
     pusher_centre,
 )
 
-pytest.importorskip("matplotlib")
-pytest.importorskip("PIL")
-
 PNG_SIGNATURE = b"\x89PNG\r\n\x1a\n"
 H, SIDE, RADIUS, WIDTH = 0.05, 0.02, 0.001, 0.005
 
@@ -209,7 +206,6 @@ def test_any_models_and_goals(tmp_path: Path):
 
 def test_figure_contents(results: Path):
     """Panels per model and goal, one line per force component, yaw drawn in degrees."""
-    pytest.importorskip("matplotlib")
     from bilevel import plots
 
     study = load_study(results)

@@ -149,7 +149,9 @@ def test_perturbation_draws_are_seeded():
 
 @pytest.fixture(scope="module")
 def mujoco():
-    return pytest.importorskip("mujoco")
+    import mujoco  # part of the test dependencies: a missing install fails, never skips
+
+    return mujoco
 
 
 def _scene(mujoco, pad="point", mass=10.0, damping=200.0, stiffness=None):
@@ -353,7 +355,6 @@ def test_validate_writes_its_files(mujoco, tmp_path):
 
 
 def test_validate_figure(mujoco, tmp_path):
-    pytest.importorskip("matplotlib")
     from bilevel.validate import validate
 
     results = _tiny_results(tmp_path)
