@@ -3,6 +3,7 @@
 import csv
 import json
 import os
+import re
 import subprocess
 import sys
 import time
@@ -157,10 +158,25 @@ def test_list_names_builtins(capsys):
 
 
 def test_check_gradients_reports_small_errors(capsys):
-    assert main(["check-gradients", "--steps", "3", "--set", "study.contact_models=['fdlc']"]) == 0
-    out = capsys.readouterr().out
-    worst = float(out.strip().splitlines()[-1].split()[-1])
-    assert worst < 1e-5
+    """Along a rollout that turns the box: seed 9's perturbed pushes turn the FDLC box by
+    -4.3 deg in step 1, a step without a kink, where A and B carry the rotation."""
+    args = ["check-gradients", "--steps", "3", "--set", "study.contact_models=['fdlc']",
+            "--set", "study.seed=9"]
+    assert main(args) == 0
+    out = capsys.readouterr().out.strip().splitlines()
+    rows = [re.match(r"\s+t=\s*(\d+) yaw=\s*(\S+) deg\s+A (\S+)\s+B (\S+)(\s+kink)?$", line)
+            for line in out if line.lstrip().startswith("t=")]
+    assert len(rows) == 3 and all(rows)
+    yaw = [float(r[2]) for r in rows]
+    errors = [max(float(r[3]), float(r[4])) for r in rows]
+    kink = [r[5] is not None for r in rows]
+    turning = [t for t in range(len(rows) - 1) if abs(yaw[t + 1] - yaw[t]) > 1.0 and not kink[t]]
+    assert turning == [1], (yaw, kink)
+    assert max(errors[t] for t in turning) < 1e-6  # measured: 3.9e-9
+    worst = float(out[-1].split()[-1])
+    assert out[-1].startswith("worst error at smooth steps")
+    assert worst == pytest.approx(max(e for e, k in zip(errors, kink) if not k), rel=1e-2)
+    assert worst < 1e-6
 
 
 def test_a_run_killed_midway_leaves_no_summary(short_config, tmp_path):
