@@ -342,6 +342,7 @@ def test_random_states_never_return_nonfinite():
 
     dynamics = {name: make_dynamics(cfg) for name, cfg in MODELS.items()}
     floats = st.floats(-1.0, 1.0, allow_nan=False)
+    outcomes: dict[str, list[str]] = {name: [] for name in MODELS}  # "ok" or the failed status
 
     @settings(max_examples=3000, deadline=None, derandomize=True,
               suppress_health_check=[HealthCheck.too_slow])
@@ -361,8 +362,10 @@ def test_random_states_never_return_nonfinite():
         u = np.asarray(forces[: 2 * N])
         try:
             x_next = dyn.step(x, u)
-        except SolverError:
+        except SolverError as err:  # allowed, rarely (bounded below), and by status
+            outcomes[model].append(err.status)
             return
+        outcomes[model].append("ok")
         assert np.all(np.isfinite(x_next))
         f = dyn.contact_forces(x, u)
         assert np.all(np.isfinite(f))
@@ -370,6 +373,12 @@ def test_random_states_never_return_nonfinite():
         assert np.all(np.abs(f[:, 1]) <= dyn.params.mu_pusher * f[:, 0] + 1e-6)
 
     check()
+    # measured: 1 failure (fdlc2, max_iterations) in 3000 samples, about 1000 per model
+    for model, seen in outcomes.items():
+        failed = [status for status in seen if status != "ok"]
+        assert len(seen) >= 500, (model, len(seen))
+        assert len(failed) <= 0.01 * len(seen), (model, failed)
+        assert set(failed) <= {"max_iterations", "inaccurate", "numerical_error"}, failed
 
 
 # --------------------------------------------------------------------------- bad input
