@@ -3,7 +3,7 @@
 import csv
 import json
 import os
-import signal
+import re
 import subprocess
 import sys
 import time
@@ -158,35 +158,64 @@ def test_list_names_builtins(capsys):
 
 
 def test_check_gradients_reports_small_errors(capsys):
-    assert main(["check-gradients", "--steps", "3", "--set", "study.contact_models=['fdlc']"]) == 0
-    out = capsys.readouterr().out
-    worst = float(out.strip().splitlines()[-1].split()[-1])
-    assert worst < 1e-5
+    """Along a rollout that turns the box: seed 9's perturbed pushes turn the FDLC box by
+    -4.3 deg in step 1, a step without a kink, where A and B carry the rotation."""
+    args = ["check-gradients", "--steps", "3", "--set", "study.contact_models=['fdlc']",
+            "--set", "study.seed=9"]
+    assert main(args) == 0
+    out = capsys.readouterr().out.strip().splitlines()
+    rows = [re.match(r"\s+t=\s*(\d+) yaw=\s*(\S+) deg\s+A (\S+)\s+B (\S+)(\s+kink)?$", line)
+            for line in out if line.lstrip().startswith("t=")]
+    assert len(rows) == 3 and all(rows)
+    yaw = [float(r[2]) for r in rows]
+    errors = [max(float(r[3]), float(r[4])) for r in rows]
+    kink = [r[5] is not None for r in rows]
+    turning = [t for t in range(len(rows) - 1) if abs(yaw[t + 1] - yaw[t]) > 1.0 and not kink[t]]
+    assert turning == [1], (yaw, kink)
+    assert max(errors[t] for t in turning) < 1e-6  # measured: 3.9e-9
+    worst = float(out[-1].split()[-1])
+    assert out[-1].startswith("worst error at smooth steps")
+    assert worst == pytest.approx(max(e for e, k in zip(errors, kink) if not k), rel=1e-2)
+    assert worst < 1e-6
 
 
 def test_a_run_killed_midway_leaves_no_summary(short_config, tmp_path):
+    """Killed after the first run's file is written, while the second run is being solved.
+
+    Serial in-process runs (``--workers 1``) write each run file when that run finishes; the
+    first (point, converges in ~0.5 s) is quick and the second (fdlc with 6 points, ~3.5 s)
+    is slow, so the kill lands between the two files.
+    """
     out = tmp_path / "killed"
     out.mkdir()
     (out / "summary.json").write_text("{}")  # a stale summary must not survive
     env = {**os.environ, "MPLBACKEND": "Agg"}
     proc = subprocess.Popen(
         [sys.executable, "-m", "bilevel.cli", "run", str(short_config), "--out", str(out),
-         "--set", "optimizer.max_iterations=200", "--set", "task.horizon=26",
+         "--workers", "1", "--set", "study.goals_deg=[60]", "--set", "contact_model.n_points=6",
+         "--set", "optimizer.max_iterations=200",
          "--set", "optimizer.kappa_schedule=[1e-3, 1e-5, 1e-7]",
          "--set", "optimizer.friction_smoothing_schedule=[1e-3, 1e-4, 0.0]"],
         env=env, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL,
     )
-    deadline = time.time() + 120
-    while time.time() < deadline and not (out / "config.toml").exists():
-        time.sleep(0.05)
-    time.sleep(0.5)
-    assert proc.poll() is None, "the run finished before it could be killed"
-    proc.send_signal(signal.SIGKILL)
-    proc.wait()
+    first = out / "runs" / "point_goal60.npz"
+    try:
+        deadline = time.time() + 120
+        while time.time() < deadline and not first.exists() and proc.poll() is None:
+            time.sleep(0.02)
+        assert first.exists(), "the first run file never appeared"
+        assert proc.poll() is None, "the run finished before it could be killed"
+    finally:
+        proc.kill()
+        proc.wait()
     assert not (out / "summary.json").exists()
     assert not (out / "summary.csv").exists()
-    for path in (out / "runs").glob("*.npz") if (out / "runs").exists() else []:
-        np.load(path)["controls"]  # any run file that exists is complete
+    # the finished run's file is complete; the killed run left none, not even a temporary
+    assert sorted(p.name for p in (out / "runs").iterdir()) == ["point_goal60.npz"]
+    with np.load(first) as data:
+        assert data["states"].shape == (7, 3) and data["controls"].shape == (6, 2)
+        assert np.all(np.isfinite(data["controls"]))
+        assert json.loads(str(data["meta"]))["goal_deg"] == 60.0
 
 
 def test_console_script_is_installed():

@@ -1,5 +1,6 @@
 """The box-rotation dynamics: Jacobians, physics, an independent cvxpy step, bad input."""
 
+import cvxpy as cp
 import numpy as np
 import pytest
 
@@ -157,24 +158,102 @@ def test_free_point_moves_by_force_over_mass(mode):
     assert x_next[0] == 0.0 or abs(x_next[0]) < 1e-12
 
 
+def left_face_gap(theta, points, a=0.02, r_p=0.001):
+    """Signed distance of points in the left face's region: ``n(theta) . p - a/2 - r_p``
+    with the face normal ``n = R(theta) (-1, 0)``, and ``dn/dtheta``."""
+    n = np.array([-np.cos(theta), -np.sin(theta)])
+    return points @ n - a / 2 - r_p, np.array([np.sin(theta), -np.cos(theta)])
+
+
 @pytest.mark.parametrize("model", list(MODELS))
-def test_no_penetration_beyond_anitescu_term(model):
+@pytest.mark.parametrize("kind", ["stick", "slide", "turn"])
+def test_no_penetration_beyond_anitescu_term(model, kind):
+    """The true gap after the step is the linearised one plus the exact rotation remainder.
+
+    The rows ``phi/h + Jn v +- mu Jt v = s+-`` make the linearised gap
+    ``phi + h Jn v = h (s+ + s-)/2 >= h mu |Jt v|`` (the Anitescu separation, 0 when
+    sticking). The true gap at ``q+ = q + h v``, computed here by hand for the left face,
+    differs from it by ``phi(q+) - phi(q) - h dphi/dq v``, nonzero only when the box turns;
+    only a negative remainder could make the points penetrate (here the turns separate them).
+    """
     dyn = make_dynamics(MODELS[model])
-    for kind in ("stick", "slide", "turn"):
-        x, u = scenario(dyn, kind)
-        sol = dyn.solve(x, u)
-        x_next = dyn.step(x, u)
-        phi_next = dyn.signed_distance(x_next)
-        # rows phi/h + Jn v +- mu Jt v >= 0: the linearised gap after the step,
-        # phi + h Jn v = h (s+ + s-)/2 >= h mu |Jt v|, is the Anitescu separation
-        slack = sol.s[dyn.pusher_rows].reshape(-1, 2)
-        assert np.all(slack >= -1e-10)
-        gap = dyn.h * slack.mean(axis=1)
-        # the true gap differs from the linearised one h*s_0 (the documented Anitescu
-        # separation, 0 when sticking) only at second order in the rotation
-        second_order = 1e-9 + dyn.params.box_side * (x_next[0] - x[0]) ** 2
-        assert phi_next.min() >= -second_order, (kind, phi_next)
-        np.testing.assert_allclose(phi_next, gap, atol=second_order)
+    x, u = scenario(dyn, kind)
+    sol = dyn.solve(x, u)
+    x_next = dyn.step(x, u)
+    h, N = dyn.h, dyn.n_points
+    v = (x_next - x) / h
+    omega, v_points = v[0], v[1:].reshape(N, 2)
+    points, points_next = dyn.points(x), dyn.points(x_next)
+    for theta, p in ((x[0], points), (x_next[0], points_next)):  # in the face region
+        along = p @ np.array([-np.sin(theta), np.cos(theta)])
+        assert np.all(np.abs(along) < 0.01)
+    phi, dn = left_face_gap(x[0], points)
+    true_gap, _ = left_face_gap(x_next[0], points_next)
+    n = np.array([-np.cos(x[0]), -np.sin(x[0])])
+    linear_gap = phi + h * (v_points @ n + omega * (points @ dn))
+    remainder = true_gap - linear_gap
+    np.testing.assert_allclose(dyn.signed_distance(x_next), true_gap, rtol=0, atol=1e-15)
+    slack = sol.s[dyn.pusher_rows].reshape(-1, 2)
+    assert np.all(slack >= -1e-12)
+    np.testing.assert_allclose(h * slack.mean(axis=1), linear_gap, rtol=0, atol=1e-12)
+    # Anitescu: the rows differ by 2 mu Jt v (the relative tangential velocity against the
+    # box point, by hand), and at a pressed point one row is active, so that the
+    # linearised gap is exactly h mu |Jt v|: 0 when sticking, a separation when sliding
+    t = np.array([-n[1], n[0]])
+    jt_v = v_points @ t - omega * (points[:, 0] * t[1] - points[:, 1] * t[0]) + omega * (
+        phi + dyn.params.pusher_radius)
+    mu = dyn.params.mu_pusher
+    np.testing.assert_allclose((slack[:, 0] - slack[:, 1]) / 2, mu * jt_v, rtol=0, atol=1e-12)
+    pressed = dyn.contact_forces(x, u)[:, 0] > 1e-6
+    assert pressed.all()  # every scenario pushes with every point
+    np.testing.assert_allclose(linear_gap, h * mu * np.abs(jt_v), rtol=0, atol=1e-12)
+    if kind == "stick":
+        np.testing.assert_allclose(jt_v, 0.0, atol=1e-12)
+    if kind == "turn":  # the rotation leaves the points 0.02 to 0.7 mm off the face
+        assert remainder.min() > 1e-5
+    else:
+        np.testing.assert_allclose(remainder, 0.0, atol=1e-15)
+    # penetration only by a negative remainder: none in these steps
+    assert np.all(true_gap >= np.minimum(remainder, 0.0) - 1e-12)
+    assert true_gap.min() >= -1e-12
+
+
+#: Box-frame positions [m] of points in every region of the 20 mm square (1 mm pusher
+#: radius): the four face regions, the four corner regions (both coordinates outside, where
+#: the normal turns with the point) and one point inside the box (nearest face: left).
+REGIONS = {
+    "left": (-0.0125, 0.003), "right": (0.013, -0.004), "top": (0.002, 0.0115),
+    "bottom": (-0.005, -0.014), "corner++": (0.012, 0.0135), "corner-+": (-0.0115, 0.012),
+    "corner--": (-0.013, -0.0125), "corner+-": (0.0122, -0.011), "inside": (-0.0085, 0.001),
+}
+
+
+@pytest.mark.parametrize("mode", ["quasi_dynamic", "dynamic"])
+@pytest.mark.parametrize("theta", [0.0, 0.7, -2.0])
+def test_signed_distance_jacobian_matches_finite_differences(theta, mode):
+    """The real geometry (nonlinear in the yaw, the corner normals in the points too)."""
+    dyn = make_dynamics(with_mode({"contact_model": {"name": "fdlc", "n_points": len(REGIONS)}},
+                                  mode))
+    R = np.array([[np.cos(theta), -np.sin(theta)], [np.sin(theta), np.cos(theta)]])
+    x = np.zeros(dyn.nx)
+    x[0] = theta
+    x[1 : dyn.nq] = (np.array(list(REGIONS.values())) @ R.T).ravel()
+    phi = dyn.signed_distance(x)
+    a, r_p = 0.02, 0.001
+    pb = np.array(list(REGIONS.values()))
+    corner = np.hypot(np.abs(pb[:, 0]) - a / 2, np.abs(pb[:, 1]) - a / 2) - r_p
+    face = np.max(np.abs(pb), axis=1) - a / 2 - r_p
+    want = np.where((np.abs(pb) > a / 2).all(axis=1), corner, face)
+    np.testing.assert_allclose(phi, want, rtol=0, atol=1e-15)  # the regions are as named
+    J = dyn.signed_distance_jacobian(x)
+    assert J.shape == (dyn.n_points, dyn.nx)
+    eps = 1e-7
+    J_fd = np.column_stack([(dyn.signed_distance(x + e) - dyn.signed_distance(x - e)) / (2 * eps)
+                            for e in eps * np.eye(dyn.nx)])
+    np.testing.assert_allclose(J, J_fd, rtol=0, atol=1e-8)
+    assert np.abs(J[:, 0]).min() > 5e-4  # every point's gap moves with the yaw
+    if mode == "dynamic":
+        assert not J[:, dyn.nq :].any()  # velocities do not move the gap
 
 
 def test_exact_gradient_vanishes_at_initial_guess_and_smoothed_does_not():
@@ -195,7 +274,6 @@ def cvxpy_step(config, x, u):
     Anitescu cones at the points; the contact force is recovered from the pusher rows of
     the stationarity condition, independent of any dual sign convention.
     """
-    cp = pytest.importorskip("cvxpy")
     a, m_box, mu_s, mu_p, h, g = 0.02, 1.0, 1.0, 0.5, 0.05, 9.81
     r_p, m_pusher = 0.001, 10.0
     cm = config["contact_model"]
@@ -265,6 +343,7 @@ def test_random_states_never_return_nonfinite():
 
     dynamics = {name: make_dynamics(cfg) for name, cfg in MODELS.items()}
     floats = st.floats(-1.0, 1.0, allow_nan=False)
+    outcomes: dict[str, list[str]] = {name: [] for name in MODELS}  # "ok" or the failed status
 
     @settings(max_examples=3000, deadline=None, derandomize=True,
               suppress_health_check=[HealthCheck.too_slow])
@@ -284,8 +363,10 @@ def test_random_states_never_return_nonfinite():
         u = np.asarray(forces[: 2 * N])
         try:
             x_next = dyn.step(x, u)
-        except SolverError:
+        except SolverError as err:  # allowed, rarely (bounded below), and by status
+            outcomes[model].append(err.status)
             return
+        outcomes[model].append("ok")
         assert np.all(np.isfinite(x_next))
         f = dyn.contact_forces(x, u)
         assert np.all(np.isfinite(f))
@@ -293,6 +374,12 @@ def test_random_states_never_return_nonfinite():
         assert np.all(np.abs(f[:, 1]) <= dyn.params.mu_pusher * f[:, 0] + 1e-6)
 
     check()
+    # measured: 1 failure (fdlc2, max_iterations) in 3000 samples, about 1000 per model
+    for model, seen in outcomes.items():
+        failed = [status for status in seen if status != "ok"]
+        assert len(seen) >= 500, (model, len(seen))
+        assert len(failed) <= 0.01 * len(seen), (model, failed)
+        assert set(failed) <= {"max_iterations", "inaccurate", "numerical_error"}, failed
 
 
 # --------------------------------------------------------------------------- bad input
@@ -375,7 +462,6 @@ def test_smoothed_friction_is_viscous_below_eps_and_coulomb_above():
 
 
 def test_smoothed_program_stays_a_qp():
-    pytest.importorskip("proxsuite")
     cfg = MODELS["fdlc2"]
     clarabel = make_dynamics(cfg).smoothed(1e-4)
     proxqp = make_dynamics({**cfg, "solver": {"name": "proxsuite"}}).smoothed(1e-4)
