@@ -37,7 +37,7 @@ import numpy as np
 from bilevel.cone_program import ConeProgram
 from bilevel.config import Config, resolve
 from bilevel.errors import InvalidInputError, SolverError
-from bilevel.sensitivity import KKTSystem, central_point
+from bilevel.sensitivity import KKTSystem, SparseDirections, central_point
 from bilevel.solution import Solution
 from bilevel.solvers import make_backend, solve_with
 from bilevel.tasks import StateLayout, StepData, Task, make_task
@@ -60,6 +60,12 @@ class DynamicsOptions:
     solver_settings : forwarded to the backend.
     kkt_tolerance : relative KKT residual a refined solution must reach.
     cache_size : number of recent solves kept.
+    contact_friction : ``"anitescu"``: one program per step, the pusher rows as the task
+        emits them (Anitescu's relaxed cone); ``"coulomb"``: the fixed point of programs
+        whose pusher rows are shifted by the contact model's Coulomb correction (module
+        docstring).
+    coulomb_iterations, coulomb_tolerance : at most that many programs per step, until the
+        shift changes by at most the tolerance [m/s].
     """
 
     mode: str = "quasi_dynamic"
@@ -70,6 +76,9 @@ class DynamicsOptions:
     solver_settings: Mapping[str, Any] = field(default_factory=dict)
     kkt_tolerance: float = 1e-10
     cache_size: int = 108
+    contact_friction: str = "coulomb"
+    coulomb_iterations: int = 25
+    coulomb_tolerance: float = 1e-13
 
     @classmethod
     def from_config(cls, config: Config) -> DynamicsOptions:
@@ -77,7 +86,9 @@ class DynamicsOptions:
                    gradient_method=config.gradient.method, fd_step=config.gradient.fd_step,
                    solver=config.solver.name, solver_settings=dict(config.solver.settings),
                    kkt_tolerance=config.solver.kkt_tolerance,
-                   cache_size=4 * (config.task.horizon + 1))
+                   cache_size=4 * (config.task.horizon + 1),
+                   contact_friction=config.task.contact_friction,
+                   coulomb_iterations=config.task.coulomb_iterations)
 
 
 @dataclass
@@ -87,6 +98,8 @@ class _Step:
     program: ConeProgram
     data: StepData
     solution: Solution
+    coulomb: bool = False  # the program is the Coulomb fixed point's
+    coulomb_iterations: int = 0
 
 
 class OptimizationDynamics:
@@ -104,6 +117,9 @@ class OptimizationDynamics:
         if options.mode not in ("quasi_dynamic", "dynamic"):
             raise InvalidInputError("mode", f"must be 'quasi_dynamic' or 'dynamic', got "
                                             f"{options.mode!r}")
+        if options.contact_friction not in ("anitescu", "coulomb"):
+            raise InvalidInputError("task.contact_friction", "must be 'anitescu' or 'coulomb', "
+                                    f"got {options.contact_friction!r}")
         if options.gradient_method not in ("implicit", "finite_difference"):
             raise InvalidInputError("gradient.method", "must be 'implicit' or "
                                     f"'finite_difference', got {options.gradient_method!r}")
@@ -152,6 +168,17 @@ class OptimizationDynamics:
             return hit
         q, v_prev = self._split(x)
         program, data = self.task.program(q, v_prev, u)
+        solution = self._solve_program(program, x, u, t)
+        step = _Step(program, data, solution)
+        if self.options.contact_friction == "coulomb":
+            step = self._coulomb_fixed_point(step, x, u, t)
+        if len(self._solves) >= self.options.cache_size:
+            self._solves.pop(next(iter(self._solves)))  # oldest first
+        self._solves[key] = step
+        return step
+
+    def _solve_program(self, program: ConeProgram, x: np.ndarray, u: np.ndarray,
+                       t: int | None) -> Solution:
         solution = solve_with(self._backend, program, self.solver_name,
                               kkt_tolerance=self.options.kkt_tolerance,
                               key=t if self._keyed_backend else None)
@@ -162,11 +189,50 @@ class OptimizationDynamics:
                 f"lower-level solve failed ({solution.status}, KKT residual "
                 f"{solution.kkt_residual:.1e}) at x={x.tolist()}, u={u.tolist()}",
             )
-        step = _Step(program, data, solution)
-        if len(self._solves) >= self.options.cache_size:
-            self._solves.pop(next(iter(self._solves)))  # oldest first
-        self._solves[key] = step
-        return step
+        return solution
+
+    def _coulomb_fixed_point(self, step: _Step, x: np.ndarray, u: np.ndarray,
+                             t: int | None) -> _Step:
+        r"""Programs with the contact rows' ``b`` shifted by ``c`` until ``c = c(v(c))``.
+
+        ``v(c)`` is the solution of the program shifted by ``c`` and ``c(v)`` the contact
+        model's correction; ``c_0 = 0`` is Anitescu's program. Plain iteration
+        ``c <- c(v(c))`` converges linearly (a dozen programs for a sliding point), so the
+        fixed point is found by Newton steps on ``F(c) = c(v(c)) - c``, with
+        ``dF/dc = c_v v_c - I`` from the KKT derivative of the shifted program along the
+        shifted rows; a step that does not lower ``|F|`` falls back to the plain update.
+        Stops when ``|F(c)|_inf <= coulomb_tolerance``; each program counts as a solve.
+        """
+        base, data = step.program, step.data
+        shift = np.zeros(0)
+        best = np.inf
+        for k in range(1, self.options.coulomb_iterations + 1):
+            new = self.task.coulomb_shift(data, step.solution.x[: self.nq], True)
+            residual = new.shift - shift if k > 1 else new.shift
+            size = float(np.max(np.abs(residual), initial=0.0))
+            if size <= self.options.coulomb_tolerance:
+                return _Step(step.program, data, step.solution, True, k - 1)
+            if k == 1 or size >= best:
+                update = residual  # plain fixed-point update
+            else:
+                sol = step.solution
+                r = new.rows.size
+                db = np.zeros((step.program.m, r))
+                db[new.rows, np.arange(r)] = 1.0
+                dv_dc = KKTSystem(step.program, sol.x, sol.s, sol.z).jacobian(db=db)[0]
+                jac = new.d_velocity @ dv_dc[: self.nq] - np.eye(r)
+                update = -np.linalg.lstsq(jac, residual, rcond=None)[0]
+            best = min(best, size)
+            shift = np.maximum((shift if k > 1 else 0.0) + update, 0.0)
+            b = base.b.copy()
+            b[new.rows] += shift
+            program = ConeProgram(base.P, base.q, base.A, b, base.cones,
+                                  structure=base.structure, validate=False)
+            step = _Step(program, data, self._solve_program(program, x, u, t))
+        raise SolverError("coulomb_not_converged",
+                          f"the Coulomb fixed point did not converge in "
+                          f"{self.options.coulomb_iterations} programs at x={x.tolist()}, "
+                          f"u={u.tolist()}")
 
     def _next_state(self, x: np.ndarray, v: np.ndarray) -> np.ndarray:
         q_next = x[: self.nq] + self.h * v
@@ -174,8 +240,11 @@ class OptimizationDynamics:
 
     # ------------------------------------------------------------------ public API
     def program(self, x: Any, u: Any) -> ConeProgram:
-        """The step's :class:`~bilevel.ConeProgram` at ``(x, u)``."""
+        """The step's :class:`~bilevel.ConeProgram` at ``(x, u)``: the task's program, or
+        with ``contact_friction = "coulomb"`` the fixed point's (found by solving)."""
         x, u = self._check(x, u)
+        if self.options.contact_friction == "coulomb":
+            return self._solve(x, u).program
         return self.task.program(*self._split(x), u)[0]
 
     def solve(self, x: Any, u: Any, t: int | None = None) -> Solution:
@@ -240,8 +309,24 @@ class OptimizationDynamics:
         if kappa > 0:
             y, s, z, _ = central_point(step.program, y, s, z, kappa)
         directions = self.task.data_derivatives(step.data, self.velocity)
-        dy, _, _ = KKTSystem(step.program, y, s, z).jacobian(directions)
-        return dy[: self.nq]
+        if not step.coulomb:
+            dy, _, _ = KKTSystem(step.program, y, s, z).jacobian(directions)
+            return dy[: self.nq]
+        # at the fixed point v = S(theta, c), c = c(theta, v): the shift's own directions
+        # (one db column per shifted row) give dS/dc, then (I - S_c c_v) dv = S_theta + S_c c_theta
+        shift = self.task.coulomb_shift(step.data, sol.x[: self.nq], True, self.velocity)
+        p, r, m = directions.p, shift.rows.size, step.program.m
+        db_shift = np.zeros((m, r))
+        db_shift[shift.rows, np.arange(r)] = 1.0
+        dq = directions.dq if directions.dq is not None else np.zeros((step.program.n, p))
+        db = directions.db if directions.db is not None else np.zeros((m, p))
+        extended = SparseDirections(
+            p + r, dP=directions.dP, dA=directions.dA,
+            dq=np.hstack([dq, np.zeros((dq.shape[0], r))]), db=np.hstack([db, db_shift]))
+        dy, _, _ = KKTSystem(step.program, y, s, z).jacobian(extended)
+        dv_theta, dv_shift = dy[: self.nq, :p], dy[: self.nq, p:]
+        lhs = np.eye(self.nq) - dv_shift @ shift.d_velocity
+        return np.linalg.solve(lhs, dv_theta + dv_shift @ shift.d_theta)
 
     def _fd_jacobians(self, x: np.ndarray, u: np.ndarray, t: int | None
                       ) -> tuple[np.ndarray, np.ndarray]:

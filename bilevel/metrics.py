@@ -14,7 +14,9 @@ and per-point contact forces ``f_t`` (N, 2) (normal, tangential):
 - ``mode_switches``: changes of any point's contact mode between consecutive steps, the
   mode being ``separated`` (normal force < 1e-3 N), ``sticking`` or ``sliding``
   (:math:`|f_t| \ge (1 - 10^{-6})\,\mu_p f_n`);
-- ``final_error_deg`` :math:`= \theta_T - \theta_{goal}` in degrees.
+- ``final_error_deg`` :math:`= \theta_T - \theta_{goal}` in degrees;
+- the contact-relaxation artefact (:func:`relaxation_artefact`): ``artefact_impulse``
+  [N s], ``artefact_impulse_fraction`` and ``max_relaxation_gap`` [m].
 """
 
 from __future__ import annotations
@@ -26,6 +28,11 @@ from bilevel.tasks.base import StateLayout
 
 GOAL_TOLERANCE_DEG = 0.5
 ZERO_FORCE_N = 1e-3
+#: A point separates from the face when its normal velocity exceeds this [m/s]. On the
+#: default study's plans every step with a normal impulse has either ``J_n v <= 1e-9``
+#: (sticking, or Coulomb sliding) or ``J_n v > 1e-6`` (Anitescu sliding), so any value in
+#: between counts the same steps.
+SEPARATION_SPEED = 1e-7
 SEPARATED, STICKING, SLIDING = 0, 1, 2
 
 
@@ -111,6 +118,38 @@ def contact_modes(forces: np.ndarray, mu: float) -> np.ndarray:
     return np.where(normal < ZERO_FORCE_N, SEPARATED, modes)
 
 
+def relaxation_artefact(forces: np.ndarray, normal_velocity: np.ndarray, h: float,
+                        tol: float = SEPARATION_SPEED) -> dict[str, float]:
+    r"""How much of a plan's contact relies on Anitescu's relaxed cone.
+
+    In the relaxed cone a point that slides along the face at zero gap separates at
+    :math:`\mu_p |v_t|` while it delivers a normal impulse; a real contact delivers a
+    normal impulse only while the gap stays closed. Per step ``t`` and point ``i`` with
+    normal impulse :math:`\lambda_{ti} = h f_{n,ti}` and normal velocity
+    :math:`w_{ti} = J_n v`:
+
+    - ``artefact_impulse`` :math:`= \sum \lambda_{ti}` over ``w_ti > tol`` [N s];
+    - ``artefact_impulse_fraction``: that over :math:`\sum \lambda_{ti}` (0 without contact);
+    - ``max_relaxation_gap`` :math:`= \max h\, w_{ti}` over the steps with a normal impulse:
+      the gap opened while pushing [m].
+
+    Parameters
+    ----------
+    forces : (T, N, 2) normal and tangential force [N].
+    normal_velocity : (T, N) ``J_n v`` over each step [m/s].
+    h : time step [s].
+    """
+    impulse = h * np.asarray(forces, dtype=float)[..., 0]
+    w = np.asarray(normal_velocity, dtype=float)
+    pushing = impulse > ZERO_FORCE_N * h
+    artefact = float(impulse[pushing & (w > tol)].sum())
+    total = float(impulse[pushing].sum())
+    gap = float(np.max(h * w[pushing], initial=0.0))
+    return {"artefact_impulse": artefact,
+            "artefact_impulse_fraction": artefact / total if total > 0 else 0.0,
+            "max_relaxation_gap": max(gap, 0.0)}
+
+
 def run_metrics(
     states: np.ndarray,
     controls: np.ndarray,
@@ -120,9 +159,12 @@ def run_metrics(
     layout: StateLayout,
     mu_pusher: float,
     control_weight: float,
+    normal_velocity: np.ndarray | None = None,
+    time_step: float | None = None,
 ) -> dict[str, float | int]:
     """The metric row of one run (see the module docstring). ``goal`` is the goal yaw in
-    radians; ``layout`` says where the yaw and the pusher points are in a state."""
+    radians; ``layout`` says where the yaw and the pusher points are in a state; the
+    artefact metrics need ``normal_velocity`` (T, N) and ``time_step``."""
     yaw = layout.yaw_of(states)
     reached = goal_reached_step(yaw, np.degrees(goal))
     horizon = len(controls)
@@ -138,4 +180,6 @@ def run_metrics(
         "goal_reached_step": reached,
         "zero_force_steps": int(np.sum(total_normal[:before] < ZERO_FORCE_N)),
         "mode_switches": int(np.sum(modes[1:] != modes[:-1])),
+        **({} if normal_velocity is None else
+           relaxation_artefact(forces, normal_velocity, float(time_step))),
     }

@@ -131,10 +131,9 @@ def run_one(
         dynamics, cost, dynamics.x0, u_init, schedule=_schedule(cfg),
         options=cfg.optimizer.options(), progress=progress,
     )
-    forces = result.contact_forces
-    if forces is None:
-        forces = np.zeros((horizon, dynamics.n_points, 2))
-    metrics = task.metrics(result.states, result.controls, forces, spec.goal,
+    readouts = replay_readouts(dynamics, result.states, result.controls)
+    forces = readouts["contact_forces"]
+    metrics = task.metrics(result.states, result.controls, readouts, spec.goal,
                            dynamics.layout, cfg.cost)
     goal_row = task.goal_row(spec.goal)
     row = {
@@ -152,10 +151,22 @@ def run_one(
     }
     arrays = {
         "states": result.states, "controls": result.controls, "contact_forces": forces,
+        "contact_velocity": np.stack([readouts["normal_velocity"],
+                                      readouts["tangential_velocity"]], axis=-1),
         "cost_history": np.asarray(result.cost_history, dtype=float),
         "meta": np.array(json.dumps(meta)),
     }
     return row, arrays, result
+
+
+def replay_readouts(dynamics: Any, states: np.ndarray, controls: np.ndarray
+                    ) -> dict[str, np.ndarray]:
+    """The task's readouts of every step of a replayed trajectory, stacked over time.
+
+    The replay's solves are in the dynamics' cache, so this costs no lower-level solve.
+    """
+    steps = [dynamics.readouts(states[t], controls[t], t) for t in range(len(controls))]
+    return {k: np.stack([np.asarray(s[k], dtype=float) for s in steps]) for k in steps[0]}
 
 
 def environment() -> tuple[dict[str, str], dict[str, Any]]:

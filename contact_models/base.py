@@ -183,6 +183,23 @@ class ContactModel:
         """
         return anitescu_rows(geometry, h, mu)
 
+    def coulomb_shift(self, geometry: PointGeometry, v: np.ndarray, mu: float,
+                      derivatives: bool = False) -> CoulombShift:
+        r"""The shift of the contact rows that turns Anitescu's cone into Coulomb's law.
+
+        Anitescu's rows ``phi/h + J_n v +- mu J_t v >= 0`` let a sliding point separate at
+        ``mu |J_t v|`` while it delivers a normal impulse. Shifting both rows of point
+        ``i`` by ``c_i = mu |J_t,i v*|``, with ``v*`` the solution of the shifted program
+        (a fixed point, Tasora & Anitescu), leaves ``phi/h + J_n v >= 0`` complementary to
+        the normal impulse, i.e. Signorini's condition with Coulomb friction. This is the
+        shift for the polyhedral rows of :func:`anitescu_rows`; a model with other rows
+        overrides it.
+        """
+        if self.cone_form != "polyhedral":
+            raise NotImplementedError(f"{type(self).__name__} emits {self.cone_form!r} rows "
+                                      "and defines no Coulomb correction")
+        return anitescu_coulomb_shift(geometry, v, mu, derivatives)
+
     def forces_from_duals(self, z: np.ndarray, h: float, mu: float) -> np.ndarray:
         """(N, 2) normal and tangential contact force [N] from the duals of the rows."""
         lam = z.reshape(self.n_points, 2)
@@ -209,6 +226,33 @@ def anitescu_rows(geometry: PointGeometry, h: float, mu: float) -> ConeRows:
     dG[1::2] = geometry.dJn - mu * geometry.dJt
     dg = np.repeat(geometry.dphi / h, 2, axis=0)
     return ConeRows(cols, G, g, dG, dg, cones, point)
+
+
+@dataclass
+class CoulombShift:
+    """Per contact row: ``shift`` (r,) added to ``g``, in local coordinates ``cols`` (r, k)
+    its derivatives ``d_velocity[r, a] = d shift_r / d v[cols[r, a]]`` and ``d_config[r, b]
+    = d shift_r / d q[cols[r, b]]`` (None when not asked for)."""
+
+    shift: np.ndarray
+    cols: np.ndarray
+    d_velocity: np.ndarray | None
+    d_config: np.ndarray | None
+
+
+def anitescu_coulomb_shift(geometry: PointGeometry, v: np.ndarray, mu: float,
+                           derivatives: bool) -> CoulombShift:
+    """``c = mu |J_t v|`` on both rows of each point (see :meth:`ContactModel.coulomb_shift`)."""
+    local_v = v[geometry.cols]  # (N, k)
+    w_t = np.einsum("ik,ik->i", geometry.Jt, local_v)
+    shift = np.repeat(mu * np.abs(w_t), 2)
+    cols = np.repeat(geometry.cols, 2, axis=0)
+    if not derivatives:
+        return CoulombShift(shift, cols, None, None)
+    sign = np.sign(w_t)[:, None]  # 0 at stick: the subgradient 0
+    d_velocity = np.repeat(mu * sign * geometry.Jt, 2, axis=0)
+    d_config = np.repeat(mu * sign * np.einsum("iab,ia->ib", geometry.dJt, local_v), 2, axis=0)
+    return CoulombShift(shift, cols, d_velocity, d_config)
 
 
 def positive(table: Mapping[str, Any], key: str, default: float, allow_zero: bool = False) -> float:

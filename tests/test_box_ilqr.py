@@ -23,17 +23,24 @@ def test_reaches_goal_within_half_a_degree(model, goal_deg):
     row, arrays, result = run_one(spec)
     assert spec.config.task.horizon == 26 and spec.config.task.time_step == 0.05
     assert abs(row["final_error_deg"]) < 0.5, (spec.id, row, result.stop_reason)
-    # the reported trajectory is an exact-model replay of the reported controls
+    # the reported trajectory is an exact-model replay of the reported controls: each
+    # reported state is the step of the one before (checked step by step, because a fresh
+    # solver's answers differ from a long-used one's in the last bits, and the box's
+    # sliding dynamics amplifies that over 26 steps to ~1e-10 rad)
     dyn = make_dynamics(spec.config)
-    x = dyn.x0
-    for u in arrays["controls"]:
-        x = dyn.step(x, u)
-    np.testing.assert_allclose(x, arrays["states"][-1], atol=1e-12)
-    assert math.isclose(np.degrees(x[0]) - goal_deg, row["final_error_deg"], abs_tol=1e-9)
+    states = arrays["states"]
+    np.testing.assert_array_equal(states[0], dyn.x0)
+    for t, u in enumerate(arrays["controls"]):
+        np.testing.assert_allclose(dyn.step(states[t], u, t), states[t + 1], rtol=0,
+                                   atol=1e-14)
+    assert math.isclose(np.degrees(states[-1, 0] - math.radians(goal_deg)),
+                        row["final_error_deg"], abs_tol=1e-12)
     # bounds and forces are physical
     assert np.all(np.abs(arrays["controls"]) <= 50.0 + 1e-9)
     forces = arrays["contact_forces"]
     assert np.all(forces[..., 0] >= -1e-6)
     assert np.all(np.abs(forces[..., 1]) <= 0.5 * forces[..., 0] + 1e-6)
-    # continuation ends with the exact forward model
+    # continuation ends with the exact forward model, the Coulomb fixed point by default
     assert result.stages[-1].friction_smoothing == 0.0
+    assert dyn.options.contact_friction == "coulomb"
+    np.testing.assert_allclose(row["artefact_impulse"], 0.0, atol=1e-12)

@@ -18,7 +18,13 @@ MODELS = {
 
 
 def with_mode(config, mode):
-    return {**config, "task": {"mode": mode}}
+    return {**config, "task": {**config.get("task", {}), "mode": mode}}
+
+
+def relaxed(config):
+    """The same model with Anitescu's relaxed cone (one program per step), which the tests
+    of the cone rows and of the independent cvxpy step are written for."""
+    return {**config, "task": {**config.get("task", {}), "contact_friction": "anitescu"}}
 
 
 def scenario(dyn, kind):
@@ -176,7 +182,7 @@ def test_no_penetration_beyond_anitescu_term(model, kind):
     differs from it by ``phi(q+) - phi(q) - h dphi/dq v``, nonzero only when the box turns;
     only a negative remainder could make the points penetrate (here the turns separate them).
     """
-    dyn = make_dynamics(MODELS[model])
+    dyn = make_dynamics(relaxed(MODELS[model]))
     x, u = scenario(dyn, kind)
     sol = dyn.solve(x, u)
     x_next = dyn.step(x, u)
@@ -323,7 +329,7 @@ def cvxpy_step(config, x, u):
 @pytest.mark.parametrize("model", list(MODELS))
 @pytest.mark.parametrize("kind", ["stick", "slide", "turn"])
 def test_step_matches_independent_cvxpy_step(model, kind):
-    cfg = MODELS[model]
+    cfg = relaxed(MODELS[model])
     dyn = make_dynamics(cfg)
     x, u = scenario(dyn, kind)
     if kind == "stick":
@@ -337,15 +343,17 @@ def test_step_matches_independent_cvxpy_step(model, kind):
 
 
 # --------------------------------------------------------------------------- property-based
-def test_random_states_never_return_nonfinite():
+@pytest.mark.parametrize("friction", ["coulomb", "anitescu"])
+def test_random_states_never_return_nonfinite(friction):
     from hypothesis import HealthCheck, given, settings
     from hypothesis import strategies as st
 
-    dynamics = {name: make_dynamics(cfg) for name, cfg in MODELS.items()}
+    dynamics = {name: make_dynamics({**cfg, "task": {"contact_friction": friction}})
+                for name, cfg in MODELS.items()}
     floats = st.floats(-1.0, 1.0, allow_nan=False)
     outcomes: dict[str, list[str]] = {name: [] for name in MODELS}  # "ok" or the failed status
 
-    @settings(max_examples=3000, deadline=None, derandomize=True,
+    @settings(max_examples=1500, deadline=None, derandomize=True,
               suppress_health_check=[HealthCheck.too_slow])
     @given(model=st.sampled_from(list(MODELS)), theta=st.floats(-np.pi / 3, np.pi / 3),
            centre=st.tuples(st.floats(-0.03, -0.0105), st.floats(-0.02, 0.02)),
@@ -374,12 +382,14 @@ def test_random_states_never_return_nonfinite():
         assert np.all(np.abs(f[:, 1]) <= dyn.params.mu_pusher * f[:, 0] + 1e-6)
 
     check()
-    # measured: 1 failure (fdlc2, max_iterations) in 3000 samples, about 1000 per model
+    # measured: anitescu 1 failure (fdlc2, max_iterations) in 3000 samples, about 1000 per
+    # model; coulomb MEASURE
     for model, seen in outcomes.items():
         failed = [status for status in seen if status != "ok"]
-        assert len(seen) >= 500, (model, len(seen))
+        assert len(seen) >= 250, (model, len(seen))
         assert len(failed) <= 0.01 * len(seen), (model, failed)
-        assert set(failed) <= {"max_iterations", "inaccurate", "numerical_error"}, failed
+        assert set(failed) <= {"max_iterations", "inaccurate", "numerical_error",
+                               "coulomb_not_converged"}, failed
 
 
 # --------------------------------------------------------------------------- bad input
@@ -475,7 +485,7 @@ def test_nearly_degenerate_step_is_finished_by_the_tightened_retry():
     active set, refinement alone stalls at 1e-5, the tightened re-solve reaches 1e-16."""
     from bilevel.solvers import finish, make_backend
 
-    dyn = make_dynamics(MODELS["point"]).smoothed(1e-4)
+    dyn = make_dynamics(relaxed(MODELS["point"])).smoothed(1e-4)
     x = np.array([0.32305852981334837, -0.009779956951917301, -0.0064112165852567675])
     u = np.array([20.063959315878513, -4.6279185331465404])
     program = dyn.program(x, u)

@@ -657,7 +657,8 @@ def test_box_rotation_smoke(contact_model):
     from bilevel.dynamics import make_dynamics
 
     cfg = {} if contact_model == "point" else {"contact_model": {"name": "fdlc", "n_points": 2}}
-    dyn = make_dynamics(cfg)
+    # Anitescu's cone: one lower-level program per step, which the solve count below uses
+    dyn = make_dynamics({**cfg, "task": {"contact_friction": "anitescu"}})
     T, N = 26, dyn.n_points
     u0 = np.zeros((T, dyn.nu))
     u0[:, 0::2] = 1.0 / N  # the paper's initial guess: equal force along +x on each point

@@ -63,7 +63,7 @@ PLUGIN_MODULE = textwrap.dedent(
             self.contact_rows = slice(2, self.m)
             self.structure = (np.ones((self.n, self.n), bool), np.ones((self.m, self.n), bool))
 
-        def geometry(self, q):
+        def contact_geometry(self, q, derivatives=False):
             N = self.n_points
             i = np.arange(N)
             cols = np.stack([np.zeros(N, int), 1 + 2 * i, 2 + 2 * i], axis=1)
@@ -76,7 +76,8 @@ PLUGIN_MODULE = textwrap.dedent(
 
         def program(self, q, v_prev, u):
             h, nq = self.h, self.nq
-            rows = self.contact_model.contact_cones(self.geometry(q), h, self.table.mu_pusher)
+            rows = self.contact_model.contact_cones(self.contact_geometry(q), h,
+                                                    self.table.mu_pusher)
             P = np.zeros((self.n, self.n))
             P[:nq, :nq] = self.M
             qv = np.zeros(self.n)
@@ -106,7 +107,7 @@ PLUGIN_MODULE = textwrap.dedent(
             return SparseDirections(p, dq=dq, db=db)
 
         def signed_distance(self, q, derivatives=False):
-            g = self.geometry(np.asarray(q, float))
+            g = self.contact_geometry(np.asarray(q, float))
             return g.phi, (g.dense_dphi(self.nq) if derivatives else None)
 
         @classmethod
@@ -130,7 +131,7 @@ PLUGIN_MODULE = textwrap.dedent(
             Q[0] = cost.position_weight
             return QuadraticCost(np.diag(Q * 1e-2), 1e-4 * np.eye(self.nu), np.diag(Q), x_goal)
 
-        def metrics(self, states, controls, forces, goal, layout, cost):
+        def metrics(self, states, controls, readouts, goal, layout, cost):
             return {"final_error_m": float(states[-1, 0] - goal)}
     '''
 )

@@ -35,7 +35,7 @@ from bilevel.errors import InvalidInputError
 from bilevel.sensitivity import SparseDirections
 from contact_models.base import ContactModel
 
-__all__ = ["CostTable", "StateLayout", "StepData", "Task", "TaskTable"]
+__all__ = ["CostTable", "RowShift", "StateLayout", "StepData", "Task", "TaskTable"]
 
 
 class TaskTable(BaseModel):
@@ -51,6 +51,10 @@ class TaskTable(BaseModel):
     pusher_mass: float = Field(10.0, gt=0)  # not in the paper; total, split over the points
     pusher_radius: float = Field(0.001, ge=0)  # not in the paper
     friction_smoothing: float = Field(0.0, ge=0)  # support-friction smoothing speed [m/s]
+    # pusher contact: Anitescu's relaxed cone (one cone program per step), or Coulomb's law
+    # by a fixed point of cone programs whose rows are shifted by mu |v_t| (Tasora-Anitescu)
+    contact_friction: Literal["anitescu", "coulomb"] = "coulomb"
+    coulomb_iterations: int = Field(25, ge=1, le=1000)  # fixed-point iterations at most
 
 
 class CostTable(BaseModel):
@@ -118,6 +122,16 @@ class StateLayout:
 
 
 @dataclass
+class RowShift:
+    """A shift of program rows' ``b`` that depends on the solution's velocity ``v``."""
+
+    rows: np.ndarray  # (r,) program rows
+    shift: np.ndarray  # (r,)
+    d_velocity: np.ndarray | None  # (r, nq)
+    d_theta: np.ndarray | None  # (r, p)
+
+
+@dataclass
 class StepData:
     """What a task computed for one program, kept for its derivatives and readouts."""
 
@@ -178,8 +192,39 @@ class Task:
                                                     self.table.mu_pusher)
 
     def readouts(self, data: StepData, x: np.ndarray, z: np.ndarray) -> dict[str, Any]:
-        """Task-specific quantities of a solved step (``x, z`` its primal and dual)."""
-        return {"contact_forces": self.contact_forces(data, z)}
+        """Quantities of a solved step (``x, z`` its primal and dual): ``contact_forces``
+        (N, 2) [N], and the contact kinematics of every point: ``gap`` (N,) the signed
+        distance at the start of the step [m], ``normal_velocity`` and
+        ``tangential_velocity`` (N,) of the point relative to the object over the step
+        [m/s] (``J_n v``, ``J_t v``). Tasks add their own."""
+        geometry = self.contact_geometry(data.q)
+        v = x[: self.nq]
+        w_n = np.einsum("ik,ik->i", geometry.Jn, v[geometry.cols])
+        w_t = np.einsum("ik,ik->i", geometry.Jt, v[geometry.cols])
+        return {"contact_forces": self.contact_forces(data, z), "gap": geometry.phi.copy(),
+                "normal_velocity": w_n, "tangential_velocity": w_t}
+
+    def contact_geometry(self, q: np.ndarray, derivatives: bool = False) -> Any:
+        """The :class:`~contact_models.base.PointGeometry` of the points at ``q``."""
+        raise NotImplementedError
+
+    def coulomb_shift(self, data: StepData, v: np.ndarray, derivatives: bool = False,
+                      velocity: bool = False) -> RowShift:
+        """The contact model's Coulomb correction of the contact rows at velocity ``v``
+        (see :meth:`contact_models.base.ContactModel.coulomb_shift`), in program rows and
+        with derivatives over ``v`` (r, nq) and ``theta = [q, v_prev?, u]`` (r, p)."""
+        geometry = self.contact_geometry(data.q, derivatives)
+        local = self.contact_model.coulomb_shift(geometry, v, self.table.mu_pusher, derivatives)
+        r = local.shift.shape[0]
+        rows = self.contact_rows.start + np.arange(r)
+        if not derivatives:
+            return RowShift(rows, local.shift, None, None)
+        d_velocity = np.zeros((r, self.nq))
+        d_theta = np.zeros((r, (2 * self.nq if velocity else self.nq) + self.nu))
+        index = (np.arange(r)[:, None], local.cols)
+        np.add.at(d_velocity, index, local.d_velocity)
+        np.add.at(d_theta, index, local.d_config)  # only q enters, through the geometry
+        return RowShift(rows, local.shift, d_velocity, d_theta)
 
     def signed_distance(self, q: np.ndarray, derivatives: bool = False
                         ) -> tuple[np.ndarray, np.ndarray | None]:
@@ -219,9 +264,12 @@ class Task:
         per_point = np.tile([initial_force / self.n_points, 0.0], self.n_points)
         return np.tile(per_point, (horizon, 1))
 
-    def metrics(self, states: np.ndarray, controls: np.ndarray, forces: np.ndarray,
-                goal: Any, layout: StateLayout, cost: BaseModel) -> dict[str, Any]:
-        """The ``metric_fields`` of one run (replayed states, controls, forces)."""
+    def metrics(self, states: np.ndarray, controls: np.ndarray,
+                readouts: Mapping[str, np.ndarray], goal: Any, layout: StateLayout,
+                cost: BaseModel) -> dict[str, Any]:
+        """The ``metric_fields`` of one run: replayed states (T+1, nx), controls (T, nu) and
+        the per-step readouts stacked over time (``contact_forces`` (T, N, 2),
+        ``normal_velocity`` (T, N), ...; see :meth:`readouts`)."""
         raise NotImplementedError
 
     def meta(self) -> dict[str, Any]:

@@ -146,7 +146,8 @@ class BoxRotation(Task):
     goal_fields = ("goal_deg",)
     metric_fields = ("final_error_deg", "control_effort", "weighted_control_effort",
                      "travel_distance", "goal_reached_step", "zero_force_steps",
-                     "mode_switches")
+                     "mode_switches", "artefact_impulse", "artefact_impulse_fraction",
+                     "max_relaxation_gap")
 
     def __init__(self, table: BoxRotationTable, contact_model: ContactModel,
                  _geometry_cache: dict[bytes, PointGeometry] | None = None):
@@ -323,8 +324,10 @@ class BoxRotation(Task):
         return float((z[0] - z[1]) / self.h)
 
     def readouts(self, data, x, z):
-        return {"contact_forces": self.contact_forces(data, z),
-                "friction_torque": self.friction_torque(z)}
+        return {**super().readouts(data, x, z), "friction_torque": self.friction_torque(z)}
+
+    def contact_geometry(self, q, derivatives=False):
+        return self._geometry(np.asarray(q, dtype=float), derivatives)
 
     def signed_distance(self, q, derivatives=False):
         q = np.asarray(q, dtype=float)
@@ -381,11 +384,13 @@ class BoxRotation(Task):
         return box_rotation_cost(dynamics, math.radians(goal), horizon=horizon,
                                  **cost.model_dump())
 
-    def metrics(self, states, controls, forces, goal, layout, cost):
+    def metrics(self, states, controls, readouts, goal, layout, cost):
         from bilevel.metrics import run_metrics
 
-        return run_metrics(states, controls, forces, goal=math.radians(goal), layout=layout,
-                           mu_pusher=self.table.mu_pusher, control_weight=cost.control_weight)
+        return run_metrics(states, controls, readouts["contact_forces"], goal=math.radians(goal),
+                           layout=layout, mu_pusher=self.table.mu_pusher,
+                           control_weight=cost.control_weight,
+                           normal_velocity=readouts["normal_velocity"], time_step=self.h)
 
     def meta(self) -> dict[str, Any]:
         return {**super().meta(), "time_step": self.h, "box_side": self.params.box_side,
