@@ -9,6 +9,8 @@ from bilevel.cone_program import (
 )
 from bilevel.errors import (
     BilevelError,
+    BilevelWarning,
+    BrokenPluginError,
     ConfigError,
     InvalidInputError,
     InvalidProgramError,
@@ -65,6 +67,8 @@ __all__ = [
     "solution_derivative",
     "solve",
     "BilevelError",
+    "BilevelWarning",
+    "BrokenPluginError",
     "ConfigError",
     "InvalidInputError",
     "InvalidProgramError",

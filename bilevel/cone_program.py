@@ -192,6 +192,41 @@ def _vector(value: object, name: str) -> np.ndarray:
     return vec
 
 
+#: Largest ``n`` whose ``P`` is checked for positive semidefiniteness in full (a Cholesky
+#: factorization, about 10 ms at n = 1000); larger ``P`` get the necessary diagonal check.
+PSD_CHECK_MAX_N = 1000
+
+
+def _check_psd(P: np.ndarray | sp.csc_array) -> None:
+    r"""Raise unless ``P`` (symmetric) is positive semidefinite to rounding.
+
+    ``P + \tau I`` must have a Cholesky factor, :math:`\tau = 10^{-10} \|P\|_F`: a bound
+    well above the rounding of a PSD matrix, :math:`|\lambda_{min}| \lesssim n \epsilon
+    \|P\|_2`. A non-convex objective would make backends report stationary points
+    (Clarabel: "solved") that are no minimum, and the KKT derivative meaningless.
+    """
+    n = P.shape[0]
+    diag = P.diagonal()
+    if diag.size and diag.min() < 0:
+        i = int(np.argmin(diag))
+        raise InvalidProgramError(
+            "P", f"must be positive semidefinite (the objective convex), but P[{i}, {i}] = "
+            f"{diag[i]:.3g} < 0")
+    if n > PSD_CHECK_MAX_N:
+        return
+    dense = P.toarray() if sp.issparse(P) else P
+    frobenius = float(np.linalg.norm(dense))
+    if frobenius == 0.0:
+        return
+    try:
+        np.linalg.cholesky(dense + 1e-10 * frobenius * np.eye(n))
+    except np.linalg.LinAlgError:
+        smallest = float(np.linalg.eigvalsh(dense)[0])
+        raise InvalidProgramError(
+            "P", f"must be positive semidefinite (the objective convex), but its smallest "
+            f"eigenvalue is {smallest:.3g}") from None
+
+
 class ConeProgram:
     r"""A convex QP/SOCP ``min 1/2 x'Px + q'x  s.t.  Ax + s = b, s in K``.
 
@@ -199,6 +234,8 @@ class ConeProgram:
     ----------
     P : (n, n) array_like or scipy sparse matrix
         Symmetric positive semidefinite. The full matrix is given (not a triangle).
+        Validation checks both (semidefiniteness by a Cholesky factorization for
+        ``n <= PSD_CHECK_MAX_N``, by the sign of the diagonal above).
     q : (n,) array_like
     A : (m, n) array_like or scipy sparse matrix
     b : (m,) array_like
@@ -248,6 +285,7 @@ class ConeProgram:
         scale = max(1.0, abs(P).max() if P.shape[0] else 0.0)
         if asym_max > 1e-12 * scale:
             raise InvalidProgramError("P", f"must be symmetric (max |P - P'| = {asym_max:.3g})")
+        _check_psd(P)
         if isinstance(cones, (str, bytes)) or not isinstance(cones, Sequence):
             raise InvalidProgramError("cones", "must be a sequence of cones")
         cone_tuple = tuple(_as_cone(c, i) for i, c in enumerate(cones))

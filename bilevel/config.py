@@ -13,12 +13,25 @@ Defaults marked "paper" are from the paper's Table I; the others fill what it le
 from __future__ import annotations
 
 import copy
+import dataclasses
+import datetime
+import inspect
+import math
+import re
+import textwrap
+import typing
 import sys
 from collections.abc import Mapping
 from pathlib import Path
-from typing import Any, Literal
+from typing import Annotated, Any, Literal
 
-from pydantic import BaseModel, ConfigDict, Field, ValidationError, field_validator
+from pydantic import (
+    BaseModel,
+    ConfigDict,
+    Field,
+    ValidationError,
+    field_validator,
+    )
 
 from bilevel.errors import ConfigError
 
@@ -27,81 +40,171 @@ if sys.version_info >= (3, 11):
 else:  # pragma: no cover
     import tomli as tomllib
 
-__all__ = ["Config", "apply_overrides", "default_study_text", "dumps_toml", "load", "resolve"]
+__all__ = [
+    "Config",
+    "annotated_defaults_toml",
+    "apply_overrides",
+    "default_study_text",
+    "dumps_toml",
+    "load",
+    "resolve",
+]
+
+
+#: The most pusher points any contact model may take from ``contact_model.n_points``.
+#: FDLC's spring coupling carries a dense derivative tensor of (2N)^3 doubles per step
+#: (64 N^3 bytes: 17 MB at N = 64, but 64 GB at N = 1000), and the step's dense KKT matrix
+#: grows as (4N)^2; ``contact_models.FDLC.max_points`` enforces the same bound.
+MAX_POINTS = 64
+#: The longest horizon: iLQR keeps per-step Jacobians and gains, T (nx^2 + nx nu) doubles
+#: (140 MB at T = 1000 with N = 64), and every iteration solves T cone programs.
+MAX_HORIZON = 1000
+#: A study name: one path component (it names the default output directory).
+_STUDY_NAME = re.compile(r"[A-Za-z0-9][A-Za-z0-9._-]{0,63}")
 
 
 class _Table(BaseModel):
-    model_config = ConfigDict(extra="forbid", validate_assignment=True, frozen=False)
+    # inf and nan are never valid values: every number below has a finite range
+    model_config = ConfigDict(extra="forbid", validate_assignment=True, frozen=False,
+                              allow_inf_nan=False)
 
+
+def _unique(values: list[Any], what: str) -> list[Any]:
+    seen: set[Any] = set()
+    for v in values:
+        if v in seen:
+            raise ValueError(f"{what} {v!r} is listed twice; each run needs its own id")
+        seen.add(v)
+    return values
+
+
+# Each Field's description is the comment written next to the key in the annotated default
+# study (annotated_defaults_toml); the allowed range is appended from the bounds.
+# Ranges of the physical keys were probed with one step and its Jacobians against finite
+# differences at the paper's values: outside them, solves fail (KKT residual not reached)
+# or the derivatives lose several digits.
 
 class StudyTable(_Table):
-    name: str = "box_rotation"
-    goals_deg: list[float] = Field(default_factory=lambda: [10.0, 20.0, 30.0, 40.0])
-    contact_models: list[str] = Field(default_factory=lambda: ["point", "fdlc"])
-    # optional sweep over contact_model.n_points for models that take it (fdlc)
-    n_points: list[int] | None = None
-    seed: int = 0
+    name: str = Field(
+        "box_rotation",
+        description="study name; the default output directory is results/<name>, so it is "
+        "one path component: letters, digits and ._- (first a letter or digit), at most 64 "
+        "characters")
+    goals_deg: list[Annotated[float, Field(gt=-180.0, lt=180.0)]] = Field(
+        default_factory=lambda: [10.0, 20.0, 30.0, 40.0], min_length=1, max_length=100,
+        description="yaw goals [deg], paper Sec. IV; no duplicates")
+    contact_models: list[str] = Field(
+        default_factory=lambda: ["point", "fdlc"], min_length=1, max_length=20,
+        description="contact models compared; each is run at every goal (contact_model.name, "
+        "if given, must be one of them); no duplicates")
+    n_points: list[Annotated[int, Field(ge=1, le=MAX_POINTS)]] | None = Field(
+        None, min_length=1, max_length=MAX_POINTS,
+        description="optional sweep over contact_model.n_points for models that take it "
+        "(fdlc), e.g. [2, 3, 4, 8]; unset: contact_model.n_points; no duplicates")
+    seed: int = Field(0, ge=0, le=2**63 - 1,
+                      description="root seed of the study (64-bit, non-negative)")
 
-    @field_validator("n_points")
+    @field_validator("name")
     @classmethod
-    def _n_points(cls, v: list[int] | None) -> list[int] | None:
-        if v is not None and (not v or any(n < 1 for n in v)):
-            raise ValueError("must be a non-empty list of integers >= 1")
+    def _name(cls, v: str) -> str:
+        if not _STUDY_NAME.fullmatch(v):
+            raise ValueError("must be one path component of letters, digits and ._- (first a "
+                             "letter or digit), at most 64 characters")
         return v
 
     @field_validator("goals_deg")
     @classmethod
     def _goals(cls, v: list[float]) -> list[float]:
-        if not v:
-            raise ValueError("needs at least one goal")
-        for g in v:
-            if not (-180.0 < g < 180.0):
-                raise ValueError(f"goal {g} deg is outside (-180, 180)")
-        return v
+        return _unique(v, "goal")
 
     @field_validator("contact_models")
     @classmethod
     def _models(cls, v: list[str]) -> list[str]:
-        if not v:
-            raise ValueError("needs at least one contact model")
-        return v
+        return _unique(v, "contact model")
+
+    @field_validator("n_points")
+    @classmethod
+    def _n_points(cls, v: list[int] | None) -> list[int] | None:
+        return v if v is None else _unique(v, "n_points")
 
 
 class TaskTable(_Table):
-    mode: Literal["quasi_dynamic", "dynamic"] = "quasi_dynamic"
-    box_side: float = Field(0.02, gt=0)  # paper: a = 0.02 m
-    box_mass: float = Field(1.0, gt=0)  # paper: m = 1 kg
-    mu_surface: float = Field(1.0, ge=0)  # paper: mu_s = 1.0 (object-surface, at the corners)
-    mu_pusher: float = Field(0.5, ge=0)  # paper: mu_p = 0.5 (pusher-object)
-    time_step: float = Field(0.05, gt=0)  # paper: h = 0.05 s
-    horizon: int = Field(26, ge=1)  # paper: T = 26
-    gravity: float = Field(9.81, gt=0)
-    pusher_mass: float = Field(10.0, gt=0)  # not in the paper; total, split over the points
-    pusher_radius: float = Field(0.001, ge=0)  # not in the paper
-    friction_smoothing: float = Field(0.0, ge=0)  # corner speed [m/s] added in the corner cone
+    mode: Literal["quasi_dynamic", "dynamic"] = Field(
+        "quasi_dynamic", description="time stepping: quasi_dynamic (state = configuration, "
+        "the paper's) or dynamic (state = configuration and velocity)")
+    box_side: float = Field(0.02, ge=1e-3, le=1.0,
+                            description="box side a [m], paper Table I; tabletop scale")
+    box_mass: float = Field(1.0, ge=1e-3, le=1e4, description="box mass m [kg], paper Table I; "
+                            "solves fail at 1e-6 kg")
+    mu_surface: float = Field(1.0, ge=0.0, le=10.0,
+                              description="object-surface friction mu_s at the corners, paper "
+                              "Table I")
+    mu_pusher: float = Field(0.5, ge=0.0, le=10.0,
+                             description="pusher-object friction mu_p, paper Table I")
+    time_step: float = Field(0.05, ge=1e-4, le=1.0,
+                             description="time step h [s], paper; solves fail at 1e-6 s")
+    horizon: int = Field(26, ge=1, le=MAX_HORIZON,
+                         description="planning steps T, paper; the bound keeps iLQR's per-step "
+                         "Jacobians and gains in memory")
+    gravity: float = Field(9.81, ge=0.1, le=100.0,
+                           description="gravity g [m/s^2]; sets the corner friction; solves "
+                           "fail at 1e-3")
+    pusher_mass: float = Field(10.0, ge=1e-3, le=1e4,
+                               description="total pusher mass [kg], split over the points; not "
+                               "in the paper; solves fail at 1e-9 and 1e6 kg, derivatives lose "
+                               "digits at 1e-6 kg")
+    pusher_radius: float = Field(0.001, ge=0.0, le=0.1,
+                                 description="radius of each pusher point [m]; not in the paper")
+    friction_smoothing: float = Field(
+        0.0, ge=0.0, le=1.0, description="corner speed [m/s] below which the corner friction "
+        "is viscous (Huber); 0 = exact Coulomb. The optimizer's stages set their own")
 
 
 class ContactModelTable(BaseModel):
     """``name`` plus the model's own parameters (checked against the model's declaration)."""
 
-    model_config = ConfigDict(extra="allow")
-    name: str = "point"
-    n_points: int = Field(2, ge=1)  # FDLC: the paper uses N = 2
-    width: float = Field(0.005, gt=0)  # paper: d = 0.005 m
-    stiffness: float = Field(1000.0, ge=0)  # not in the paper [N/m]
-    damping: float = Field(10.0, ge=0)  # not in the paper [N s/m]
+    model_config = ConfigDict(extra="allow", allow_inf_nan=False)
+    name: str | None = Field(
+        None, description="the model make_dynamics builds; unset: the first of "
+        "study.contact_models. A study runs every model of study.contact_models, so a name "
+        "given here must be one of them")
+    n_points: int = Field(2, ge=1, le=MAX_POINTS,
+                          description="pusher points of models that take it (FDLC: N, the paper "
+                          "uses 2; ignored by point); the bound keeps the per-step dense "
+                          "tensors small")
+    width: float = Field(0.005, ge=1e-4, le=1.0,
+                         description="pad width d [m], paper Table I; must be below "
+                         "task.box_side (the points start on one face)")
+    stiffness: float = Field(1000.0, ge=0.0, le=1e6,
+                             description="FDLC spring k [N/m]; not in the paper; derivatives "
+                             "lose digits above")
+    damping: float = Field(10.0, ge=0.0, le=1e4,
+                           description="FDLC damper c [N s/m]; not in the paper; derivatives "
+                           "lose digits above")
 
 
 class SolverTable(_Table):
-    name: str = "clarabel"
-    kkt_tolerance: float = Field(1e-10, gt=0)
-    settings: dict[str, Any] = Field(default_factory=dict)
+    name: str = Field("clarabel", description="lower-level backend: clarabel, proxsuite, "
+                      "qpsolvers:<name>, cvxpy:<SOLVER> (bilevel list shows the installed)")
+    kkt_tolerance: float = Field(
+        1e-10, ge=1e-14, le=1e-4, description="relative KKT residual a refined solution must "
+        "reach to count as solved; below 1e-14 rounding prevents it, above 1e-4 the "
+        "derivatives would be taken at inaccurate points")
+    settings: dict[str, Any] = Field(
+        default_factory=dict, description="backend settings, forwarded and checked by the "
+        "backend (e.g. max_iter for clarabel)")
 
 
 class GradientTable(_Table):
-    kappa: float = Field(1e-4, ge=0)
-    method: Literal["implicit", "finite_difference"] = "implicit"
-    fd_step: float = Field(1e-7, gt=0)
+    kappa: float = Field(1e-4, ge=0.0, le=1.0,
+                         description="complementarity kappa of the Jacobians outside the "
+                         "optimizer (check-gradients, make_dynamics); 0 = exact. iLQR uses "
+                         "optimizer.kappa_schedule")
+    method: Literal["implicit", "finite_difference"] = Field(
+        "implicit", description="Jacobians by the implicit-function theorem or by central "
+        "finite differences of the step (checked fallback)")
+    fd_step: float = Field(1e-7, ge=1e-12, le=1e-2,
+                           description="finite-difference step of method = finite_difference")
 
 
 class OptimizerTable(BaseModel):
@@ -109,26 +212,18 @@ class OptimizerTable(BaseModel):
     option of the named optimizer, checked by that optimizer's ``options_type`` (for
     ``ilqr``: :class:`bilevel.optimizers.ilqr.ILQROptions`)."""
 
-    model_config = ConfigDict(extra="allow")
-    name: str = "ilqr"
-    kappa_schedule: list[float] = Field(default_factory=lambda: [1e-3, 1e-5, 1e-7])
-    # corner-speed smoothing of the forward model per stage [m/s]; the last stage is exact
-    friction_smoothing_schedule: list[float] = Field(default_factory=lambda: [1e-3, 1e-4, 0.0])
-    initial_force: float = 1.0  # total force along +x at the initial guess [N], paper: "equal"
-
-    @field_validator("kappa_schedule")
-    @classmethod
-    def _kappas(cls, v: list[float]) -> list[float]:
-        if not v or any(not (k >= 0) for k in v):
-            raise ValueError("must be a non-empty list of values >= 0")
-        return v
-
-    @field_validator("friction_smoothing_schedule")
-    @classmethod
-    def _eps(cls, v: list[float]) -> list[float]:
-        if any(not (e >= 0) for e in v):
-            raise ValueError("values must be >= 0")
-        return v
+    model_config = ConfigDict(extra="allow", allow_inf_nan=False)
+    name: str = Field("ilqr", description="upper-level optimizer (bilevel list shows them)")
+    kappa_schedule: list[Annotated[float, Field(ge=0.0, le=1.0)]] = Field(
+        default_factory=lambda: [1e-3, 1e-5, 1e-7], min_length=1, max_length=20,
+        description="continuation: the complementarity kappa of the gradients in each stage")
+    friction_smoothing_schedule: list[Annotated[float, Field(ge=0.0, le=1.0)]] = Field(
+        default_factory=lambda: [1e-3, 1e-4, 0.0], max_length=20,
+        description="corner-speed smoothing eps [m/s] of the forward model per stage (one per "
+        "kappa_schedule stage, or empty for none); the last stage should be exact (0)")
+    initial_force: float = Field(
+        1.0, ge=-1e3, le=1e3, description="total force along +x at the initial guess [N], "
+        "split equally over the points (the paper: 'same magnitude')")
 
     def options(self) -> dict[str, Any]:
         """The optimizer's own options (the keys not listed above)."""
@@ -136,13 +231,22 @@ class OptimizerTable(BaseModel):
 
 
 class CostTable(_Table):
-    state_yaw_weight: float = Field(1.0, ge=0)  # paper: Q = diag(1, 0.1, ...)
-    state_pusher_weight: float = Field(0.1, ge=0)
-    terminal_yaw_weight: float = Field(1e4, ge=0)  # not in the paper
-    terminal_pusher_weight: float = Field(1.0, ge=0)
-    control_weight: float = Field(1e-4, ge=0)  # paper's R cannot be used as printed
-    sdf_weight: float = Field(1e5, ge=0)  # not in the paper
-    yaw_reference: bool = False
+    state_yaw_weight: float = Field(1.0, ge=0.0, le=1e10,
+                                    description="running yaw weight, paper Q = diag(1, 0.1, ...)")
+    state_pusher_weight: float = Field(0.1, ge=0.0, le=1e10,
+                                       description="running pusher-position weight, paper Q")
+    terminal_yaw_weight: float = Field(1e4, ge=0.0, le=1e10,
+                                       description="terminal yaw weight; not in the paper")
+    terminal_pusher_weight: float = Field(1.0, ge=0.0, le=1e10,
+                                          description="terminal pusher-position weight")
+    control_weight: float = Field(1e-4, ge=0.0, le=1e10,
+                                  description="control weight R = r I; the paper's printed R "
+                                  "does not match the size of u")
+    sdf_weight: float = Field(1e5, ge=0.0, le=1e10,
+                              description="w of 1/2 w phi^2, keeps the pusher on the face; not "
+                              "in the paper")
+    yaw_reference: bool = Field(False, description="track a ramp to the goal over the horizon "
+                                "instead of the goal at every step")
 
 
 class Config(_Table):
@@ -174,31 +278,42 @@ def _error_from_pydantic(exc: ValidationError) -> ConfigError:
                 model = ann
         allowed = ", ".join(model.model_fields)
         return ConfigError(loc, f"unknown key; allowed keys: {allowed}")
-    msg = err["msg"]
+    msg = err["msg"].removeprefix("Value error, ")
     if "input" in err and err["type"] not in ("missing",):
         msg += f" (got {err['input']!r})"
     return ConfigError(loc, msg)
 
 
-def _check_contact_model_params(cfg: Config) -> None:
+def _check_contact_model_params(cfg: Config, where: str) -> None:
+    """Every model of the study is registered (``where`` names the key that chose them),
+    every extra ``contact_model`` key is a parameter one of them declares, and the pad of
+    models that take ``width`` fits on the box face."""
     from contact_models import get_contact_model_class  # registry: built-ins + entry points
 
     table = cfg.contact_model
-    names = set(cfg.study.contact_models) | {table.name}
     declared: set[str] = {"name"} | set(ContactModelTable.model_fields)
-    for name in sorted(names):
+    takes_width = []
+    for name in cfg.study.contact_models:
         try:
             cls = get_contact_model_class(name)
         except LookupError as exc:
-            where = "contact_model.name" if name == table.name else "study.contact_models"
             raise ConfigError(where, str(exc)) from None
-        declared |= set(getattr(cls, "parameters", ()))
+        parameters = set(getattr(cls, "parameters", ()))
+        declared |= parameters
+        if "width" in parameters:
+            takes_width.append(name)
     extra = set(table.model_extra or {})
     unknown = sorted(extra - declared)
     if unknown:
         raise ConfigError(
             f"contact_model.{unknown[0]}",
             f"unknown key; allowed keys: {', '.join(sorted(declared))}",
+        )
+    if takes_width and not table.width < cfg.task.box_side:
+        raise ConfigError(
+            "contact_model.width",
+            f"{table.width:g} m must be below task.box_side = {cfg.task.box_side:g} m: the "
+            f"points of {', '.join(takes_width)} start on one face of the box",
         )
 
 
@@ -224,9 +339,35 @@ def resolve(config: Mapping[str, Any] | Config | None = None) -> Config:
         cfg = Config.model_validate(dict(config))
     except ValidationError as exc:
         raise _error_from_pydantic(exc) from None
-    _check_contact_model_params(cfg)
+    _check_contact_model_params(cfg, _check_model_name(cfg))
     _check_plugin_names(cfg)
     return cfg
+
+
+def _check_model_name(cfg: Config) -> str:
+    """``contact_model.name`` and ``study.contact_models`` agree (see the field): a name
+    given alone makes a one-model study, a list given alone names the first model. Returns
+    the key that chose the models."""
+    models = cfg.study.contact_models
+    name = cfg.contact_model.name
+    if name is None:
+        cfg.contact_model.name = models[0]
+        return "study.contact_models"
+    if "contact_models" not in cfg.study.model_fields_set:
+        cfg.study.contact_models = [name]
+        return "contact_model.name"
+    if name not in models:
+        from contact_models import get_contact_model_class
+
+        try:
+            get_contact_model_class(name)
+        except LookupError as exc:  # an unknown name: list the registered ones
+            raise ConfigError("contact_model.name", str(exc)) from None
+        raise ConfigError(
+            "contact_model.name",
+            f"{name!r} is not in study.contact_models = {models}: a study runs the models of "
+            "study.contact_models; name one of them here or leave contact_model.name out")
+    return "study.contact_models"
 
 
 def _check_plugin_names(cfg: Config) -> None:
@@ -242,11 +383,16 @@ def _check_plugin_names(cfg: Config) -> None:
     extra = cfg.optimizer.options()
     if options_type is not None:
         try:
-            options_type.from_mapping(extra)
+            options = options_type.from_mapping(extra)
         except ConfigError as exc:
             raise ConfigError(f"optimizer.{exc.field}", str(exc).split(": ", 1)[-1]) from None
         except InvalidInputError as exc:
             raise ConfigError(f"optimizer.{exc.field}", str(exc).split(": ", 1)[-1]) from None
+        if dataclasses.is_dataclass(options):
+            # the resolved table lists every option, so that config.toml shows them and
+            # equal configurations (defaults given or left out) have equal hashes
+            for option in dataclasses.fields(options):
+                setattr(cfg.optimizer, option.name, getattr(options, option.name))
     elif extra:
         raise ConfigError(f"optimizer.{sorted(extra)[0]}", "unknown key for this optimizer")
     smoothing = cfg.optimizer.friction_smoothing_schedule
@@ -308,15 +454,62 @@ def apply_overrides(config: Mapping[str, Any], overrides: list[str]) -> dict[str
     return out
 
 
+_BARE_KEY = re.compile(r"[A-Za-z0-9_-]+")
+_TOML_ESCAPES = {'"': '\\"', "\\": "\\\\", "\b": "\\b", "\t": "\\t", "\n": "\\n", "\f": "\\f",
+                 "\r": "\\r"}
+
+
+def _toml_string(text: str) -> str:
+    """A TOML basic string: quotes, backslashes and control characters escaped."""
+    out = []
+    for ch in text:
+        if ch in _TOML_ESCAPES:
+            out.append(_TOML_ESCAPES[ch])
+        elif ord(ch) < 0x20 or ord(ch) == 0x7F or 0xD800 <= ord(ch) <= 0xDFFF:
+            out.append(f"\\u{ord(ch):04X}" if ord(ch) <= 0xFFFF else f"\\U{ord(ch):08X}")
+        else:
+            out.append(ch)
+    return '"' + "".join(out) + '"'
+
+
+def _toml_key(key: Any) -> str:
+    key = str(key)
+    return key if _BARE_KEY.fullmatch(key) else _toml_string(key)
+
+
+def _toml_float(value: float) -> str:
+    """Text that reads back as exactly ``value``: ``repr`` for moderate magnitudes, otherwise
+    the shortest exponent form (``1e-07`` -> ``1e-7``, ``10000000000.0`` -> ``1e10``)."""
+    if math.isnan(value):
+        return "nan"
+    if math.isinf(value):
+        return "inf" if value > 0 else "-inf"
+    if value == 0 or 1e-3 <= abs(value) < 1e4:
+        return repr(value)
+    for digits in range(17):
+        candidate = f"{value:.{digits}e}"
+        if float(candidate) == value:
+            mantissa, exponent = candidate.split("e")
+            return f"{mantissa}e{int(exponent)}"
+    return repr(value)  # pragma: no cover - 17 digits always round-trip
+
+
 def _toml_value(value: Any) -> str:
     if isinstance(value, bool):
         return "true" if value else "false"
-    if isinstance(value, (int, float)):
-        return repr(value)
+    if isinstance(value, int):
+        return str(value)
+    if isinstance(value, float):
+        return _toml_float(value)
     if isinstance(value, str):
-        return '"' + value.replace("\\", "\\\\").replace('"', '\\"') + '"'
+        return _toml_string(value)
+    if isinstance(value, (datetime.datetime, datetime.date, datetime.time)):
+        return value.isoformat()
     if isinstance(value, (list, tuple)):
         return "[" + ", ".join(_toml_value(v) for v in value) + "]"
+    if isinstance(value, Mapping):
+        return "{" + ", ".join(f"{_toml_key(k)} = {_toml_value(v)}" for k, v in value.items()
+                               if v is not None) + "}"
     raise TypeError(f"cannot write {value!r} to TOML")
 
 
@@ -331,13 +524,158 @@ def dumps_toml(config: Config | Mapping[str, Any]) -> str:
                    if not isinstance(v, Mapping) and v is not None}
         nested = {k: v for k, v in mapping.items() if isinstance(v, Mapping)}
         lines.append(f"[{prefix}]")
-        lines.extend(f"{k} = {_toml_value(v)}" for k, v in scalars.items())
+        lines.extend(f"{_toml_key(k)} = {_toml_value(v)}" for k, v in scalars.items())
         lines.append("")
         for k, v in nested.items():
-            table(f"{prefix}.{k}", v)
+            table(f"{prefix}.{_toml_key(k)}", v)
 
     for name, mapping in data.items():
         table(name, mapping)
+    return "\n".join(lines)
+
+
+# ----------------------------------------------------------------------------- annotated defaults
+
+_HEADER = """\
+# The paper's simulation study (Sec. IV): rotate the box to 10, 20, 30 and 40 degrees with a
+# point pusher and with FDLC (N = 2). `bilevel run` with no config runs this study.
+#
+# Every key is optional. This file lists each one with its default, what it means and the
+# range validation allows (values outside it are rejected before any solve). It is generated
+# from the schema in bilevel/config.py and must not be edited by hand:
+#
+#     python -m bilevel.config > bilevel/studies/box_rotation.toml
+#
+# (experiments/box_rotation.toml is a link to that file; tests/test_config.py checks that
+# both read exactly as that output).
+"""
+
+
+def _number(value: float) -> str:
+    return _toml_float(float(value)) if isinstance(value, float) else str(value)
+
+
+def _bounds_text(metadata: list[Any]) -> str:
+    """``[lo, hi]`` / ``(lo, hi)`` / ``>= lo`` from annotated-types bounds, '' if none."""
+    lo = hi = None
+    flat = []
+    for item in metadata:  # Annotated[float, Field(...)] carries a FieldInfo
+        flat.extend(getattr(item, "metadata", None) or [item])
+    for item in flat:
+        for attr, side, closed in (("ge", "lo", True), ("gt", "lo", False),
+                                   ("le", "hi", True), ("lt", "hi", False)):
+            value = getattr(item, attr, None)
+            if value is not None:
+                if side == "lo":
+                    lo = ("[" if closed else "(", _number(value))
+                else:
+                    hi = ("]" if closed else ")", _number(value))
+    if lo and hi:
+        return f"{lo[0]}{lo[1]}, {hi[1]}{hi[0]}"
+    if lo:
+        return (">= " if lo[0] == "[" else "> ") + lo[1]
+    if hi:
+        return ("<= " if hi[0] == "]" else "< ") + hi[1]
+    return ""
+
+
+def _range_text(field: Any) -> str:
+    """The allowed values of a pydantic field, read from its annotation and bounds."""
+    annotation = field.annotation
+    args = [a for a in typing.get_args(annotation) if a is not type(None)]
+    origin = typing.get_origin(annotation)
+    if origin is Literal:
+        return "one of " + ", ".join(typing.get_args(annotation))
+    own = _bounds_text(field.metadata)
+    if origin is list or (args and typing.get_origin(args[0]) is list):
+        inner = typing.get_args(args[0] if origin is not list else annotation)[0]
+        inner_args = typing.get_args(inner)
+        element = _bounds_text(list(inner_args[1:])) if inner_args else ""
+        lengths = [getattr(m, "min_length", None) for m in field.metadata] + [
+            getattr(m, "max_length", None) for m in field.metadata]
+        lo = next((v for v in lengths[: len(field.metadata)] if v is not None), 0)
+        hi = next((v for v in lengths[len(field.metadata):] if v is not None), None)
+        parts = [f"each in {element}" if element else ""]
+        if hi is not None:
+            parts.append(f"{lo} to {hi} entries")
+        return ", ".join(p for p in parts if p)
+    return own
+
+
+def _comment(text: str) -> list[str]:
+    return textwrap.wrap(text, width=92, initial_indent="# ", subsequent_indent="# ",
+                         break_on_hyphens=False)
+
+
+def _options_help(options_type: type) -> dict[str, str]:
+    """First sentence of each attribute of a NumPy-style ``Attributes`` docstring section."""
+    doc = inspect.cleandoc(options_type.__doc__ or "")
+    lines = doc.split("\n")
+    try:
+        start = lines.index("Attributes") + 2
+    except ValueError:
+        return {}
+    out: dict[str, str] = {}
+    names: list[str] = []
+    for line in lines[start:]:
+        if line and not line.startswith(" "):
+            if " : " not in line:
+                break
+            names = [n.strip() for n in line.split(" : ")[0].split(",")]
+            for n in names:
+                out[n] = ""
+        elif line.strip() and names:
+            for n in names:
+                out[n] = (out[n] + " " + line.strip()).strip()
+    for n, text in out.items():
+        text = text.replace("``", "")
+        out[n] = text.split(". ")[0].rstrip(".")
+    return out
+
+
+def annotated_defaults_toml() -> str:
+    """The default study as TOML with every key, its description and its allowed range.
+
+    ``experiments/box_rotation.toml`` and the shipped ``bilevel/studies/box_rotation.toml``
+    are this text (a test compares them), so that the documented defaults cannot drift from
+    the schema. The optimizer's own options (iLQR) are listed with the defaults and the
+    docstring of its ``options_type``; that class checks their ranges.
+    """
+    from bilevel.optimizers import get_optimizer
+
+    resolved = resolve({}).to_dict()
+    lines = [_HEADER]
+    for table_name, table_field in Config.model_fields.items():
+        model = table_field.annotation
+        lines.append(f"[{table_name}]")
+        values = resolved[table_name]
+        for key, field in model.model_fields.items():
+            text = field.description or ""
+            allowed = _range_text(field)
+            if allowed:
+                text += f". Range: {allowed}"
+            lines.extend(_comment(text))
+            default = field.get_default(call_default_factory=True)
+            if default is None:
+                lines.append(f"# {key} = (unset)")
+            else:
+                lines.append(f"{_toml_key(key)} = {_toml_value(default)}")
+        if table_name == "optimizer":
+            optimizer = get_optimizer(values["name"])
+            options_type = getattr(optimizer, "options_type", None)
+            described = _options_help(options_type) if options_type is not None else {}
+            extras = {k: v for k, v in values.items() if k not in model.model_fields}
+            if extras:
+                lines.extend(_comment(f"options of {values['name']} (checked by "
+                                      f"{options_type.__module__}.{options_type.__name__})"))
+            previous = None
+            for key, value in extras.items():
+                text = described.get(key, "")
+                if text != previous:  # options documented together get one comment
+                    lines.extend(_comment(text))
+                previous = text
+                lines.append(f"{_toml_key(key)} = {_toml_value(value)}")
+        lines.append("")
     return "\n".join(lines)
 
 
@@ -346,3 +684,7 @@ def default_study_text() -> str:
     from importlib import resources
 
     return resources.files("bilevel").joinpath("studies/box_rotation.toml").read_text()
+
+
+if __name__ == "__main__":  # python -m bilevel.config > bilevel/studies/box_rotation.toml
+    sys.stdout.write(annotated_defaults_toml())

@@ -39,10 +39,10 @@ import numpy as np
 
 from bilevel.cone_program import ConeProgram, NonnegativeCone
 from bilevel.config import Config, resolve
-from bilevel.errors import InvalidInputError, SolverError
+from bilevel.errors import InvalidInputError
 from bilevel.sensitivity import KKTSystem, central_point
 from bilevel.solution import Solution
-from bilevel.solvers import make_backend, solve_with
+from bilevel.solvers import make_backend, solve_error, solve_with
 from bilevel.tasks.box_rotation import BoxParameters, initial_points, point_geometry
 from contact_models import ContactModel, make_contact_model
 
@@ -213,11 +213,7 @@ class BoxRotationDynamics:
                               key=t if self._keyed_backend else None)
         self.solve_count += 1
         if not solution.solved:
-            raise SolverError(
-                solution.status.value,
-                f"lower-level solve failed ({solution.status}, KKT residual "
-                f"{solution.kkt_residual:.1e}) at x={x.tolist()}, u={u.tolist()}",
-            )
+            raise solve_error(solution, f"at x={x.tolist()}, u={u.tolist()}")
         step = _Step(program, solution, geometry, coupling, rows)
         if len(self._solves) >= self.cache_size:
             self._solves.pop(next(iter(self._solves)))  # oldest first

@@ -43,6 +43,25 @@ class PluginNotFound(BilevelError, LookupError):
         return self.args[0]
 
 
+class BrokenPluginError(PluginNotFound):
+    """A plugin that is installed but cannot be used: its import failed or it is not what its
+    registry expects. ``where`` names the distribution and the entry point."""
+
+    def __init__(self, kind: str, name: str, where: str, reason: str, available: list[str]):
+        self.where = where
+        self.reason = reason
+        super().__init__(kind, name, available)
+        self.args = (f"{kind} {name!r} ({where}) {reason}",)
+
+
+class BilevelWarning(UserWarning):
+    """Something a user should know about that does not stop the command."""
+
+
+class PluginWarning(BilevelWarning):
+    """A plugin is ignored (e.g. it has the name of a built-in) or cannot be read."""
+
+
 class SolverNotFound(PluginNotFound):
     """An unknown or not-installed lower-level solver backend."""
 
@@ -62,8 +81,11 @@ class SolverError(BilevelError, RuntimeError):
     status : str
         The :class:`~bilevel.Status` value reported by the backend (or ``"inaccurate"``
         when refinement could not reach the KKT tolerance).
+    backend_status : str
+        The backend's own reason, as it reported it ('' if none).
     """
 
-    def __init__(self, status: str, message: str = ""):
+    def __init__(self, status: str, message: str = "", backend_status: str = ""):
         self.status = str(status)
+        self.backend_status = str(backend_status)
         super().__init__(message or f"lower-level solve failed with status {self.status!r}")

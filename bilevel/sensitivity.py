@@ -126,7 +126,7 @@ def kkt_residual(
     comp_vec[layout.zero] = s[layout.zero]
     rp, ax, bn, sn, zn, cv = np.abs(
         np.stack([Ax + s - program.b, Ax, program.b, s, z, comp_vec])
-    ).max(axis=1)
+    ).max(axis=1, initial=0.0)  # initial: programs without constraint rows (m = 0)
     dual = rd / max(1.0, px, qn, atz)
     primal = rp / max(1.0, ax, bn, sn)
     comp = cv / max(1.0, sn * zn)
@@ -447,7 +447,7 @@ def refine(
         Px, Atz, Ax = P @ x_, A.T @ (proj - w_), A @ x_
         rd, rp = Px + q + Atz, Ax + proj - b
         nd = np.abs(np.stack([rd, Px, q, Atz])).max(axis=1)
-        npr = np.abs(np.stack([rp, Ax, b, proj])).max(axis=1)
+        npr = np.abs(np.stack([rp, Ax, b, proj])).max(axis=1, initial=0.0)  # m = 0 too
         res = max(nd[0] / max(1.0, nd[1], nd[2], nd[3]), npr[0] / max(1.0, npr[1], npr[2], npr[3]))
         return res, rd, rp, proj, D
 

@@ -8,7 +8,9 @@ by declaring an entry point in the ``bilevel.contact_models`` group::
     my_model = "my_package.module:MyContactModel"
 
 where ``MyContactModel`` subclasses :class:`contact_models.base.ContactModel` and
-implements ``from_config(table)``.
+implements ``from_config(table)``. A plugin that cannot be imported or is not such a class
+fails only when its name is used (see :mod:`bilevel.registry`); ``bilevel list`` shows it
+as broken.
 """
 
 from __future__ import annotations
@@ -34,17 +36,26 @@ __all__ = [
     "registry",
 ]
 
+def _check_model_class(obj: object) -> str | None:
+    """Why ``obj`` cannot be a contact-model plugin (None: it can)."""
+    if isinstance(obj, type) and issubclass(obj, ContactModel):
+        return None
+    return f"is not a contact_models.base.ContactModel subclass (got {obj!r})"
+
+
 registry: Registry[type[ContactModel]] = Registry(
     "contact model",
     "bilevel.contact_models",
     lambda name, avail: PluginNotFound("contact model", name, avail),
+    check=_check_model_class,
 )
 registry.register("point", PointContact)
 registry.register("fdlc", FDLC)
 
 
 def get_contact_model_class(name: str) -> type[ContactModel]:
-    """The class registered as ``name``; an unknown name lists the registered ones."""
+    """The class registered as ``name``; an unknown name lists the registered ones, a broken
+    plugin raises :class:`~bilevel.errors.BrokenPluginError` naming its distribution."""
     return registry.get(name)
 
 

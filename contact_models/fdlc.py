@@ -38,13 +38,18 @@ class FDLC(ContactModel):
 
     name = "fdlc"
     parameters = ("n_points", "width", "stiffness", "damping")
+    #: Most points: :meth:`coupling` builds a dense (2N, 2N, 2N) derivative tensor, 64 N^3
+    #: bytes (17 MB at N = 64, 64 GB at N = 1000); checked before anything is allocated.
+    max_points = 64
 
     def __init__(self, n_points: int = 2, width: float = 0.005, stiffness: float = 1000.0,
                  damping: float = 10.0):
         integer = isinstance(n_points, (int, np.integer)) and not isinstance(n_points, bool)
-        if not integer or n_points < 2:
+        if not integer or not 2 <= n_points <= self.max_points:
             raise ConfigError(
-                "contact_model.n_points", f"fdlc needs an integer >= 2, got {n_points!r}"
+                "contact_model.n_points",
+                f"fdlc needs an integer in [2, {self.max_points}], got {n_points!r} (each "
+                f"step's spring derivatives take 64 N^3 bytes)",
             )
         super().__init__(int(n_points), width)
         self.stiffness = float(stiffness)

@@ -60,7 +60,6 @@ ALL = CONIC + POLYHEDRAL
 #: Backends that report an infeasible program only as "not solved", and why.
 INFEASIBLE_UNDETECTED = {
     "qpsolvers:highs": "qpsolvers' HiGHS interface passes on no status",
-    "qpsolvers:daqp": "qpsolvers' DAQP interface drops DAQP's exit flag",
 }
 #: Backends that report an unbounded program only as "not solved", and why.
 UNBOUNDED_UNDETECTED = {

@@ -19,7 +19,7 @@ from typing import Any, Protocol
 import numpy as np
 
 from bilevel.cone_program import ConeProgram
-from bilevel.errors import SolverNotFound
+from bilevel.errors import InvalidInputError, SolverError, SolverNotFound
 from bilevel.registry import Registry
 from bilevel.sensitivity import kkt_residual, refine
 from bilevel.solution import Solution, Status
@@ -32,6 +32,7 @@ __all__ = [
     "backends",
     "make_backend",
     "solve",
+    "solve_error",
     "solve_with",
 ]
 
@@ -81,7 +82,13 @@ def _not_found(name: str, available: list[str]) -> SolverNotFound:
     return SolverNotFound(name, available_solvers())
 
 
-backends: Registry[BackendSpec] = Registry("solver", "bilevel.solvers", _not_found)
+def _check_spec(obj: object) -> str | None:
+    return None if isinstance(obj, BackendSpec) else (
+        f"is not a bilevel.solvers.BackendSpec (got {obj!r})")
+
+
+backends: Registry[BackendSpec] = Registry("solver", "bilevel.solvers", _not_found,
+                                           check=_check_spec)
 backends.register(
     "clarabel",
     BackendSpec("bilevel.solvers.clarabel_", "ClarabelBackend", ("clarabel",), "",
@@ -128,6 +135,28 @@ def make_backend(name: str = "clarabel", **settings: Any) -> Backend:
                              f"Missing package(s): {missing}. {hint}", not_installed=True)
     cls = spec.load()
     return cls(sub, **settings) if sub else cls(**settings)
+
+
+def _check_program(program: object) -> None:
+    if not isinstance(program, ConeProgram):
+        raise InvalidInputError(
+            "program", f"must be a bilevel.ConeProgram, got {type(program).__name__}")
+
+
+def solve_error(solution: Solution, context: str = "") -> SolverError:
+    """The :class:`~bilevel.SolverError` for an unsolved ``solution``, keeping the backend's
+    own reason (``solution.backend_status``, e.g. quadprog's "matrix G is not positive
+    definite") in the message and on the exception."""
+    reason = f", backend: {solution.backend_status}" if solution.backend_status else ""
+    residual = (f", KKT residual {solution.kkt_residual:.1e}"
+                if np.isfinite(solution.kkt_residual) else "")
+    where = f" {context}" if context else ""
+    return SolverError(
+        solution.status.value,
+        f"lower-level solve failed ({solution.solver}: {solution.status}{reason}{residual})"
+        f"{where}",
+        backend_status=solution.backend_status,
+    )
 
 
 def finish(
@@ -188,6 +217,7 @@ def solve_with(
     with it and the better refined answer is kept; ``timings["retry"]`` records that.
     ``key`` is passed to backends whose ``solve_raw`` takes one (per-step warm starts).
     """
+    _check_program(program)
     raw = backend.solve_raw(program, key=key) if key is not None else backend.solve_raw(program)
     sol = finish(program, raw, solver, polish=polish, kkt_tolerance=kkt_tolerance)
     tightened = getattr(backend, "tightened", None)
@@ -227,5 +257,6 @@ def solve(
     Solution
         Never raises on infeasible/unbounded/failed programs: the status says so.
     """
+    _check_program(program)
     backend = make_backend(solver, **settings)
     return solve_with(backend, program, solver, polish=polish, kkt_tolerance=kkt_tolerance)

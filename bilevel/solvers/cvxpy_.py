@@ -36,6 +36,7 @@ from bilevel.solution import Status
 
 from . import RawSolution
 from .polyhedral import (
+    brief_error,
     dual_infeasibility_direction,
     polyhedral_form,
     probe_settings,
@@ -121,12 +122,14 @@ class CvxpyBackend:
         t1 = time.perf_counter()
         try:
             self._run(problem, self._settings)
-        except cp.error.SolverError as exc:
-            if "cannot solve" in str(exc):
+        except (cp.error.SolverError, ValueError, ArithmeticError) as exc:
+            # solvers that raise on data they cannot take (SCS: "m must be a positive
+            # integer" for a program without constraint rows) are reported, with the reason
+            if isinstance(exc, cp.error.SolverError) and "cannot solve" in str(exc):
                 raise InvalidInputError("solver", f"{self.name}: {exc}") from None
             return RawSolution(
                 x=np.zeros(n), z=np.zeros(m), s=np.zeros(m), status=Status.NUMERICAL_ERROR,
-                backend_status=f"SolverError: {exc}",
+                backend_status=brief_error(exc),
                 timings={"setup": t1 - t0, "solve": time.perf_counter() - t1},
             )
         t2 = time.perf_counter()

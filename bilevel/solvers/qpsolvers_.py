@@ -8,10 +8,12 @@ equalities ``A x = b`` (the zero-cone rows) and inequalities ``G x <= h``, solve
 dense arrays.
 
 Statuses come from the sub-solver's own status where qpsolvers passes it on (``extras``:
-OSQP, ProxQP, PIQP, Clarabel, SCS, ECOS). Where it does not, a failed solve is reported as
-``NUMERICAL_ERROR`` with the reason in ``backend_status`` -- HiGHS and DAQP, whose
-infeasible and unbounded programs are thus only "not solved" -- except quadprog, whose only
-non-raising failure is "constraints are inconsistent" (``PRIMAL_INFEASIBLE``). quadprog and
+OSQP, ProxQP, PIQP, Clarabel, SCS, ECOS). qpsolvers drops DAQP's exit flag, so a failed DAQP
+solve is run once more through ``daqp.solve`` to read it (infeasible, unbounded, iteration
+limit, ...). Where no status exists, a failed solve is reported as ``NUMERICAL_ERROR`` with
+the reason in ``backend_status`` -- HiGHS, whose infeasible and unbounded programs are thus
+only "not solved" -- except quadprog, whose only non-raising failure is "constraints are
+inconsistent" (``PRIMAL_INFEASIBLE``). quadprog and
 ECOS need ``P`` positive definite and raise otherwise, reported as ``NUMERICAL_ERROR``. A
 solver that stops at its iteration limit while its iterate runs off along a ray of
 unboundedness (ProxQP on unbounded programs) is reported ``DUAL_INFEASIBLE``.
@@ -62,6 +64,36 @@ _ECOS_FLAGS = {
     11: "primal infeasible inaccurate", 12: "dual infeasible inaccurate",
     -1: "max iterations", -2: "numerics", -3: "outside cone", -4: "interrupted", -7: "fatal",
 }
+
+
+#: DAQP's exit flags (daqp/include/constants.h).
+_DAQP_FLAGS = {
+    2: "soft optimal", 1: "optimal", -1: "primal infeasible", -2: "cycling",
+    -3: "unbounded", -4: "iteration limit", -5: "nonconvex", -6: "overdetermined initial "
+    "active set",
+}
+
+
+def _daqp_status(qp: QPData, settings: dict[str, Any]) -> str:
+    """DAQP's exit flag for a QP it did not solve: qpsolvers drops it, so the QP is given to
+    ``daqp.solve`` once more, assembled as qpsolvers does (inequalities then equalities)."""
+    from ctypes import c_int
+
+    import daqp
+
+    n = qp.q.shape[0]
+    rows = [M for M in (qp.G, qp.A_eq) if M is not None]
+    A = np.vstack(rows) if rows else np.zeros((0, n))
+    upper = np.concatenate([v for v in (qp.h, qp.b_eq) if v is not None] or [np.zeros(0)])
+    sense = np.zeros(A.shape[0], dtype=c_int)
+    n_in = 0 if qp.G is None else qp.G.shape[0]
+    sense[n_in:] = 5  # equality rows
+    try:
+        _, _, flag, _ = daqp.solve(np.asarray(qp.P, float), qp.q, A, upper,
+                                   np.full(A.shape[0], -1e30), sense, **settings)
+    except Exception as exc:  # noqa: BLE001 - report, do not mask the original failure
+        return f"not solved (daqp: {brief_error(exc)})"
+    return _DAQP_FLAGS.get(int(flag), f"exit flag {int(flag)}")
 
 
 def _classify(text: str) -> Status:
@@ -193,6 +225,9 @@ class QpsolversBackend:
             status = _classify(text)
         elif self.solver == "quadprog":
             status, text = Status.PRIMAL_INFEASIBLE, "constraints are inconsistent"
+        elif self.solver == "daqp":
+            text = _daqp_status(qp, self._settings)
+            status = _classify(text)
         else:
             status = Status.NUMERICAL_ERROR
             text = f"not solved ({self.solver} gives qpsolvers no status)"
