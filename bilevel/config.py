@@ -18,9 +18,9 @@ import datetime
 import inspect
 import math
 import re
+import sys
 import textwrap
 import typing
-import sys
 from collections.abc import Mapping
 from pathlib import Path
 from typing import Annotated, Any, Literal
@@ -31,7 +31,7 @@ from pydantic import (
     Field,
     ValidationError,
     field_validator,
-    )
+)
 
 from bilevel.errors import ConfigError
 
