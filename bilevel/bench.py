@@ -252,13 +252,29 @@ def format_table(result: dict[str, Any]) -> str:
 def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--json", metavar="FILE", help="also write the results as JSON")
     parser.add_argument("--quick", action="store_true", help="few states and repetitions")
-    parser.add_argument("--backends", default=",".join(DEFAULT_BACKENDS),
-                        help="comma-separated solver names (default: %(default)s)")
+    parser.add_argument("--backends", default=None,
+                        help="comma-separated solver names, each must be installed (default: "
+                        f"those of {','.join(DEFAULT_BACKENDS)} that are installed)")
     parser.add_argument("--no-ilqr", action="store_true", help="skip the iLQR solves")
 
 
+def _chosen_backends(text: str | None) -> list[str]:
+    """The backends to time: every name given must be installed (checked by making it)."""
+    from bilevel.errors import InvalidInputError
+    from bilevel.solvers import make_backend
+
+    if text is None:
+        return list(DEFAULT_BACKENDS)  # run_bench leaves out the ones not installed
+    names = [b.strip() for b in text.split(",") if b.strip()]
+    if not names:
+        raise InvalidInputError("--backends", "give at least one solver name")
+    for name in names:
+        make_backend(name)  # SolverNotFound names the installed ones
+    return names
+
+
 def run(args: argparse.Namespace) -> int:
-    backends = [b.strip() for b in args.backends.split(",") if b.strip()]
+    backends = _chosen_backends(args.backends)
     result = run_bench(backends, quick=args.quick, ilqr=not args.no_ilqr)
     print(format_table(result))
     if args.json:

@@ -1,25 +1,45 @@
 """The ``bilevel`` command: run studies, list plugins, redraw figures, check gradients.
 
 Errors print one line (``bilevel: error: ...``) and exit non-zero: 2 for bad input
-(configuration, arguments, files), 1 for a failed solve, 130 when interrupted.
+(configuration, arguments, files, an output directory in use or holding other results), 1
+for a failed solve, 3 when ``check-gradients`` finds an error above its tolerance (or could
+check nothing), 130 when interrupted. A broken pipe (``bilevel list | head``) ends quietly.
 """
 
 from __future__ import annotations
 
 import argparse
+import contextlib
 import math
 import os
 import sys
 import time
+import warnings
 from collections.abc import Sequence
 from pathlib import Path
 from typing import Any
 
 import numpy as np
 
-from bilevel.errors import BilevelError, SolverError
+from bilevel.errors import BilevelError, BilevelWarning, SolverError
 
-EXIT_INPUT, EXIT_SOLVE, EXIT_INTERRUPT = 2, 1, 130
+EXIT_INPUT, EXIT_SOLVE, EXIT_CHECK, EXIT_INTERRUPT = 2, 1, 3, 130
+
+RUN_RULES = """\
+Run every (contact model, goal) of a study and write the results.
+
+Output directory (--out, default results/<study.name>):
+  - it belongs to one command at a time: a second `bilevel run` (or `bilevel plot`) on it
+    fails at once and names the first (its pid is in OUT/.bilevel.lock while it runs);
+  - it must be new, empty, or hold results of the same configuration (same config hash);
+    results of another configuration are replaced only with --overwrite, and a non-empty
+    directory without bilevel results is refused; nothing is written outside it;
+  - the summary and figures are removed when the run starts and written at the end, and
+    run files the study does not plan are removed: OUT never mixes two studies;
+  - every run file is saved as its run finishes, so --resume continues an interrupted or
+    failed invocation of the same configuration, whatever options it had.
+study.name is one path component (letters, digits and ._-).
+"""
 
 
 class _Parser(argparse.ArgumentParser):
@@ -32,12 +52,17 @@ class _UsageError(Exception):
 
 
 class _Terminal:
-    """Progress on a TTY (one rewritten line), nothing when output is a log."""
+    """Progress lines: on a TTY a live line rewritten in place plus a line per finished step;
+    in a log (not a TTY) only the finished steps, one plain line each, so that logs and CI
+    show what happened and when."""
 
     def __init__(self, stream=None):
         self.stream = stream or sys.stderr
         self.live = bool(getattr(self.stream, "isatty", lambda: False)())
         self.started = time.perf_counter()
+
+    def elapsed(self) -> str:
+        return f"{time.perf_counter() - self.started:.1f} s"
 
     def line(self, text: str) -> None:
         if self.live:
@@ -45,37 +70,86 @@ class _Terminal:
             self.stream.flush()
 
     def done(self, text: str) -> None:
-        if self.live:
-            self.stream.write("\r\033[K" + text + "\n")
-            self.stream.flush()
+        self.stream.write(("\r\033[K" if self.live else "") + text + "\n")
+        self.stream.flush()
 
 
 class _RunProgress:
-    """``run i of n, iteration, cost, elapsed`` on a terminal."""
+    """``run i/n id``: stages and iterations live on a terminal; in a log one line per
+    finished continuation stage, per finished run and per study step, with times."""
 
     def __init__(self, term: _Terminal):
         self.term = term
         self.where = ""
+        self.stage: tuple[str, int] | None = None  # (run id, stage) being reported
+        self.stage_started = 0.0
+        self.last: tuple[int, float] = (0, 0.0)  # iteration, cost of the current stage
+        self.n_stages = 0
+
+    def _stage_done(self) -> None:
+        if self.stage is not None:
+            iteration, cost = self.last
+            self.term.done(f"{self.where}: stage {self.stage[1] + 1}/{self.n_stages} done, "
+                           f"{iteration} iterations, cost {cost:.6g}, "
+                           f"{time.perf_counter() - self.stage_started:.1f} s")
+            self.stage = None
 
     def run_started(self, index, total, spec) -> None:
         self.where = f"run {index}/{total} {spec.id}"
+        self.n_stages = len(spec.config.optimizer.kappa_schedule)
+        self.stage = None
         self.term.line(self.where)
 
-
     def iteration(self, spec, stage, iteration, cost, elapsed) -> None:
-        self.term.line(f"{self.where}: stage {stage + 1} iteration {iteration} cost {cost:.4g}"
-                       f" ({time.perf_counter() - self.term.started:.0f} s)")
+        if self.stage != (spec.id, stage):
+            self._stage_done()
+            self.stage = (spec.id, stage)
+            self.stage_started = time.perf_counter()
+        self.last = (iteration, cost)
+        self.term.line(f"{self.where}: stage {stage + 1}/{self.n_stages} iteration {iteration}"
+                       f" cost {cost:.4g} ({self.term.elapsed()})")
 
     def runs_done(self, done, total) -> None:
-        self.term.line(f"{done}/{total} runs finished, "
-                       f"{time.perf_counter() - self.term.started:.0f} s "
+        self.term.line(f"{done}/{total} runs finished, {self.term.elapsed()} "
                        "(--workers 1 shows every iteration)")
 
     def run_finished(self, index, total, spec, row) -> None:
+        self._stage_done()
         self.where = f"run {index}/{total} {spec.id}"
+        state = "converged" if row["converged"] else "not converged"
         self.term.done(f"{self.where}: error {row['final_error_deg']:+.3f} deg, effort "
                        f"{row['control_effort']:.0f} N^2, {row['iterations']} iterations, "
-                       f"{row['wall_time_s']:.1f} s")
+                       f"{state}, {row['wall_time_s']:.1f} s (at {self.term.elapsed()})")
+
+    def note(self, message: str) -> None:
+        self.term.done(f"{message} (at {self.term.elapsed()})")
+
+
+def _positive_int(text: str) -> int:
+    try:
+        value = int(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"must be an integer >= 1, got {text!r}") from None
+    if value < 1:
+        raise argparse.ArgumentTypeError(f"must be an integer >= 1, got {value}")
+    return value
+
+
+def _finite_float(minimum: float, *, strict: bool) -> Any:
+    """An argparse type: a finite float > minimum (strict) or >= minimum."""
+
+    def parse(text: str) -> float:
+        try:
+            value = float(text)
+        except ValueError:
+            raise argparse.ArgumentTypeError(f"must be a number, got {text!r}") from None
+        ok = math.isfinite(value) and (value > minimum if strict else value >= minimum)
+        if not ok:
+            bound = f"> {minimum:g}" if strict else f">= {minimum:g}"
+            raise argparse.ArgumentTypeError(f"must be a finite number {bound}, got {text}")
+        return value
+
+    return parse
 
 
 def _load_config(path: str | None, overrides: Sequence[str]) -> Any:
@@ -86,10 +160,24 @@ def _load_config(path: str | None, overrides: Sequence[str]) -> Any:
 
 def _cmd_run(args: argparse.Namespace) -> int:
     from bilevel.executors import make_executor
-    from bilevel.study import run_study
+    from bilevel.io import DirectoryInUseError, lock_holder
+    from bilevel.study import check_output, config_hash, plan_runs, run_study
 
+    if args.address is not None and args.executor != "dask":
+        raise _UsageError("--address is only used with --executor dask")
     cfg = _load_config(args.config, args.set)
-    out = Path(args.out) if args.out else None
+    out = Path(args.out) if args.out else Path("results") / cfg.study.name
+    if args.dry_run:
+        runs = plan_runs(cfg)
+        owner = lock_holder(out)
+        if owner is not None:
+            raise DirectoryInUseError(str(out), f"is in use by {owner.get('command')} (pid "
+                                      f"{owner.get('pid')})")
+        rule = check_output(out, config_hash(cfg), overwrite=args.overwrite)
+        what = {"new": "a new directory", "same": "results of this configuration, replaced",
+                "replace": "results of another configuration, removed (--overwrite)"}[rule]
+        print(f"{len(runs)} runs into {out} ({what}): {', '.join(s.id for s in runs)}")
+        return 0
     n_runs = len(cfg.study.goals_deg) * len(cfg.study.contact_models)
     workers = args.workers or min(n_runs, os.cpu_count() or 1)
     if args.executor == "local" and workers == 1:
@@ -98,13 +186,19 @@ def _cmd_run(args: argparse.Namespace) -> int:
         executor = make_executor(args.executor, workers, args.address)
     try:
         summary = run_study(cfg, out, progress=_RunProgress(_Terminal()),
-                            figures=not args.no_figures, executor=executor, resume=args.resume)
+                            figures=not args.no_figures, executor=executor, resume=args.resume,
+                            overwrite=args.overwrite)
     finally:
         if executor is not None:
             executor.close()
-    out = out or Path("results") / cfg.study.name
     _print_table(summary["runs"])
-    print(f"results in {out} ({summary['wall_time_s']:.1f} s)")
+    reused = len(summary["reused_runs"])
+    count = len(summary["runs"])
+    runs = f"{count} run{'s' if count != 1 else ''}" + (f" ({reused} reused)" if reused else "")
+    figures = (f", figures {summary['figures_time_s']:.1f} s" if not args.no_figures
+               else ", no figures")
+    print(f"results in {out}: {runs} in {summary['wall_time_s']:.1f} s{figures}, "
+          f"total {summary['total_time_s']:.1f} s")
     return 0
 
 
@@ -117,6 +211,8 @@ def _print_table(rows: list[dict[str, Any]]) -> None:
     widths = [max(len(row[i]) for row in cells) for i in range(len(cols))]
     for row in cells:
         print("  ".join(cell.rjust(w) for cell, w in zip(row, widths)))
+    if any(r["goal_reached_step"] == -1 for r in rows):
+        print("goal_reached_step -1: the yaw never came within 0.5 deg of the goal")
 
 
 def _cmd_list(args: argparse.Namespace) -> int:
@@ -124,24 +220,40 @@ def _cmd_list(args: argparse.Namespace) -> int:
     from bilevel.optimizers import optimizers
     from bilevel.solvers import backends
 
+    def problems(registry) -> None:
+        for entry in registry.broken():
+            print(f"  {entry.name:<20} BROKEN: {entry.describe()} {entry.error}")
+        for entry in registry.shadowed():
+            print(f"  {entry.name:<20} IGNORED: {entry.describe()} has the name of a "
+                  "built-in")
+
     print("contact models:")
     for entry in contact_models.registry.entries():
         print(f"  {entry.name:<20} {entry.source}")
+    problems(contact_models.registry)
     print("solvers:")
     for entry in backends.entries():
         state = "installed" if entry.obj.installed() else (
             f"not installed: pip install 'bilevel[{entry.obj.extra}]'")
         print(f"  {entry.name:<20} {entry.source}; {state}")
+    problems(backends)
     print("optimizers:")
     for entry in optimizers.entries():
         print(f"  {entry.name:<20} {entry.source}")
+    problems(optimizers)
     return 0
 
 
 def _cmd_plot(args: argparse.Namespace) -> int:
+    from bilevel.io import DirectoryLock
     from bilevel.plots import plot_study
+    from bilevel.study import check_results
 
-    paths = plot_study(Path(args.results), Path(args.out) if args.out else None)
+    results = Path(args.results)
+    check_results(results)  # one study's files only
+    figures = Path(args.out) if args.out else results / "figures"
+    with DirectoryLock(figures, "bilevel plot"):
+        paths = plot_study(results, figures)
     for path in paths:
         print(path)
     return 0
@@ -153,7 +265,7 @@ def _cmd_check_gradients(args: argparse.Namespace) -> int:
 
     cfg = _load_config(args.config, args.set)
     rng = np.random.default_rng(cfg.study.seed)
-    worst = 0.0
+    worst, checked, skipped = 0.0, 0, 0
     for model in cfg.study.contact_models:
         data = cfg.to_dict()
         data["contact_model"]["name"] = model
@@ -168,13 +280,23 @@ def _cmd_check_gradients(args: argparse.Namespace) -> int:
         x = dyn.x0
         for t, u in enumerate(us):
             err_a, err_b, kink = gradient_errors(dyn, x, u, args.kappa, args.eps)
-            if not kink:
+            if kink:
+                skipped += 1
+            else:
                 worst = max(worst, err_a, err_b)
+                checked += 1
             print(f"  t={t:2d} yaw={math.degrees(x[0]):7.3f} deg  A {err_a:.2e}  B {err_b:.2e}"
                   + ("  kink" if kink else ""))
             x = dyn.step(x, u)
+    if checked == 0:
+        print(f"bilevel: error: nothing was checked: all {skipped} steps are kinks",
+              file=sys.stderr)
+        return EXIT_CHECK
+    verdict = "ok" if worst <= args.tolerance else "FAILED: above the tolerance"
+    print(f"{checked} steps checked, {skipped} kinks skipped, tolerance {args.tolerance:g}: "
+          f"{verdict}")
     print(f"worst error at smooth steps: {worst:.2e}")
-    return 0
+    return 0 if worst <= args.tolerance else EXIT_CHECK
 
 
 def gradient_errors(dyn: Any, x: np.ndarray, u: np.ndarray, kappa: float,
@@ -206,18 +328,30 @@ def build_parser() -> argparse.ArgumentParser:
         p.add_argument("--set", action="append", default=[], metavar="KEY=VALUE",
                        help="override a config key with a TOML value, e.g. study.goals_deg=[20]")
 
-    run = sub.add_parser("run", help="run a study (default: the paper's box-rotation study)")
+    run = sub.add_parser("run", help="run a study (default: the paper's box-rotation study)",
+                         description=RUN_RULES,
+                         formatter_class=argparse.RawDescriptionHelpFormatter)
     config_args(run)
-    run.add_argument("--out", help="output directory (default: results/<study name>)")
+    run.add_argument("--out", help="output directory (default: results/<study.name>); it must "
+                     "be new, empty or hold results of the same configuration (see above)")
+    run.add_argument("--overwrite", action="store_true",
+                     help="replace results of another configuration in the output directory "
+                     "(its config.toml, summary.*, runs/, figures/ and validation/ are removed)")
+    run.add_argument("--resume", action="store_true",
+                     help="reuse every run an earlier invocation of the same configuration "
+                     "finished in the output directory (interrupted, failed or complete, with "
+                     "any --workers/--executor/--no-figures); the other runs are solved")
     run.add_argument("--no-figures", action="store_true", help="skip drawing the figures")
-    run.add_argument("--workers", type=int, default=None,
+    run.add_argument("--workers", type=_positive_int, default=None,
                      help="parallel runs (default: one per core, at most one per run)")
     run.add_argument("--executor", choices=["local", "dask"], default="local",
                      help="local processes (default) or a Dask cluster")
     run.add_argument("--address", default=None,
-                     help="Dask scheduler tcp://HOST:PORT (default: a local Dask cluster)")
-    run.add_argument("--resume", action="store_true",
-                     help="reuse runs finished by an earlier, interrupted invocation")
+                     help="Dask scheduler tcp://HOST:PORT, with --executor dask (default: a "
+                     "local Dask cluster)")
+    run.add_argument("--dry-run", action="store_true",
+                     help="validate the configuration, list the runs and the output "
+                     "directory, and exit")
     run.set_defaults(func=_cmd_run)
 
     lst = sub.add_parser("list", help="registered contact models, solvers and optimizers")
@@ -228,11 +362,19 @@ def build_parser() -> argparse.ArgumentParser:
     plot.add_argument("--out", help="figure directory (default: RESULTS/figures)")
     plot.set_defaults(func=_cmd_plot)
 
-    check = sub.add_parser("check-gradients", help="A, B against finite differences")
+    check = sub.add_parser(
+        "check-gradients", help="A, B against finite differences",
+        description="Compare A, B with central finite differences along a perturbed rollout "
+        "of each model of study.contact_models. Exits 0 when the worst error at smooth steps "
+        "is within --tolerance, 3 when it is not or when every step was a kink.")
     config_args(check)
-    check.add_argument("--kappa", type=float, default=0.0, help="0 = exact (default)")
-    check.add_argument("--steps", type=int, default=10, help="rollout length")
-    check.add_argument("--eps", type=float, default=1e-7, help="finite-difference step")
+    check.add_argument("--kappa", type=_finite_float(0.0, strict=False), default=0.0,
+                       help="0 = exact (default)")
+    check.add_argument("--steps", type=_positive_int, default=10, help="rollout length")
+    check.add_argument("--eps", type=_finite_float(0.0, strict=True), default=1e-7,
+                       help="finite-difference step, > 0 (default 1e-7)")
+    check.add_argument("--tolerance", type=_finite_float(0.0, strict=True), default=1e-5,
+                       help="largest accepted max |A - A_fd|, |B - B_fd| (default 1e-5)")
     check.set_defaults(func=_cmd_check_gradients)
 
     try:
@@ -255,11 +397,31 @@ def build_parser() -> argparse.ArgumentParser:
     return parser
 
 
+def _show_warning(message, category, filename, lineno, file=None, line=None) -> None:
+    """bilevel's own warnings as one line each (``bilevel: warning: ...``)."""
+    if issubclass(category, BilevelWarning):
+        print(f"bilevel: warning: {message}", file=sys.stderr)
+    else:
+        _default_show_warning(message, category, filename, lineno, file, line)
+
+
+_default_show_warning = warnings.showwarning
+
+
 def main(argv: Sequence[str] | None = None) -> int:
     parser = build_parser()
+    warnings.showwarning = _show_warning
     try:
         args = parser.parse_args(argv)
-        return int(args.func(args) or 0)
+        code = int(args.func(args) or 0)
+        sys.stdout.flush()  # a closed pipe fails here, inside the handler below
+        return code
+    except BrokenPipeError:
+        # the reader went away (`bilevel list | head`): stop quietly; point stdout at
+        # /dev/null so that the interpreter's final flush does not fail again
+        with contextlib.suppress(OSError, ValueError):
+            os.dup2(os.open(os.devnull, os.O_WRONLY), sys.stdout.fileno())
+        return 0
     except _UsageError as exc:
         print(f"bilevel: error: {exc}", file=sys.stderr)
         return EXIT_INPUT
@@ -272,6 +434,8 @@ def main(argv: Sequence[str] | None = None) -> int:
     except KeyboardInterrupt:
         print("bilevel: interrupted", file=sys.stderr)
         return EXIT_INTERRUPT
+    finally:
+        warnings.showwarning = _default_show_warning
 
 
 if __name__ == "__main__":  # pragma: no cover

@@ -570,8 +570,8 @@ def run_tasks(
             if store.has(digest):
                 try:
                     results[t.key] = store.load(digest)
-                except (OSError, pickle.UnpicklingError, EOFError, KeyError):
-                    continue  # unreadable: recompute
+                except Exception:  # noqa: BLE001 - unreadable (a corrupt pickle raises
+                    continue  # anything from ValueError to MemoryError): recompute
     if progress is not None and results:
         progress(len(results), total)
 

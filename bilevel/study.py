@@ -4,13 +4,39 @@ Layout of the output directory::
 
     config.toml          the fully resolved configuration
     runs/<id>.npz        states, controls, per-point contact forces, cost history, meta
-    summary.json         {"runs": [row, ...], "versions": {...}, "machine": {...}}
-    summary.csv          the same rows
+                         (meta: the run's config, its summary row, config_hash, run_hash)
+    summary.json         {"runs": [row, ...], "config_hash", "versions", "machine", ...}
+    summary.csv          the same rows, with a config_hash column
     figures/*.png        drawn from the saved files (bilevel.plots)
 
-``summary.json``/``summary.csv`` are written after every run finished (figures follow,
-drawn from the saved files): a study that is interrupted leaves no summary (an old one is
-removed when the study starts).
+Summary rows (``SUMMARY_FIELDS``) are the metrics of :mod:`bilevel.metrics` replayed
+through the exact model; ``goal_reached_step`` is the first step whose yaw is within 0.5 deg
+of the goal, and -1 when the yaw never gets there.
+
+Rules that keep results from being lost or mixed:
+
+* **One writer.** A study holds ``out/.bilevel.lock`` (with its pid) while it writes; a
+  second command on the same directory fails at once, naming the first
+  (:class:`bilevel.io.DirectoryLock`).
+* **One study per directory.** ``config_hash`` (SHA-256 of the resolved configuration) is
+  written into every run file and the summary. An output directory may be new, empty, or
+  hold results of the same configuration (they are replaced, or reused with ``resume``).
+  Results of another configuration are replaced only with ``overwrite=True``, which first
+  removes them (config.toml, summary.*, runs/, figures/, validation/); a non-empty directory
+  without bilevel results is refused. Results are written only inside the directory named.
+* **No stale files.** ``summary.json``/``summary.csv`` and the figures are removed when a
+  study starts and written after every run finished, so an interrupted study leaves no
+  summary; run files the new study does not plan are removed.
+* **Unique ids.** Goals, models and point counts must be distinct (config validation), goal
+  values appear in the id exactly (``point_goal5`` vs ``point_goal5.0000001``), and two runs
+  with one id are rejected by :func:`plan_runs`.
+* **Resume.** Every finished run is saved as it finishes, whatever the options. With
+  ``resume=True`` a run whose file matches its ``run_hash`` (the run's resolved config and
+  seed) is loaded instead of solved again: an interrupted or failed study continues where it
+  stopped.
+
+:func:`check_results` is what ``bilevel plot`` and ``bilevel validate`` run first: it
+refuses a directory whose files carry different config hashes.
 """
 
 from __future__ import annotations
@@ -20,7 +46,10 @@ import io
 import json
 import math
 import platform
+import re
+import shutil
 import time
+import zipfile
 from collections.abc import Callable, Mapping
 from dataclasses import dataclass
 from importlib import metadata
@@ -30,14 +59,27 @@ from typing import Any
 import numpy as np
 
 from bilevel import io as bio
-from bilevel.config import Config, dumps_toml, resolve
+from bilevel.config import Config, dumps_toml, load, resolve
 from bilevel.costs import box_rotation_cost
 from bilevel.dynamics import make_dynamics
+from bilevel.errors import ConfigError, InvalidInputError
+from bilevel.executors import ResultStore, stable_hash, task_hash
 from bilevel.metrics import run_metrics
 from bilevel.optimizers import get_optimizer
 from bilevel.optimizers.base import ContinuationStage, OptimizerResult
 
-__all__ = ["SUMMARY_FIELDS", "RunSpec", "StudyProgress", "plan_runs", "run_one", "run_study"]
+__all__ = [
+    "SUMMARY_FIELDS",
+    "OutputExistsError",
+    "RunSpec",
+    "StudyProgress",
+    "check_output",
+    "check_results",
+    "config_hash",
+    "plan_runs",
+    "run_one",
+    "run_study",
+]
 
 SUMMARY_FIELDS = (
     "id", "model", "n_points", "goal_deg", "final_error_deg", "control_effort",
@@ -62,6 +104,9 @@ class StudyProgress:
     def runs_done(self, done: int, total: int) -> None:
         """Parallel execution: ``done`` of ``total`` runs have finished."""
 
+    def note(self, message: str) -> None:
+        """A study-level event (reused runs, the summary, the figures), one line."""
+
 
 @dataclass(frozen=True)
 class RunSpec:
@@ -74,9 +119,26 @@ class RunSpec:
     config: Config
 
 
+#: A run id is a file name (``runs/<id>.npz``): letters, digits and ._+-
+_SAFE_ID = re.compile(r"[A-Za-z0-9][A-Za-z0-9._+-]*")
+
+
+def _goal_text(goal_deg: float) -> str:
+    """The goal as it appears in ids: exact (the shortest text that reads back as the same
+    float), without a trailing ``.0``: 5 -> "5", 5.0000001 -> "5.0000001"."""
+    text = repr(float(goal_deg))
+    return text[:-2] if text.endswith(".0") else text
+
+
 def _run_id(model: str, n_points: int, goal_deg: float) -> str:
     suffix = str(n_points) if model != "point" else ""
-    return f"{model}{suffix}_goal{goal_deg:g}"
+    return f"{model}{suffix}_goal{_goal_text(goal_deg)}"
+
+
+def config_hash(config: Config | Mapping[str, Any] | None) -> str:
+    """SHA-256 (hex) of the resolved configuration: equal configurations, whether defaults
+    were given or left out, have equal hashes (:func:`bilevel.executors.stable_hash`)."""
+    return stable_hash(resolve(config).to_dict())
 
 
 def plan_runs(config: Config | Mapping[str, Any] | None = None) -> list[RunSpec]:
@@ -99,6 +161,16 @@ def plan_runs(config: Config | Mapping[str, Any] | None = None) -> list[RunSpec]
             for goal in cfg.study.goals_deg:
                 runs.append(RunSpec(_run_id(model, n_points, goal), model, n_points, goal,
                                     run_cfg))
+    seen: dict[str, RunSpec] = {}
+    for spec in runs:
+        if not _SAFE_ID.fullmatch(spec.id):
+            raise ConfigError("study.contact_models", f"run id {spec.id!r} is not a file name "
+                              "(letters, digits and ._+-): rename the contact model")
+        other = seen.setdefault(spec.id, spec)
+        if other is not spec:
+            raise ConfigError(
+                "study.contact_models", f"runs ({other.model}, N = {other.n_points}) and "
+                f"({spec.model}, N = {spec.n_points}) would share the id {spec.id!r}")
     return runs
 
 
@@ -178,14 +250,20 @@ def environment() -> tuple[dict[str, str], dict[str, Any]]:
     return versions, machine
 
 
-def _csv_text(rows: list[dict[str, Any]]) -> str:
+def _csv_text(rows: list[dict[str, Any]], digest: str) -> str:
     buffer = io.StringIO()
-    writer = csv.DictWriter(buffer, fieldnames=list(SUMMARY_FIELDS), extrasaction="ignore",
-                            lineterminator="\n")
+    writer = csv.DictWriter(buffer, fieldnames=[*SUMMARY_FIELDS, "config_hash"],
+                            extrasaction="ignore", lineterminator="\n")
     writer.writeheader()
     for row in rows:
-        writer.writerow({k: (f"{v:.6g}" if isinstance(v, float) else v) for k, v in row.items()})
+        writer.writerow({**{k: (f"{v:.6g}" if isinstance(v, float) else v)
+                            for k, v in row.items()}, "config_hash": digest})
     return buffer.getvalue()
+
+
+def _payload(spec: RunSpec) -> dict[str, Any]:
+    return {"id": spec.id, "model": spec.model, "n_points": spec.n_points,
+            "goal_deg": spec.goal_deg, "config": spec.config.to_dict()}
 
 
 def _run_task(payload: dict[str, Any], seed: Any) -> tuple[dict[str, Any], dict[str, Any]]:
@@ -197,20 +275,221 @@ def _run_task(payload: dict[str, Any], seed: Any) -> tuple[dict[str, Any], dict[
     return row, arrays
 
 
-def _run_parallel(runs: list[RunSpec], out: Path, executor: Any, seed: int, resume: bool,
-                  progress: StudyProgress) -> list[tuple[dict[str, Any], dict[str, Any]]]:
-    from bilevel.executors import Task, run_tasks
+# ----------------------------------------------------------------------------- run files
 
-    tasks = [Task(spec.id, {"id": spec.id, "model": spec.model, "n_points": spec.n_points,
-                            "goal_deg": spec.goal_deg, "config": spec.config.to_dict()})
-             for spec in runs]
-    progress.runs_done(0, len(runs))
-    results = run_tasks(_run_task, tasks, executor=executor, root_seed=seed,
-                        store=out / ".tasks" if resume else None, resume=resume,
-                        progress=progress.runs_done)
-    for index, (spec, (row, _)) in enumerate(zip(runs, results), start=1):
-        progress.run_finished(index, len(runs), spec, row)
-    return results
+
+class _RunFiles(ResultStore):
+    """The run files ``runs/<id>.npz`` as the resume store of :func:`run_tasks`.
+
+    A run's digest (``run_hash``) is :func:`~bilevel.executors.task_hash` of its payload,
+    which holds the run's resolved config; the file records it in its meta, with the
+    study's ``config_hash`` and the summary row, so a rerun can load the run instead of
+    solving it. A file that cannot be read, or records another hash, is solved again.
+    """
+
+    def __init__(self, root: Path, runs: list[RunSpec], digest: str, seed: int,
+                 on_saved: Callable[[RunSpec, dict[str, Any], bool], None]):
+        super().__init__(root)
+        self.config_hash = digest
+        self.on_saved = on_saved
+        self.by_digest = {task_hash(_run_task, s.id, _payload(s), seed): s for s in runs}
+        self.digests = {s.id: d for d, s in self.by_digest.items()}
+        self.unreadable: list[str] = []
+
+    def path(self, digest: str) -> Path:
+        return self.root / f"{self.by_digest[digest].id}.npz"
+
+    def _meta(self, digest: str) -> dict[str, Any] | None:
+        path = self.path(digest)
+        if not path.is_file():
+            return None
+        try:
+            with np.load(path, allow_pickle=False) as npz:
+                meta = json.loads(str(npz["meta"]))
+        except (OSError, ValueError, KeyError, EOFError, zipfile.BadZipFile):
+            self.unreadable.append(path.name)
+            return None
+        return meta if isinstance(meta, dict) else None
+
+    def has(self, digest: str) -> bool:
+        meta = self._meta(digest)
+        return (meta is not None and meta.get("run_hash") == digest
+                and isinstance(meta.get("row"), dict))
+
+    def load(self, digest: str) -> tuple[dict[str, Any], dict[str, Any]]:
+        with np.load(self.path(digest), allow_pickle=False) as npz:
+            arrays = {k: npz[k] for k in npz.files}
+        row = json.loads(str(arrays["meta"]))["row"]
+        self.on_saved(self.by_digest[digest], row, True)
+        return row, arrays
+
+    def save(self, digest: str, key: str, result: Any) -> Path:
+        row, arrays = result
+        meta = json.loads(str(arrays["meta"]))
+        meta.update(row=row, config_hash=self.config_hash, run_hash=digest)
+        path = bio.write_npz(self.path(digest), **{**arrays, "meta": np.array(json.dumps(meta))})
+        self.on_saved(self.by_digest[digest], row, False)
+        return path
+
+
+# ----------------------------------------------------------------------------- output rules
+
+#: What a study writes into its output directory (and ``overwrite`` removes).
+_OWNED = ("config.toml", "summary.json", "summary.csv", "runs", "figures", "validation",
+          ".tasks")
+
+
+class OutputExistsError(InvalidInputError):
+    """The output directory holds other results or files that a study would replace."""
+
+
+def _recorded_hash(out: Path) -> str | None:
+    """The config hash of the results in ``out`` ('' if unknown: legacy or unreadable)."""
+    try:
+        summary = json.loads((out / "summary.json").read_text(encoding="utf-8"))
+        if isinstance(summary, dict) and isinstance(summary.get("config_hash"), str):
+            return summary["config_hash"]
+    except (OSError, ValueError):
+        pass
+    try:
+        return config_hash(load(out / "config.toml"))
+    except (OSError, ValueError):
+        return None
+
+
+def check_output(out: str | Path, digest: str, *, overwrite: bool = False) -> str:
+    """Which output rule (module docstring) applies to ``out`` for a study of config hash
+    ``digest``: ``"new"`` (missing or empty), ``"same"`` (results of this configuration) or
+    ``"replace"`` (another configuration's, with ``overwrite``). Changes nothing.
+
+    Raises
+    ------
+    OutputExistsError
+        Another configuration's results without ``overwrite``; a non-empty directory
+        without bilevel results; a file.
+    """
+    out = Path(out)
+    if out.exists() and not out.is_dir():
+        raise OutputExistsError(str(out), "is a file, not a directory")
+    present = [p.name for p in out.iterdir() if p.name != bio.LOCK_NAME] if out.is_dir() else []
+    if not present:
+        return "new"
+    if not ((out / "config.toml").is_file() or (out / "summary.json").is_file()):
+        raise OutputExistsError(
+            str(out), f"is not empty ({', '.join(sorted(present)[:3])}"
+            f"{', ...' if len(present) > 3 else ''}) and holds no bilevel results; choose a "
+            "new or empty output directory")
+    previous = _recorded_hash(out)
+    if previous == digest:
+        return "same"
+    if not overwrite:
+        what = (f"config hash {previous[:12]}" if previous else
+                "an unknown configuration (no readable config hash)")
+        raise OutputExistsError(
+            str(out), f"holds the results of another configuration ({what}; this one is "
+            f"{digest[:12]}). Choose another --out or study.name, or pass --overwrite to "
+            "replace them")
+    return "replace"
+
+
+def _prepare_output(out: Path, digest: str, runs: list[RunSpec], overwrite: bool) -> None:
+    """Apply the output rules (module docstring) to ``out``, which this process has locked."""
+    if check_output(out, digest, overwrite=overwrite) == "replace":
+        for name in _OWNED:
+            target = out / name
+            if target.is_dir() and not target.is_symlink():
+                shutil.rmtree(target)
+            elif target.exists() or target.is_symlink():
+                target.unlink()
+    # the same configuration: its summary and figures are redrawn, files of runs it does not
+    # plan (left by hand or by an older bilevel) are removed
+    for stale in ("summary.json", "summary.csv"):
+        (out / stale).unlink(missing_ok=True)
+    figures = out / "figures"
+    if figures.is_dir():
+        for path in figures.iterdir():
+            if path.is_file() and path.suffix in (".png", ".gif"):
+                path.unlink()
+    planned = {f"{spec.id}.npz" for spec in runs}
+    if (out / "runs").is_dir():
+        for path in (out / "runs").iterdir():
+            if path.suffix == ".npz" and path.name not in planned:
+                path.unlink()
+
+
+def check_results(results_dir: str | Path) -> str | None:
+    """Check that a results directory is one study's; returns its config hash.
+
+    ``summary.json``, ``summary.csv``, ``config.toml`` and every run file must carry (or,
+    for ``config.toml``, hash to) one config hash, and ``runs/`` may hold only the runs the
+    summary lists. Results written before hashes existed (none of the files has one) are
+    accepted as they are: None is returned.
+
+    Raises
+    ------
+    InvalidInputError
+        The directory is being written by a running study, or it mixes the files of
+        different studies (the message names them).
+    """
+    root = Path(results_dir)
+    owner = bio.lock_holder(root)
+    if owner is not None:
+        raise InvalidInputError(
+            str(root), f"is being written by {owner.get('command', 'bilevel')} (pid "
+            f"{owner.get('pid')}); wait for it to finish")
+    try:
+        summary = json.loads((root / "summary.json").read_text(encoding="utf-8"))
+    except (OSError, ValueError):
+        return None  # no readable summary: the loaders report it, naming the file
+    rows = summary.get("runs") if isinstance(summary, dict) else None
+    if not isinstance(rows, list):
+        return None
+    found: dict[str, str | None] = {"summary.json": summary.get("config_hash")}
+    if (root / "config.toml").is_file():
+        try:
+            found["config.toml"] = config_hash(load(root / "config.toml"))
+        except ValueError as exc:
+            raise InvalidInputError(str(root / "config.toml"), f"does not load: {exc}") from None
+    try:
+        with open(root / "summary.csv", newline="", encoding="utf-8") as handle:
+            csv_hashes = {r.get("config_hash") for r in csv.DictReader(handle)}
+        found["summary.csv"] = csv_hashes.pop() if len(csv_hashes) == 1 else (
+            "several" if csv_hashes else None)
+    except OSError:
+        pass
+    listed = set()
+    for row in rows:
+        run_id = row.get("id") if isinstance(row, dict) else None
+        if not isinstance(run_id, str):
+            continue
+        listed.add(f"{run_id}.npz")
+        path = root / "runs" / f"{run_id}.npz"
+        try:
+            with np.load(path, allow_pickle=False) as npz:
+                meta = json.loads(str(npz["meta"]))
+        except (OSError, ValueError, KeyError, EOFError, zipfile.BadZipFile):
+            continue  # missing or unreadable: the loaders report it, naming the file
+        found[f"runs/{run_id}.npz"] = meta.get("config_hash") if isinstance(meta, dict) else None
+    hashes = {name: h for name, h in found.items() if name != "config.toml"}
+    if not any(hashes.values()):
+        return None  # written before config hashes
+    values = set(found.values())
+    if len(values) > 1:
+        groups: dict[str, list[str]] = {}
+        for name, h in found.items():
+            groups.setdefault(str(h)[:12] if h else "none", []).append(name)
+        detail = "; ".join(f"{h}: {', '.join(names[:3])}{', ...' if len(names) > 3 else ''}"
+                           for h, names in groups.items())
+        raise InvalidInputError(
+            str(root), f"mixes the results of different configurations (config hash {detail});"
+            " rerun the study into an empty directory")
+    extra = sorted(p.name for p in (root / "runs").glob("*.npz") if p.name not in listed) \
+        if (root / "runs").is_dir() else []
+    if extra:
+        raise InvalidInputError(
+            str(root / "runs" / extra[0]), "is not listed in summary.json (left by another "
+            "study?); rerun the study into an empty directory")
+    return values.pop()
 
 
 def run_study(
@@ -221,54 +500,103 @@ def run_study(
     figures: bool = True,
     executor: Any = None,
     resume: bool = False,
+    overwrite: bool = False,
 ) -> dict[str, Any]:
     """Run every (model, goal) of a study and write the results (module docstring).
 
     Parameters
     ----------
+    out_dir : path, optional
+        Output directory (default ``results/<study.name>``); see the module docstring for
+        which directories are accepted.
     executor : bilevel.executors.Executor, optional
         Runs go through it (local processes, Dask); ``None`` runs them in this process,
         with per-iteration progress. Results do not depend on the executor.
     resume : bool
-        Keep each finished run in ``out_dir/.tasks`` and reuse it when the same run (same
-        resolved config) is asked for again, e.g. after an interruption.
+        Load every run already finished in ``out_dir`` for this configuration (by an
+        interrupted or failed invocation, with any options) instead of solving it again.
+    overwrite : bool
+        Replace the results of another configuration in ``out_dir``.
 
-    Returns the summary dict (as written to ``summary.json``).
+    Returns the summary dict (as written to ``summary.json``), plus ``figures_time_s``
+    (drawing the figures, after the summary was written) and ``total_time_s``.
+
+    Raises
+    ------
+    DirectoryInUseError
+        Another command is writing ``out_dir``.
+    OutputExistsError
+        ``out_dir`` holds other results (without ``overwrite``) or files that are not
+        bilevel results.
     """
+    started_total = time.perf_counter()
     cfg = resolve(config)
     out = Path(out_dir) if out_dir is not None else Path("results") / cfg.study.name
     runs = plan_runs(cfg)  # validates every model's config before any solve
-    out.mkdir(parents=True, exist_ok=True)
-    for stale in ("summary.json", "summary.csv"):
-        (out / stale).unlink(missing_ok=True)
-    bio.write_text(out / "config.toml", dumps_toml(cfg))
-    rows = []
-    started = time.perf_counter()
+    digest = config_hash(cfg)
     progress = progress or StudyProgress()
-    if executor is not None or resume:
-        for row, arrays in _run_parallel(runs, out, executor, cfg.study.seed, resume, progress):
-            bio.write_npz(out / "runs" / f"{row['id']}.npz", **arrays)
-            rows.append(row)
-    else:
-        for index, spec in enumerate(runs, start=1):
-            progress.run_started(index, len(runs), spec)
+    with bio.DirectoryLock(out, "bilevel run"):
+        _prepare_output(out, digest, runs, overwrite)
+        bio.write_text(out / "config.toml", f"# bilevel study, config_hash {digest}\n"
+                       + dumps_toml(cfg))
+        started = time.perf_counter()
+        index = {spec.id: i for i, spec in enumerate(runs, start=1)}
+        finished: dict[str, dict[str, Any]] = {}
+        reused: list[str] = []
 
-            def callback(stage, it, cost, elapsed, _spec=spec):
-                progress.iteration(_spec, stage, it, cost, elapsed)
+        def saved(spec: RunSpec, row: dict[str, Any], from_file: bool) -> None:
+            finished[spec.id] = row
+            if from_file:
+                reused.append(spec.id)
+            progress.run_finished(index[spec.id], len(runs), spec, row)
 
-            row, arrays, _ = run_one(spec, callback)
-            bio.write_npz(out / "runs" / f"{spec.id}.npz", **arrays)
-            rows.append(row)
-            progress.run_finished(index, len(runs), spec, row)
-    versions, machine = environment()
-    summary = {
-        "study": cfg.study.name, "seed": cfg.study.seed, "runs": rows,
-        "wall_time_s": time.perf_counter() - started, "versions": versions, "machine": machine,
-    }
-    bio.write_text(out / "summary.csv", _csv_text(rows))
-    bio.write_json(out / "summary.json", summary)
-    if figures:
-        from bilevel.plots import plot_study  # drawn from the saved files only
+        store = _RunFiles(out / "runs", runs, digest, cfg.study.seed, saved)
+        if executor is not None:
+            _run_parallel(runs, store, executor, cfg.study.seed, resume, progress)
+        else:
+            for spec in runs:
+                key = store.digests[spec.id]
+                if resume and store.has(key):
+                    store.load(key)
+                    continue
+                progress.run_started(index[spec.id], len(runs), spec)
 
-        plot_study(out)
-    return summary
+                def callback(stage, it, cost, elapsed, _spec=spec):
+                    progress.iteration(_spec, stage, it, cost, elapsed)
+
+                row, arrays, _ = run_one(spec, callback)
+                store.save(key, spec.id, (row, arrays))
+        for name in store.unreadable:
+            progress.note(f"runs/{name} was unreadable and was solved again")
+        rows = [finished[spec.id] for spec in runs]
+        versions, machine = environment()
+        summary = {
+            "study": cfg.study.name, "seed": cfg.study.seed, "config_hash": digest,
+            "runs": rows, "reused_runs": reused,
+            "wall_time_s": time.perf_counter() - started, "versions": versions,
+            "machine": machine,
+        }
+        bio.write_text(out / "summary.csv", _csv_text(rows, digest))
+        bio.write_json(out / "summary.json", summary)
+        progress.note(f"summary written: {len(rows)} run{'s' if len(rows) != 1 else ''} "
+                      f"({len(reused)} reused) in {summary['wall_time_s']:.1f} s")
+        figures_time = 0.0
+        if figures:
+            from bilevel.plots import plot_study  # drawn from the saved files only
+
+            t0 = time.perf_counter()
+            drawn = plot_study(out)
+            figures_time = time.perf_counter() - t0
+            progress.note(f"figures: {len(drawn)} files in {figures_time:.1f} s")
+    return {**summary, "figures_time_s": figures_time,
+            "total_time_s": time.perf_counter() - started_total}
+
+
+def _run_parallel(runs: list[RunSpec], store: _RunFiles, executor: Any, seed: int,
+                  resume: bool, progress: StudyProgress) -> None:
+    from bilevel.executors import Task, run_tasks
+
+    tasks = [Task(spec.id, _payload(spec)) for spec in runs]
+    progress.runs_done(0, len(runs))
+    run_tasks(_run_task, tasks, executor=executor, root_seed=seed, store=store, resume=resume,
+              progress=progress.runs_done)

@@ -171,6 +171,7 @@ def test_a_run_killed_midway_leaves_no_summary(short_config, tmp_path):
     env = {**os.environ, "MPLBACKEND": "Agg"}
     proc = subprocess.Popen(
         [sys.executable, "-m", "bilevel.cli", "run", str(short_config), "--out", str(out),
+         "--overwrite",  # the stale summary is of an unknown configuration
          "--set", "optimizer.max_iterations=200", "--set", "task.horizon=26",
          "--set", "optimizer.kappa_schedule=[1e-3, 1e-5, 1e-7]",
          "--set", "optimizer.friction_smoothing_schedule=[1e-3, 1e-4, 0.0]"],
@@ -203,12 +204,13 @@ def test_resume_reuses_finished_runs(short_config, tmp_path):
             "--workers", "1", "--set", "study.goals_deg=[4]"]
     assert main(args) == 0
     first = json.loads((out / "summary.json").read_text())["runs"]
-    stored = sorted((out / ".tasks").glob("*.pkl"))
+    stored = sorted((out / "runs").glob("*.npz"))  # the run files are the resume store
     assert len(stored) == len(first) == 2
     mtimes = [p.stat().st_mtime_ns for p in stored]
     (out / "summary.json").unlink()  # as if the first invocation had been interrupted
     assert main(args) == 0
-    second = json.loads((out / "summary.json").read_text())["runs"]
+    second = json.loads((out / "summary.json").read_text())
     # loaded, not recomputed: even the measured wall times are the stored ones
-    assert second == first
-    assert [p.stat().st_mtime_ns for p in sorted((out / ".tasks").glob("*.pkl"))] == mtimes
+    assert second["runs"] == first
+    assert second["reused_runs"] == [r["id"] for r in first]
+    assert [p.stat().st_mtime_ns for p in sorted((out / "runs").glob("*.npz"))] == mtimes

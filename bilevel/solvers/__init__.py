@@ -134,7 +134,10 @@ def make_backend(name: str = "clarabel", **settings: Any) -> Backend:
         raise SolverNotFound(name, available_solvers(),
                              f"Missing package(s): {missing}. {hint}", not_installed=True)
     cls = spec.load()
-    return cls(sub, **settings) if sub else cls(**settings)
+    try:
+        return cls(sub, **settings) if sub else cls(**settings)
+    except TypeError as exc:  # a setting named like a constructor argument ("solver", ...)
+        raise InvalidInputError("solver.settings", f"{name}: {exc}") from None
 
 
 def _check_program(program: object) -> None:

@@ -52,7 +52,7 @@ def _settings(overrides: dict[str, Any]) -> clarabel.DefaultSettings:
             )
         try:
             setattr(settings, key, value)
-        except (TypeError, ValueError) as exc:
+        except Exception as exc:  # noqa: BLE001 - any conversion failure (OverflowError, ...)
             raise InvalidInputError(
                 f"solver.settings.{key}", f"bad value {value!r}: {exc}"
             ) from None

@@ -73,7 +73,7 @@ def _settings(overrides: dict[str, Any]) -> dict[str, Any]:
             value = members[value]
         try:
             setattr(probe, key, value)
-        except (TypeError, ValueError) as exc:
+        except Exception as exc:  # noqa: BLE001 - any conversion failure (OverflowError, ...)
             first = (str(exc).strip().splitlines() or [""])[0]
             raise InvalidInputError(
                 f"solver.settings.{key}",

@@ -141,10 +141,15 @@ def _table(rows: list[dict[str, Any]]) -> str:
 
 def run(args: argparse.Namespace) -> int:
     """Run ``bilevel validate`` with parsed ``args``; returns the exit status."""
+    from bilevel.io import DirectoryLock
+    from bilevel.study import check_results
     from bilevel.validate.perturb import Perturbations, parse_perturbations
     from bilevel.validate.study import point_count_study, validate
 
     try:
+        if not Path(args.results_dir).is_dir():  # before the output lock creates it
+            raise InvalidInputError(str(args.results_dir), "results directory not found")
+        check_results(args.results_dir)  # refuse a directory that mixes two studies
         base = Perturbations.none() if getattr(args, "no_perturb", False) else Perturbations()
         perturb = parse_perturbations(getattr(args, "perturb", None), base)
         sim = _sim_config(args)
@@ -159,19 +164,23 @@ def run(args: argparse.Namespace) -> int:
             figure=not getattr(args, "no_figure", False),
             progress=_progress(getattr(args, "quiet", False)),
         )
-        with make_executor(executor_name, workers=workers, address=address) as executor:
-            counts = getattr(args, "point_count_study", None)
+        counts = getattr(args, "point_count_study", None)
+        out = args.out
+        if out is None:  # the defaults of validate() and point_count_study()
+            out = Path(args.results_dir) / "validation"
+            if counts is not None:
+                out = out / "point_count"
+        with make_executor(executor_name, workers=workers, address=address) as executor, \
+                DirectoryLock(out, "bilevel validate"):
             if counts is not None:
                 from bilevel.validate.study import POINT_COUNTS
 
-                out = args.out if args.out is not None else \
-                    Path(args.results_dir) / "validation" / "point_count"
                 report = point_count_study(args.results_dir, out,
                                            counts=counts or POINT_COUNTS,
                                            goals=getattr(args, "goal", None),
                                            executor=executor, **common)
             else:
-                report = validate(args.results_dir, args.out,
+                report = validate(args.results_dir, out,
                                   models=getattr(args, "model", None),
                                   n_points=getattr(args, "n_points", None),
                                   goals=getattr(args, "goal", None),
