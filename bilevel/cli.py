@@ -176,7 +176,8 @@ def _cmd_run(args: argparse.Namespace) -> int:
         rule = check_output(out, config_hash(cfg), overwrite=args.overwrite)
         what = {"new": "a new directory", "same": "results of this configuration, replaced",
                 "replace": "results of another configuration, removed (--overwrite)"}[rule]
-        print(f"{len(runs)} runs into {out} ({what}): {', '.join(s.id for s in runs)}")
+        plural = "s" if len(runs) != 1 else ""
+        print(f"{len(runs)} run{plural} into {out} ({what}): {', '.join(s.id for s in runs)}")
         return 0
     n_runs = len(cfg.study.goals_deg) * len(cfg.study.contact_models)
     workers = args.workers or min(n_runs, os.cpu_count() or 1)
@@ -250,6 +251,8 @@ def _cmd_plot(args: argparse.Namespace) -> int:
     from bilevel.study import check_results
 
     results = Path(args.results)
+    if not results.is_dir():  # before the lock below creates RESULTS/figures
+        raise _UsageError(f"{results}: results directory not found")
     check_results(results)  # one study's files only
     figures = Path(args.out) if args.out else results / "figures"
     with DirectoryLock(figures, "bilevel plot"):

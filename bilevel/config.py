@@ -416,10 +416,18 @@ def load(path: str | Path | None = None) -> dict[str, Any]:
     if path is None:
         return tomllib.loads(default_study_text())
     path = Path(path)
+    if path.is_dir():
+        raise ConfigError("config", f"{path} is a directory, not a TOML study file")
     if not path.is_file():
         raise ConfigError("config", f"file not found: {path}")
     try:
-        return tomllib.loads(path.read_text())
+        text = path.read_text(encoding="utf-8")
+    except UnicodeDecodeError:
+        raise ConfigError("config", f"{path} is not UTF-8 text (TOML files are)") from None
+    except OSError as exc:
+        raise ConfigError("config", f"cannot read {path}: {exc.strerror or exc}") from None
+    try:
+        return tomllib.loads(text)
     except tomllib.TOMLDecodeError as exc:
         raise ConfigError("config", f"{path} is not valid TOML: {exc}") from None
 
