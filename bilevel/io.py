@@ -126,8 +126,9 @@ class DirectoryLock:
     start time) into it; a second process raises :class:`DirectoryInUseError` naming that
     owner, at once (no waiting). The lock file is removed on release. A process that is
     killed leaves the file, but the kernel has released its lock, so the next command takes
-    it over; no stale lock ever blocks. Where ``fcntl`` is missing (Windows) the file is
-    created exclusively instead and a stale one (its pid no longer runs) is replaced.
+    it over; no stale lock ever blocks. Where ``flock`` is missing (Windows, some network
+    file systems) the file is created exclusively instead and a stale one (its pid no longer
+    runs on this host) is replaced.
     """
 
     def __init__(self, directory: str | os.PathLike[str], command: str = "bilevel"):
@@ -165,9 +166,12 @@ class DirectoryLock:
             fd = os.open(self.path, os.O_RDWR | os.O_CREAT, 0o666 & ~_UMASK)
             try:
                 fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
-            except OSError:
+            except BlockingIOError:  # held by another process
                 os.close(fd)
                 raise self._refuse(_read_owner(self.path)) from None
+            except OSError:  # pragma: no cover - a file system without flock (some NFS)
+                os.close(fd)
+                return self._acquire_exclusive_create()
             # a releasing owner unlinks the file after we opened it: then we hold a lock on
             # a file nobody else can see, so start again on the current one
             try:
@@ -178,7 +182,7 @@ class DirectoryLock:
                 return fd
             os.close(fd)
 
-    def _acquire_exclusive_create(self) -> int:  # pragma: no cover - Windows
+    def _acquire_exclusive_create(self) -> int:  # pragma: no cover - Windows, no flock
         for _ in range(2):
             try:
                 return os.open(self.path, os.O_RDWR | os.O_CREAT | os.O_EXCL, 0o666)

@@ -436,7 +436,8 @@ def check_results(results_dir: str | Path) -> str | None:
     if owner is not None:
         raise InvalidInputError(
             str(root), f"is being written by {owner.get('command', 'bilevel')} (pid "
-            f"{owner.get('pid')}); wait for it to finish")
+            f"{owner.get('pid')}); wait for it to finish (if no such process runs, delete "
+            f"{root / bio.LOCK_NAME})")
     try:
         summary = json.loads((root / "summary.json").read_text(encoding="utf-8"))
     except (OSError, ValueError):
