@@ -36,6 +36,7 @@ __all__ = [
     "registry",
 ]
 
+
 def _check_model_class(obj: object) -> str | None:
     """Why ``obj`` cannot be a contact-model plugin (None: it can)."""
     if isinstance(obj, type) and issubclass(obj, ContactModel):
