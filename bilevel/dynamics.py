@@ -39,7 +39,7 @@ from bilevel.config import Config, resolve
 from bilevel.errors import InvalidInputError, SolverError
 from bilevel.sensitivity import KKTSystem, SparseDirections, central_point
 from bilevel.solution import Solution
-from bilevel.solvers import make_backend, solve_with
+from bilevel.solvers import make_backend, solve_error, solve_with
 from bilevel.tasks import StateLayout, StepData, Task, make_task
 from contact_models import make_contact_model
 
@@ -184,11 +184,7 @@ class OptimizationDynamics:
                               key=t if self._keyed_backend else None)
         self.solve_count += 1
         if not solution.solved:
-            raise SolverError(
-                solution.status.value,
-                f"lower-level solve failed ({solution.status}, KKT residual "
-                f"{solution.kkt_residual:.1e}) at x={x.tolist()}, u={u.tolist()}",
-            )
+            raise solve_error(solution, f"at x={x.tolist()}, u={u.tolist()}")
         return solution
 
     def _coulomb_fixed_point(self, step: _Step, x: np.ndarray, u: np.ndarray,

@@ -382,8 +382,8 @@ def test_random_states_never_return_nonfinite(friction):
         assert np.all(np.abs(f[:, 1]) <= dyn.params.mu_pusher * f[:, 0] + 1e-6)
 
     check()
-    # measured: anitescu 1 failure (fdlc2, max_iterations) in 3000 samples, about 1000 per
-    # model; coulomb MEASURE
+    # measured (1500 samples, about 500 per model): anitescu none; coulomb 3 max_iterations
+    # (fdlc2) and 2 inaccurate (fdlc4), on shifted programs of extreme states
     for model, seen in outcomes.items():
         failed = [status for status in seen if status != "ok"]
         assert len(seen) >= 250, (model, len(seen))

@@ -52,7 +52,7 @@ def _settings(overrides: dict[str, Any]) -> clarabel.DefaultSettings:
             )
         try:
             setattr(settings, key, value)
-        except (TypeError, ValueError) as exc:
+        except Exception as exc:  # noqa: BLE001 - any conversion failure (OverflowError, ...)
             raise InvalidInputError(
                 f"solver.settings.{key}", f"bad value {value!r}: {exc}"
             ) from None
@@ -123,6 +123,12 @@ class ClarabelBackend:
             self._tight = ClarabelBackend(**{**self._user_settings, **self.TIGHT})
         return self._tight
 
+    def _build(self, program: ConeProgram, pp: _Pattern, pa: _Pattern, P: np.ndarray,
+               A: np.ndarray) -> Any:
+        return clarabel.DefaultSolver(pp.matrix(P), np.asarray(program.q, float), pa.matrix(A),
+                                      np.asarray(program.b, float), _cones(program),
+                                      self._settings)
+
     def solve_raw(self, program: ConeProgram) -> RawSolution:
         t0 = time.perf_counter()
         P, A = program.dense()
@@ -130,21 +136,27 @@ class ClarabelBackend:
                 and program.cones == self._cones_seen)
         if not same:
             key, P_mask, A_mask = self._key(program, P, A)
-        if self._solver is not None and (same or key == self._key_seen):
+        updated = self._solver is not None and (same or key == self._key_seen)
+        if updated:
             pp, pa = self._patterns
             self._solver.update(P=pp.values(P), q=program.q, A=pa.values(A), b=program.b)
         else:
             pp, pa = _Pattern(P_mask), _Pattern(A_mask)
-            self._solver = clarabel.DefaultSolver(
-                pp.matrix(P), np.asarray(program.q, float), pa.matrix(A),
-                np.asarray(program.b, float), _cones(program), self._settings,
-            )
+            self._solver = self._build(program, pp, pa, P, A)
             self._key_seen, self._patterns = key, (pp, pa)
         self._structure, self._cones_seen = program.structure, program.cones
         t1 = time.perf_counter()
         sol = self._solver.solve()
         t2 = time.perf_counter()
         name = str(sol.status).split(".")[-1]
+        if updated and name != "Solved":
+            # a kept solver scales updated data with the equilibration of the program it
+            # was built for; far from it, Clarabel can stall (seen: MaxIterations on steps
+            # a fresh solver solves in 12 iterations). Solve once more from scratch.
+            self._solver = self._build(program, pp, pa, P, A)
+            sol = self._solver.solve()
+            t2 = time.perf_counter()
+            name = str(sol.status).split(".")[-1]
         status = _STATUS.get(name, Status.NUMERICAL_ERROR)
         return RawSolution(
             x=np.asarray(sol.x, float), z=np.asarray(sol.z, float), s=np.asarray(sol.s, float),

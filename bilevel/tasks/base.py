@@ -38,29 +38,58 @@ from contact_models.base import ContactModel
 __all__ = ["CostTable", "RowShift", "StateLayout", "StepData", "Task", "TaskTable"]
 
 
-class TaskTable(BaseModel):
-    """Keys of ``[task]`` that every task reads; a task's own table subclasses it."""
+#: Longest horizon accepted (iLQR keeps per-step Jacobians and gains in memory).
+MAX_HORIZON = 1000
 
-    model_config = ConfigDict(extra="forbid", validate_assignment=True)
-    name: str = "box_rotation"
-    mode: Literal["quasi_dynamic", "dynamic"] = "quasi_dynamic"
-    time_step: float = Field(0.05, gt=0)  # paper: h = 0.05 s
-    horizon: int = Field(26, ge=1)  # paper: T = 26
-    gravity: float = Field(9.81, gt=0)
-    mu_pusher: float = Field(0.5, ge=0)  # paper: mu_p = 0.5 (pusher-object)
-    pusher_mass: float = Field(10.0, gt=0)  # not in the paper; total, split over the points
-    pusher_radius: float = Field(0.001, ge=0)  # not in the paper
-    friction_smoothing: float = Field(0.0, ge=0)  # support-friction smoothing speed [m/s]
-    # pusher contact: Anitescu's relaxed cone (one cone program per step), or Coulomb's law
-    # by a fixed point of cone programs whose rows are shifted by mu |v_t| (Tasora-Anitescu)
-    contact_friction: Literal["anitescu", "coulomb"] = "coulomb"
-    coulomb_iterations: int = Field(25, ge=1, le=1000)  # fixed-point iterations at most
+
+class TaskTable(BaseModel):
+    """Keys of ``[task]`` that every task reads; a task's own table subclasses it.
+
+    Each ``Field``'s description is the comment written next to the key in the annotated
+    default study (:func:`bilevel.config.annotated_defaults_toml`), with the range from its
+    bounds. The physical ranges were probed with one step and its Jacobians against finite
+    differences at the paper's values: outside them, solves fail (KKT residual not reached)
+    or the derivatives lose several digits. inf and nan are never valid.
+    """
+
+    model_config = ConfigDict(extra="forbid", validate_assignment=True, allow_inf_nan=False)
+    name: str = Field("box_rotation", description="the task plugin (`bilevel list`); its own "
+                      "keys follow")
+    mode: Literal["quasi_dynamic", "dynamic"] = Field(
+        "quasi_dynamic", description="time stepping: quasi_dynamic (state = configuration, "
+        "the paper's) or dynamic (state = configuration and velocity)")
+    time_step: float = Field(0.05, ge=1e-4, le=1.0,
+                             description="time step h [s], paper; solves fail at 1e-6 s")
+    horizon: int = Field(26, ge=1, le=MAX_HORIZON,
+                         description="planning steps T, paper; the bound keeps iLQR's per-step "
+                         "Jacobians and gains in memory")
+    gravity: float = Field(9.81, ge=0.1, le=100.0,
+                           description="gravity g [m/s^2]; sets the support friction; solves "
+                           "fail at 1e-3")
+    mu_pusher: float = Field(0.5, ge=0.0, le=10.0,
+                             description="pusher-object friction mu_p, paper Table I")
+    pusher_mass: float = Field(10.0, ge=1e-3, le=1e4,
+                               description="total pusher mass [kg], split over the points; not "
+                               "in the paper; solves fail at 1e-9 and 1e6 kg, derivatives lose "
+                               "digits at 1e-6 kg")
+    pusher_radius: float = Field(0.001, ge=0.0, le=0.1,
+                                 description="radius of each pusher point [m]; not in the paper")
+    friction_smoothing: float = Field(
+        0.0, ge=0.0, le=1.0, description="support speed [m/s] below which the support friction "
+        "is viscous (Huber); 0 = exact Coulomb. The optimizer's stages set their own")
+    contact_friction: Literal["anitescu", "coulomb"] = Field(
+        "coulomb", description="pusher contact: coulomb = Coulomb's law, the fixed point of "
+        "cone programs whose contact rows are shifted by mu |v_t| (Tasora-Anitescu); "
+        "anitescu = the relaxed cone, one program per step, which lets a sliding point push "
+        "while it separates (README: the contact-relaxation artefact)")
+    coulomb_iterations: int = Field(25, ge=1, le=1000, description="at most this many "
+                                    "programs per step for the Coulomb fixed point")
 
 
 class CostTable(BaseModel):
     """Base of a task's ``[cost]`` table."""
 
-    model_config = ConfigDict(extra="forbid", validate_assignment=True)
+    model_config = ConfigDict(extra="forbid", validate_assignment=True, allow_inf_nan=False)
 
 
 @dataclass(frozen=True)

@@ -57,22 +57,36 @@ __all__ = ["BoxParameters", "BoxRotation", "BoxRotationCost", "BoxRotationTable"
 class BoxRotationTable(TaskTable):
     """``[task]`` of the box-rotation task."""
 
-    name: str = "box_rotation"
-    box_side: float = Field(0.02, gt=0)  # paper: a = 0.02 m
-    box_mass: float = Field(1.0, gt=0)  # paper: m = 1 kg
-    mu_surface: float = Field(1.0, ge=0)  # paper: mu_s = 1.0 (object-surface, at the corners)
+    name: str = Field("box_rotation", description="the task plugin (`bilevel list`); its own "
+                      "keys follow")
+    box_side: float = Field(0.02, ge=1e-3, le=1.0,
+                            description="box side a [m], paper Table I; tabletop scale")
+    box_mass: float = Field(1.0, ge=1e-3, le=1e4, description="box mass m [kg], paper Table I; "
+                            "solves fail at 1e-6 kg")
+    mu_surface: float = Field(1.0, ge=0.0, le=10.0,
+                              description="object-surface friction mu_s at the corners, paper "
+                              "Table I")
 
 
 class BoxRotationCost(CostTable):
     """``[cost]`` of the box-rotation task (see :func:`bilevel.costs.box_rotation_cost`)."""
 
-    state_yaw_weight: float = Field(1.0, ge=0)  # paper: Q = diag(1, 0.1, ...)
-    state_pusher_weight: float = Field(0.1, ge=0)
-    terminal_yaw_weight: float = Field(1e4, ge=0)  # not in the paper
-    terminal_pusher_weight: float = Field(1.0, ge=0)
-    control_weight: float = Field(1e-4, ge=0)  # paper's R cannot be used as printed
-    sdf_weight: float = Field(1e5, ge=0)  # not in the paper
-    yaw_reference: bool = False
+    state_yaw_weight: float = Field(1.0, ge=0.0, le=1e10,
+                                    description="running yaw weight, paper Q = diag(1, 0.1, ...)")
+    state_pusher_weight: float = Field(0.1, ge=0.0, le=1e10,
+                                       description="running pusher-position weight, paper Q")
+    terminal_yaw_weight: float = Field(1e4, ge=0.0, le=1e10,
+                                       description="terminal yaw weight; not in the paper")
+    terminal_pusher_weight: float = Field(1.0, ge=0.0, le=1e10,
+                                          description="terminal pusher-position weight")
+    control_weight: float = Field(1e-4, ge=0.0, le=1e10,
+                                  description="control weight R = r I; the paper's printed R "
+                                  "does not match the size of u")
+    sdf_weight: float = Field(1e5, ge=0.0, le=1e10,
+                              description="w of 1/2 w phi^2, keeps the pusher on the face; not "
+                              "in the paper")
+    yaw_reference: bool = Field(False, description="track a ramp to the goal over the horizon "
+                                "instead of the goal at every step")
 
 
 @dataclass(frozen=True)
@@ -365,6 +379,9 @@ class BoxRotation(Task):
                                                f"got {g!r}")
             if not -180.0 < g < 180.0:
                 raise InvalidInputError(field, f"goal {g} deg is outside (-180, 180)")
+            if float(g) in goals:
+                raise InvalidInputError(field, f"goal {g!r} is listed twice; each run needs "
+                                               "its own id")
             goals.append(float(g))
         if not goals:
             raise InvalidInputError(field, "needs at least one goal")
@@ -372,7 +389,10 @@ class BoxRotation(Task):
 
     @classmethod
     def goal_id(cls, goal: float) -> str:
-        return f"goal{goal:g}"
+        """``goal<yaw>`` with the yaw exact (the shortest text that reads back as the same
+        float) and without a trailing ``.0``: 5 -> ``goal5``, 5.0000001 -> ``goal5.0000001``."""
+        text = repr(float(goal))
+        return "goal" + (text[:-2] if text.endswith(".0") else text)
 
     @classmethod
     def goal_row(cls, goal: float) -> dict[str, Any]:
