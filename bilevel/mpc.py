@@ -287,6 +287,8 @@ class ReplanRecord:
     iteration_limit : iterations allowed (``max_iterations``, or lower from ``time_limit``).
     time_limited : the wall-time prediction lowered ``iteration_limit``.
     iterations, lower_level_solves : what the optimizer reports (0 on failure).
+    jacobian_calls : Jacobian evaluations, when the optimizer reports them in
+        ``info["jacobian_calls"]`` (else None).
     wall_time_s : the whole replan (warm start, optimizer call, bookkeeping).
     predicted_cost : the optimizer's cost of the window from the measured state (NaN on
         failure); ``initial_cost`` that of the warm start, when the optimizer reports it.
@@ -301,6 +303,7 @@ class ReplanRecord:
     time_limited: bool
     iterations: int
     lower_level_solves: int
+    jacobian_calls: int | None
     wall_time_s: float
     predicted_cost: float
     initial_cost: float | None
@@ -326,8 +329,9 @@ def timing_summary(records: Sequence[ReplanRecord], planner_step: float | None) 
     ``wall_time_s`` and ``real_time_factor`` (replan time over the planner step ``h``,
     ``w / h``: below 1 the controller could run in real time) have ``median``, ``p95``
     (95th percentile, linear interpolation), ``max`` and ``mean``; ``real_time_factor`` is
-    None without ``planner_step``. ``iterations`` and ``lower_level_solves`` have the same
-    statistics and a ``total``. Also ``replans``, ``failures``, ``time_limited`` (replans
+    None without ``planner_step``. ``iterations``, ``lower_level_solves`` and
+    ``jacobian_calls`` (None unless every replan reports it) have the same statistics and a
+    ``total``. Also ``replans``, ``failures``, ``time_limited`` (replans
     whose budget the wall-time limit lowered) and ``stop_reasons`` (counts). With no
     replans every statistic is None.
     """
@@ -343,13 +347,17 @@ def timing_summary(records: Sequence[ReplanRecord], planner_step: float | None) 
     }
     if not records:
         out.update(wall_time_s=None, real_time_factor=None, iterations=None,
-                   lower_level_solves=None)
+                   lower_level_solves=None, jacobian_calls=None)
         return out
     wall = np.array([r.wall_time_s for r in records], dtype=float)
     out["wall_time_s"] = {**_stats(wall), "total": float(wall.sum())}
     out["real_time_factor"] = None if planner_step is None else _stats(wall / planner_step)
-    for name in ("iterations", "lower_level_solves"):
-        v = np.array([getattr(r, name) for r in records], dtype=float)
+    for name in ("iterations", "lower_level_solves", "jacobian_calls"):
+        values = [getattr(r, name) for r in records]
+        if any(v is None for v in values):
+            out[name] = None
+            continue
+        v = np.array(values, dtype=float)
         out[name] = {**_stats(v), "total": int(v.sum())}
     return out
 
@@ -618,15 +626,18 @@ class MPC:
         if result is None:
             self.plan = WindowPlan(start, u_warm, None)
             u = u_warm[0].copy()
-            record = dict(iterations=0, lower_level_solves=0, predicted_cost=math.nan,
+            record = dict(iterations=0, lower_level_solves=0, jacobian_calls=None,
+                          predicted_cost=math.nan,
                           initial_cost=None, stop_reason="failed", converged=False)
         else:
             controls = np.asarray(result.controls, dtype=float)
             self.plan = WindowPlan(start, controls, np.asarray(result.states, dtype=float))
             u = controls[0].copy()
-            initial = result.info.get("initial_cost") if isinstance(result.info, dict) else None
+            info = result.info if isinstance(result.info, dict) else {}
+            initial, jacobian_calls = info.get("initial_cost"), info.get("jacobian_calls")
             record = dict(iterations=int(result.iterations),
                           lower_level_solves=int(result.lower_level_solves),
+                          jacobian_calls=None if jacobian_calls is None else int(jacobian_calls),
                           predicted_cost=float(result.cost),
                           initial_cost=None if initial is None else float(initial),
                           stop_reason=str(result.stop_reason), converged=bool(result.converged))

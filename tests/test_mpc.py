@@ -8,6 +8,7 @@ length N applies the horizon-N LQR gain.
 
 from __future__ import annotations
 
+import dataclasses
 import json
 
 import numpy as np
@@ -173,6 +174,26 @@ def test_shrinking_mpc_on_exact_model_is_the_open_loop_lqr_trajectory():
     # (iLQR may spend its budget on rejected rounding-level steps)
     for r in loop.records[1:]:
         assert r.predicted_cost == pytest.approx(r.initial_cost, rel=1e-12, abs=1e-12)
+
+
+STAGES_CARRY_DYNAMICS = "dynamics" in {f.name for f in dataclasses.fields(ContinuationStage)}
+
+
+@pytest.mark.skipif(not STAGES_CARRY_DYNAMICS,
+                    reason="ContinuationStage has no forward model of its own here")
+def test_a_stage_forward_model_sees_absolute_time_too():
+    A, B, Q, R, Q_T, x0, goal, x_ref = lq_problem(seed=6)
+    T = x_ref.shape[0]
+    drift = 0.3 * np.random.default_rng(12).standard_normal((T, A.shape[0]))
+    gains, offsets = riccati_tracking(A, B, Q, R, Q_T, goal, x_ref, T, drift=drift)
+    xs_star, _ = rollout_policy(A, B, gains, offsets, x0, disturbance=drift)
+    cost = QuadraticCost(Q, R, Q_T, goal, x_ref=x_ref)
+    stage_model = LTI(A, B, drift)  # the stage optimizes on its own copy of the model
+    controller = MPC(LTI(A, B, drift), cost, max_iterations=5, options=EXACT,
+                     schedule=[ContinuationStage(kappa=0.0, dynamics=stage_model)])
+    loop = simulate(controller, LTI(A, B, drift).step, x0, T, u_init=np.zeros((T, 2)))
+    np.testing.assert_allclose(loop.states, xs_star, rtol=0, atol=1e-8)
+    assert stage_model.times  # the stage's model was the one optimized on
 
 
 def test_receding_mpc_applies_the_horizon_n_lqr_gain():
@@ -347,7 +368,8 @@ def test_timing_summary_fields_are_present_and_consistent():
     s = loop.timing
     json.dumps(s)  # JSON-ready
     assert s["replans"] == 40 and s["planner_step_s"] == 0.05 and s["failures"] == 0
-    for key in ("wall_time_s", "real_time_factor", "iterations", "lower_level_solves"):
+    for key in ("wall_time_s", "real_time_factor", "iterations", "lower_level_solves",
+                "jacobian_calls"):
         st = s[key]
         assert st["median"] <= st["p95"] <= st["max"]
     walls = np.array([r.wall_time_s for r in loop.records])
@@ -357,6 +379,7 @@ def test_timing_summary_fields_are_present_and_consistent():
         assert s["real_time_factor"][stat] == pytest.approx(s["wall_time_s"][stat] / 0.05)
     assert s["iterations"]["total"] == sum(r.iterations for r in loop.records)
     assert s["lower_level_solves"]["total"] == sum(r.lower_level_solves for r in loop.records)
+    assert s["jacobian_calls"]["total"] == sum(r.jacobian_calls for r in loop.records) > 0
     assert sum(s["stop_reasons"].values()) == 40
     # the solves of a replan shrink with its window (shrinking horizon, fixed budget)
     assert loop.records[0].lower_level_solves > loop.records[-1].lower_level_solves
@@ -366,10 +389,12 @@ def test_timing_summary_without_replans_or_planner_step():
     empty = timing_summary([], 0.05)
     assert empty["replans"] == 0 and empty["wall_time_s"] is None
     rec = ReplanRecord(t=0, end=3, iteration_limit=2, time_limited=False, iterations=2,
-                       lower_level_solves=9, wall_time_s=0.5, predicted_cost=float("nan"),
-                       initial_cost=None, stop_reason="failed", converged=False, failure="x")
+                       lower_level_solves=9, jacobian_calls=None, wall_time_s=0.5,
+                       predicted_cost=float("nan"), initial_cost=None, stop_reason="failed",
+                       converged=False, failure="x")
     s = timing_summary([rec], None)
     assert s["real_time_factor"] is None and s["failures"] == 1
+    assert s["jacobian_calls"] is None  # not reported by every replan
     assert rec.to_dict()["predicted_cost"] is None
     with pytest.raises(InvalidInputError, match="planner_step"):
         timing_summary([rec], 0.0)
