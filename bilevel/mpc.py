@@ -451,8 +451,10 @@ class MPC:
         Wall-time budget of a replan in seconds, enforced by prediction (module docstring).
     schedule : sequence of ContinuationStage, optional
         The stages of every replan (default one stage at ``kappa = 0``, iLQR's default).
-        For contact tasks pass the last stage of the planning continuation, e.g.
-        ``[ContinuationStage(kappa=1e-7)]``.
+        For contact tasks kappa matters: on the box task (experiments/mpc_replan_timing.py)
+        replans at the study's last kappa (1e-7) from a state where the box sticks accept
+        no step (the exact Jacobians vanish in stiction), while ``kappa = 1e-5`` lets them
+        correct a friction error.
     options
         Passed to the optimizer (``stall_retries`` forced to 0 where it exists).
     tail : ``"repeat"`` or ``"initial"``
