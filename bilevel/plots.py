@@ -17,6 +17,10 @@
 ``force_distribution.png``
     Normal force of every pusher point over time, stacked (models with >= 2 points only;
     not written when no such model is present).
+``contact_artefact.png``
+    Normal impulse per run, split into the part delivered while the point separated from
+    the face (Anitescu's relaxed-cone artefact, :func:`bilevel.metrics.relaxation_artefact`)
+    and the rest (runs whose summary row has ``artefact_impulse`` only).
 ``snapshots_<id>.png`` (and ``snapshots_<id>.gif``)
     The paper's simulation figure: the box and the pusher points at six evenly spaced
     times of every run, and optionally an animation of every step.
@@ -75,6 +79,7 @@ __all__ = [
     "RunData",
     "Series",
     "StudyData",
+    "artefact_impulses",
     "cumulative_travel",
     "goal_reached_step",
     "load_study",
@@ -92,6 +97,7 @@ FIGURE_NAMES = (
     "travel_distance.png",
     "yaw_and_force.png",
     "force_distribution.png",
+    "contact_artefact.png",
 )
 
 N_SNAPSHOTS = 6
@@ -613,6 +619,52 @@ def _travel_distance_figure(study: StudyData, dpi: int) -> Figure:
     return fig
 
 
+def artefact_impulses(study: StudyData, series: Series) -> tuple[np.ndarray, np.ndarray]:
+    """``(total, artefact)`` (G,) normal impulse [N s] of ``series`` per goal: the total
+    :math:`h \\sum_t f_n` from the run file, the artefact from the summary row (nan where
+    a run, or its ``artefact_impulse``, is missing)."""
+    G = len(study.goals)
+    total = np.full(G, np.nan)
+    artefact = np.full(G, np.nan)
+    for j, g in enumerate(study.goals):
+        run = study.run(series, g)
+        if run is not None and _is_number(run.row.get("artefact_impulse")):
+            total[j] = run.time_step * float(run.contact_forces[..., 0].sum())
+            artefact[j] = float(run.row["artefact_impulse"])
+    return total, artefact
+
+
+def _contact_artefact_figure(study: StudyData, dpi: int) -> Figure:
+    """Normal impulse per run, split into what was delivered while the point separated from
+    the face (the relaxed cone's artefact, hatched) and the rest."""
+    S, G = len(study.series), len(study.goals)
+    fig = _new_figure(max(4.8, 0.75 * G * max(S, 2) + 1.8), 3.8, dpi)
+    ax = fig.subplots()
+    width = 0.8 / S
+    x = np.arange(G, dtype=float)
+    for i, s in enumerate(study.series):
+        total, artefact = artefact_impulses(study, s)
+        pos = x + (i - (S - 1) / 2) * width
+        honest = np.nan_to_num(total - artefact)
+        ax.bar(pos, honest, width * 0.92, color=s.color, edgecolor="k", linewidth=0.5,
+               label=f"{s.label}: in contact")
+        bars = ax.bar(pos, np.nan_to_num(artefact), width * 0.92, bottom=honest,
+                      color="white", edgecolor=s.color, hatch="//", linewidth=0.8,
+                      label=f"{s.label}: while separating")
+        labels = ["" if np.isnan(t) else f"{100 * a / t:.0f}%" if t > 0 else "0%"
+                  for a, t in zip(artefact, total)]
+        ax.bar_label(bars, labels=labels, fontsize=7, padding=2)
+    ax.set_xticks(x, [f"{g:g}" for g in study.goals])
+    ax.set_xlabel("goal")
+    ax.set_ylabel(r"normal impulse $h\,\Sigma_t f_n$ [N s]")
+    ax.set_title("Normal impulse delivered while the point separates (relaxed-cone artefact)",
+                 fontsize=10)
+    ax.legend(fontsize=7, ncol=2, loc="upper left")
+    ax.margins(y=0.35)
+    ax.grid(axis="y", alpha=0.3)
+    return fig
+
+
 def _yaw_and_force_figure(study: StudyData, dpi: int) -> Figure:
     G = len(study.goals)
     fig = _new_figure(max(6.4, 2.9 * G + 1.4), 5.6, dpi)
@@ -845,6 +897,8 @@ def plot_study(results_dir: str | os.PathLike[str],
     ]
     if study.multi_point_series:
         builders.append(("force_distribution.png", _force_distribution_figure))
+    if any(_is_number(run.row.get("artefact_impulse")) for run in study.runs):
+        builders.append(("contact_artefact.png", _contact_artefact_figure))
     written: list[Path] = []
     for name, build in builders:
         written.append(_save_png(build(study, dpi), out / name, dpi))

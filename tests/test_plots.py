@@ -383,3 +383,26 @@ def test_import_is_cheap():
     out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True,
                          check=True)
     assert out.stdout.strip() == "False"
+
+
+def test_contact_artefact_figure_from_rows_that_carry_the_artefact(tmp_path: Path):
+    """Drawn only for runs whose summary row has ``artefact_impulse``; its bars are the
+    run file's total normal impulse h sum f_n, split by the row's artefact impulse."""
+    from bilevel.plots import artefact_impulses
+
+    root = make_results(tmp_path / "r")
+    assert "contact_artefact.png" not in {p.name for p in plot_study(root, animate=False)}
+    summary = json.loads((root / "summary.json").read_text())
+    for i, row in enumerate(summary["runs"]):
+        row["artefact_impulse"] = 0.01 * (i + 1)
+    (root / "summary.json").write_text(json.dumps(summary))
+    names = {p.name for p in plot_study(root, tmp_path / "f", animate=False)}
+    assert "contact_artefact.png" in names
+    _check_png(tmp_path / "f" / "contact_artefact.png")
+    study = load_study(root)
+    for s in study.series:
+        total, artefact = artefact_impulses(study, s)
+        for j, g in enumerate(study.goals):
+            run = study.run(s, g)
+            assert total[j] == pytest.approx(H * run.contact_forces[..., 0].sum())
+            assert artefact[j] == run.row["artefact_impulse"]
