@@ -20,6 +20,7 @@ from bilevel.errors import ConfigError, PluginNotFound
 from bilevel.registry import Registry
 from bilevel.tasks.base import StateLayout, StepData, Task, TaskTable
 from bilevel.tasks.box_rotation import BoxRotation
+from bilevel.tasks.planar_push import PlanarPush
 
 __all__ = ["StateLayout", "StepData", "Task", "TaskTable", "get_task_class", "make_task",
            "registry"]
@@ -28,6 +29,7 @@ registry: Registry[type[Task]] = Registry(
     "task", "bilevel.tasks", lambda name, avail: PluginNotFound("task", name, avail)
 )
 registry.register("box_rotation", BoxRotation)
+registry.register("planar_push", PlanarPush)
 
 
 def get_task_class(name: str) -> type[Task]:

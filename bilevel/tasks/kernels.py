@@ -319,3 +319,150 @@ def box_signed_distance(q, half, radius, derivatives):
             dense[i, 1 + 2 * i] = dphi[i, 1]
             dense[i, 2 + 2 * i] = dphi[i, 2]
     return phi, dense
+
+
+@njit(cache=True)
+def planar_push_program(q, v_prev, u, masses, h, friction_cost, corners, corner_model, c,
+                        eps, block, half, radius, mu, n_links, stiffness, damping,
+                        rest_length, n, m):
+    """The planar-push step's ``P, q, A, b`` (dense), and ``ok`` (False: points coincide).
+
+    Variables ``[v (3 + 2N), t (4 corners or 1)]``; rows ``[friction blocks, contact (2N)]``
+    as in :meth:`bilevel.tasks.planar_push.PlanarPush.program`.
+    """
+    nq = q.shape[0]
+    N = (nq - 3) // 2
+    points = q[3:].reshape(N, 2)
+    phi, Jn, Jt, dphi, dJn, dJt = square_geometry(q[0], q[1], q[2], points, half, radius,
+                                                  True, False)
+    G, g, dG, dg = anitescu_rows(phi, Jn, Jt, dphi, dJn, dJt, h, mu, False)
+    P = np.zeros((n, n))
+    qv = np.zeros(n)
+    A = np.zeros((m, n))
+    b = np.zeros(m)
+    ok = True
+    for j in range(nq):
+        P[j, j] = masses[j]
+        qv[j] = -(masses[j] * v_prev[j])
+    if n_links > 0:
+        ok, H, f, dH, df = chain_springs(points, h, stiffness, damping, rest_length, False)
+        for e in range(n_links):
+            for a in range(4):
+                qv[3 + 2 * e + a] -= h * f[e, a]
+                for cc in range(4):
+                    P[3 + 2 * e + a, 3 + 2 * e + cc] += H[e, a, cc]
+    for i in range(2 * N):
+        qv[3 + i] -= h * u[i]
+    n_t = n - nq
+    for j in range(n_t):
+        qv[nq + j] = friction_cost[j]
+    ct, st = np.cos(q[2]), np.sin(q[2])
+    for j in range(n_t):
+        r = j * block
+        A[r, nq + j] = -1.0
+        if corner_model:
+            ax = ct * corners[j, 0] - st * corners[j, 1]
+            ay = st * corners[j, 0] + ct * corners[j, 1]
+            A[r + 1, 0] = -1.0
+            A[r + 1, 2] = ay
+            A[r + 2, 1] = -1.0
+            A[r + 2, 2] = -ax
+            if eps > 0:
+                b[r + 3] = eps
+        else:
+            A[r + 1, 0] = -1.0
+            A[r + 2, 1] = -1.0
+            A[r + 3, 2] = -c
+            if eps > 0:
+                b[r + 4] = eps
+    off = n_t * block
+    for i in range(N):
+        for rr in range(2):
+            row = off + 2 * i + rr
+            src = 2 * i + rr
+            A[row, 0] = -G[src, 0]
+            A[row, 1] = -G[src, 1]
+            A[row, 2] = -G[src, 2]
+            A[row, 3 + 2 * i] = -G[src, 3]
+            A[row, 4 + 2 * i] = -G[src, 4]
+            b[row] = g[src]
+    return ok, P, qv, A, b
+
+
+@njit(cache=True)
+def planar_push_derivatives(q, h, masses, corners, corner_model, block, half, radius, mu,
+                            n_links, stiffness, damping, rest_length, n, m, velocity, nu):
+    """Values of the planar-push step's data derivatives over ``[q, v_prev?, u]``.
+
+    Returns ``dP_vals`` (link, a, b, k), ``dq`` (n, p), ``dA_vals`` (the corner entries,
+    then contact row, a, b, in the order of the task's ``dA`` index) and ``db`` (m, p).
+    """
+    nq = q.shape[0]
+    N = (nq - 3) // 2
+    points = q[3:].reshape(N, 2)
+    phi, Jn, Jt, dphi, dJn, dJt = square_geometry(q[0], q[1], q[2], points, half, radius,
+                                                  True, True)
+    G, g, dG, dg = anitescu_rows(phi, Jn, Jt, dphi, dJn, dJt, h, mu, True)
+    off_u = 2 * nq if velocity else nq
+    p = off_u + nu
+    dq = np.zeros((n, p))
+    db = np.zeros((m, p))
+    dP_vals = np.zeros(n_links * 64)
+    if n_links > 0:
+        ok, H, f, dH, df = chain_springs(points, h, stiffness, damping, rest_length, True)
+        idx = 0
+        for e in range(n_links):
+            for a in range(4):
+                for bb in range(4):
+                    for kk in range(4):
+                        dP_vals[idx] = dH[e, a, bb, kk]
+                        idx += 1
+            for a in range(4):
+                for kk in range(4):
+                    dq[3 + 2 * e + a, 3 + 2 * e + kk] -= h * df[e, a, kk]
+    if velocity:
+        for j in range(nq):
+            dq[j, nq + j] = -masses[j]
+    for j in range(nu):
+        dq[3 + j, off_u + j] = -h
+    n_corner = 8 if corner_model else 0
+    R = 2 * N
+    dA_vals = np.empty(n_corner + R * 25)
+    idx = 0
+    if corner_model:
+        ct, st = np.cos(q[2]), np.sin(q[2])
+        for j in range(4):
+            dA_vals[idx] = ct * corners[j, 0] - st * corners[j, 1]
+            dA_vals[idx + 1] = st * corners[j, 0] + ct * corners[j, 1]
+            idx += 2
+    off = (n - nq) * block
+    for r in range(R):
+        i = r // 2
+        for a in range(5):
+            for bb in range(5):
+                dA_vals[idx] = -dG[r, a, bb]
+                idx += 1
+        db[off + r, 0] += dg[r, 0]
+        db[off + r, 1] += dg[r, 1]
+        db[off + r, 2] += dg[r, 2]
+        db[off + r, 3 + 2 * i] += dg[r, 3]
+        db[off + r, 4 + 2 * i] += dg[r, 4]
+    return dP_vals, dq, dA_vals, db
+
+
+@njit(cache=True)
+def planar_signed_distance(q, half, radius, derivatives):
+    """``phi`` (N,) and dense ``dphi/dq`` (N, nq) of the planar-push configuration."""
+    nq = q.shape[0]
+    N = (nq - 3) // 2
+    phi, Jn, Jt, dphi, dJn, dJt = square_geometry(q[0], q[1], q[2], q[3:].reshape(N, 2),
+                                                  half, radius, True, derivatives)
+    dense = np.zeros((N if derivatives else 0, nq))
+    if derivatives:
+        for i in range(N):
+            dense[i, 0] = dphi[i, 0]
+            dense[i, 1] = dphi[i, 1]
+            dense[i, 2] = dphi[i, 2]
+            dense[i, 3 + 2 * i] = dphi[i, 3]
+            dense[i, 4 + 2 * i] = dphi[i, 4]
+    return phi, dense
