@@ -139,3 +139,55 @@ def run_metrics(
         "zero_force_steps": int(np.sum(total_normal[:before] < ZERO_FORCE_N)),
         "mode_switches": int(np.sum(modes[1:] != modes[:-1])),
     }
+
+
+def pose_goal_reached_step(states: np.ndarray, goal_pose: np.ndarray, layout: StateLayout,
+                           position_tolerance: float, yaw_tolerance: float) -> int:
+    """First state index whose box position and yaw are within the tolerances of the goal
+    pose ``[x, y, yaw]`` (``|p - p_goal| < position_tolerance`` [m] and
+    ``|yaw - yaw_goal| < yaw_tolerance`` [rad]), or -1 if none is."""
+    position_error = np.linalg.norm(layout.position_of(states) - goal_pose[:2], axis=-1)
+    yaw_error = np.abs(layout.yaw_of(states) - goal_pose[2])
+    hit = np.flatnonzero((position_error < position_tolerance) & (yaw_error < yaw_tolerance))
+    return int(hit[0]) if hit.size else -1
+
+
+def pose_metrics(
+    states: np.ndarray,
+    controls: np.ndarray,
+    forces: np.ndarray,
+    *,
+    goal_pose: np.ndarray,
+    layout: StateLayout,
+    mu_pusher: float,
+    control_weight: float,
+    position_tolerance: float,
+    yaw_tolerance: float,
+) -> dict[str, float | int]:
+    """The metric row of a run whose goal is a pose ``[x, y, yaw]`` (m, m, rad).
+
+    ``final_position_error_mm`` :math:`= |p_T - p_{goal}|` in mm and
+    ``final_yaw_error_deg`` :math:`= \\theta_T - \\theta_{goal}` in degrees;
+    ``goal_reached_step`` is :func:`pose_goal_reached_step`; effort, travel, zero-force
+    steps and mode switches are defined as in :func:`run_metrics`.
+    """
+    goal_pose = np.asarray(goal_pose, dtype=float)
+    final = states[-1]
+    reached = pose_goal_reached_step(states, goal_pose, layout, position_tolerance,
+                                     yaw_tolerance)
+    horizon = len(controls)
+    before = reached if reached >= 0 else horizon
+    total_normal = forces[..., 0].sum(axis=1)
+    modes = contact_modes(forces, mu_pusher)
+    centre = pusher_centre(states, layout.n_points, layout.pusher[0])
+    return {
+        "final_position_error_mm": float(1e3 * np.linalg.norm(layout.position_of(final)
+                                                              - goal_pose[:2])),
+        "final_yaw_error_deg": float(np.degrees(layout.yaw_of(final) - goal_pose[2])),
+        "control_effort": float(np.sum(controls * controls)),
+        "weighted_control_effort": float(control_weight * np.sum(controls * controls)),
+        "travel_distance": float(cumulative_travel(centre)[-1]),
+        "goal_reached_step": reached,
+        "zero_force_steps": int(np.sum(total_normal[:before] < ZERO_FORCE_N)),
+        "mode_switches": int(np.sum(modes[1:] != modes[:-1])),
+    }

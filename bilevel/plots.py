@@ -1,4 +1,4 @@
-"""Figures of the box-rotation study, drawn from a saved results directory.
+"""Figures of a pushing study (box rotation, planar pushing), drawn from a saved results directory.
 
 :func:`plot_study` reads ``RESULTS_DIR/summary.json`` and ``RESULTS_DIR/runs/<id>.npz``
 (it never solves anything) and writes the paper's simulation figures as PNG:
@@ -17,9 +17,16 @@
 ``force_distribution.png``
     Normal force of every pusher point over time, stacked (models with >= 2 points only;
     not written when no such model is present).
+``box_position.png`` (runs whose box translates, e.g. planar pushing)
+    The box's x and y against the goal over time, per goal.
 ``snapshots_<id>.png`` (and ``snapshots_<id>.gif``)
     The paper's simulation figure: the box and the pusher points at six evenly spaced
     times of every run, and optionally an animation of every step.
+
+Goals. A run's goal is a yaw (box rotation: ``meta.goal_deg``, the figures' goals are
+floats in degrees) or a pose (planar pushing: ``meta.goal = [x m, y m, yaw deg]``, the
+figures' goals are such tuples); the yaw panels show the goal yaw either way and the
+snapshots draw the goal outline at the goal pose.
 
 Every file is written atomically (temporary file in the same directory, then
 :func:`os.replace`). All inputs are loaded and validated before anything is written, so a
@@ -40,9 +47,10 @@ Run-file schema (``runs/<id>.npz``)
 ``cost_history`` (k,), optional
     Not plotted.
 ``meta``
-    0-d string array holding a JSON object with ``model``, ``n_points``, ``goal_deg``,
-    ``mode``, ``time_step``, ``box_side`` and ``pusher_radius`` (the last three may also
-    sit in a nested ``meta["task"]`` object).
+    0-d string array holding a JSON object with ``model``, ``n_points``, ``goal_deg``
+    (or a pose ``goal``), ``mode``, ``time_step``, ``box_side`` and ``pusher_radius``
+    (the last three may also sit in a nested ``meta["task"]`` object), optionally the
+    task's state ``layout``.
 """
 
 from __future__ import annotations
@@ -62,7 +70,13 @@ import numpy as np
 
 from bilevel.errors import InvalidInputError
 from bilevel.io import atomic_open
-from bilevel.metrics import GOAL_TOLERANCE_DEG, cumulative_travel, goal_reached_step, pusher_centre
+from bilevel.metrics import (
+    GOAL_TOLERANCE_DEG,
+    cumulative_travel,
+    goal_reached_step,
+    pose_goal_reached_step,
+    pusher_centre,
+)
 from bilevel.tasks.base import StateLayout
 
 if TYPE_CHECKING:  # pragma: no cover - typing only
@@ -92,7 +106,11 @@ FIGURE_NAMES = (
     "travel_distance.png",
     "yaw_and_force.png",
     "force_distribution.png",
+    "box_position.png",
 )
+
+#: pose goals (planar pushing) count as reached within these (the planar task's)
+POSE_TOLERANCE_MM, POSE_TOLERANCE_DEG = 2.0, 1.0
 
 N_SNAPSHOTS = 6
 
@@ -151,10 +169,26 @@ class RunData:
     row: Mapping[str, Any] = field(default_factory=dict)
     source: str = ""
     layout: StateLayout | None = None  # from the run's meta; None: box-rotation layout
+    goal_pose: tuple[float, float, float] | None = None  # (x m, y m, yaw deg) pose goals
 
     @property
     def key(self) -> tuple[str, int]:
         return (self.model, self.n_points)
+
+    @property
+    def goal(self) -> float | tuple[float, float, float]:
+        """The goal as the figures group runs: the yaw in degrees, or the pose tuple."""
+        return self.goal_deg if self.goal_pose is None else self.goal_pose
+
+    @property
+    def translating(self) -> bool:
+        """Whether the box's position is part of the state (planar pushing)."""
+        return self.state_layout.position is not None
+
+    @property
+    def positions(self) -> np.ndarray:
+        """Box centre (T+1, 2) in m (zeros for a box that only yaws)."""
+        return self.state_layout.position_of(self.states)
 
     @property
     def state_layout(self) -> StateLayout:
@@ -192,8 +226,14 @@ class RunData:
 
     @property
     def reached_step(self) -> int:
-        """First state index with ``|yaw - goal| < GOAL_TOLERANCE_DEG``, or -1."""
-        return goal_reached_step(self.state_layout.yaw_of(self.states), self.goal_deg)
+        """First state index with ``|yaw - goal| < GOAL_TOLERANCE_DEG`` (a pose goal:
+        within ``POSE_TOLERANCE_MM`` and ``POSE_TOLERANCE_DEG``), or -1."""
+        if self.goal_pose is None:
+            return goal_reached_step(self.state_layout.yaw_of(self.states), self.goal_deg)
+        x, y, yaw = self.goal_pose
+        return pose_goal_reached_step(self.states, np.array([x, y, math.radians(yaw)]),
+                                      self.state_layout, POSE_TOLERANCE_MM * 1e-3,
+                                      math.radians(POSE_TOLERANCE_DEG))
 
     @property
     def normal_forces(self) -> np.ndarray:
@@ -220,18 +260,36 @@ class StudyData:
     root: Path
     runs: tuple[RunData, ...]
     series: tuple[Series, ...]
-    goals: tuple[float, ...]
+    goals: tuple[Any, ...]  # yaws [deg] or poses (x m, y m, yaw deg), see RunData.goal
 
-    def run(self, series: Series, goal: float) -> RunData | None:
+    def run(self, series: Series, goal: Any) -> RunData | None:
         """The run of ``series`` at ``goal`` (the first in ``summary.json``), if any."""
         for r in self.runs:
-            if r.key == series.key and math.isclose(r.goal_deg, goal):
+            if r.key == series.key and _same_goal(r.goal, goal):
                 return r
         return None
 
     @property
+    def translating(self) -> tuple[RunData, ...]:
+        """The runs whose box translates."""
+        return tuple(r for r in self.runs if r.translating)
+
+    @property
     def multi_point_series(self) -> tuple[Series, ...]:
         return tuple(s for s in self.series if s.n_points >= 2)
+
+
+def _same_goal(a: Any, b: Any) -> bool:
+    if isinstance(a, tuple) != isinstance(b, tuple):
+        return False
+    if isinstance(a, tuple):
+        return len(a) == len(b) and all(math.isclose(x, y, abs_tol=1e-12) for x, y in zip(a, b))
+    return math.isclose(a, b)
+
+
+def _goal_order(goal: Any) -> tuple[float, ...]:
+    """Yaw goals by yaw; pose goals by yaw, then x, then y."""
+    return (goal,) if not isinstance(goal, tuple) else (goal[2], goal[0], goal[1])
 
 
 def _is_number(value: Any) -> bool:
@@ -311,7 +369,9 @@ def _load_run(root: Path, row: Mapping[str, Any], where: str) -> RunData:
         raise InvalidInputError(f"{src}:meta.model", f"must be a non-empty string, got "
                                 f"{model!r}")
     n = _int(f"{src}:meta.n_points", meta.get("n_points"))
-    goal = _finite(f"{src}:meta.goal_deg", meta.get("goal_deg"))
+    pose = _pose_goal(src, meta)
+    goal = pose[2] if pose is not None else _finite(f"{src}:meta.goal_deg",
+                                                    meta.get("goal_deg"))
     mode = meta.get("mode", "quasi_dynamic")
     if not isinstance(mode, str):
         raise InvalidInputError(f"{src}:meta.mode", f"must be a string, got {mode!r}")
@@ -322,10 +382,15 @@ def _load_run(root: Path, row: Mapping[str, Any], where: str) -> RunData:
     if "id" in meta and meta["id"] != run_id:
         raise InvalidInputError(f"{src}:meta.id", f"= {meta['id']!r} disagrees with the "
                                 f"summary id {run_id!r}")
-    if row["model"] != model or row["n_points"] != n or not math.isclose(row["goal_deg"], goal):
+    if row["model"] != model or row["n_points"] != n:
         raise InvalidInputError(
-            f"{src}:meta", f"model/n_points/goal_deg = {model!r}/{n}/{goal:g} disagree with "
-            f"{where} = {row['model']!r}/{row['n_points']}/{row['goal_deg']:g}")
+            f"{src}:meta", f"model/n_points = {model!r}/{n} disagree with "
+            f"{where} = {row['model']!r}/{row['n_points']}")
+    for k, v in meta.items():  # the goal columns (goal_deg, goal_x_mm, ...)
+        if k.startswith("goal_") and _is_number(v) and k in row and not (
+                _is_number(row[k]) and math.isclose(row[k], v)):
+            raise InvalidInputError(f"{src}:meta.{k}", f"= {v!r} disagrees with "
+                                    f"{where}.{k} = {row[k]!r}")
 
     states, controls, forces = (arrays[k] for k in _RUN_ARRAYS)
     if controls.ndim != 2 or controls.shape[0] < 1 or controls.shape[1] != 2 * n:
@@ -353,7 +418,18 @@ def _load_run(root: Path, row: Mapping[str, Any], where: str) -> RunData:
     return RunData(id=run_id, model=model, n_points=n, goal_deg=goal, mode=mode,
                    time_step=h, box_side=side, pusher_radius=radius, states=states,
                    controls=controls, contact_forces=forces, row=dict(row), source=src,
-                   layout=layout)
+                   layout=layout, goal_pose=pose)
+
+
+def _pose_goal(src: str, meta: Mapping[str, Any]) -> tuple[float, float, float] | None:
+    """``meta.goal`` of a pose-goal run as ``(x m, y m, yaw deg)``; None for yaw goals."""
+    goal = meta.get("goal")
+    if "goal_deg" in meta or not isinstance(goal, (list, tuple)):
+        return None
+    if len(goal) != 3 or not all(_is_number(v) and math.isfinite(v) for v in goal):
+        raise InvalidInputError(f"{src}:meta.goal", f"a pose goal is [x m, y m, yaw deg], "
+                                f"got {goal!r}")
+    return (float(goal[0]), float(goal[1]), float(goal[2]))
 
 
 def _series_order(key: tuple[str, int]) -> tuple[int, str, int]:
@@ -427,12 +503,15 @@ def load_study(results_dir: str | os.PathLike[str]) -> StudyData:
             raise InvalidInputError(f"{where}.model", f"must be a non-empty string, got "
                                     f"{row.get('model')!r}")
         _int(f"{where}.n_points", row.get("n_points"))
-        _finite(f"{where}.goal_deg", row.get("goal_deg"))
+        if "goal_deg" in row:
+            _finite(f"{where}.goal_deg", row.get("goal_deg"))
         run = _load_run(root, row, where)
-        cell = (run.model, run.n_points, round(run.goal_deg, 9))
+        goal_cell = tuple(round(v, 9) for v in np.atleast_1d(run.goal))
+        cell = (run.model, run.n_points, goal_cell)
         if cell in seen_cells:
+            goal_text = _goal_text(run.goal, " deg")
             warnings.warn(f"runs {seen_cells[cell]!r} and {run_id!r} share model "
-                          f"{run.model!r}, N = {run.n_points} and goal {run.goal_deg:g} deg; "
+                          f"{run.model!r}, N = {run.n_points} and goal {goal_text}; "
                           f"the study figures show the first, snapshots show both",
                           stacklevel=2)
         else:
@@ -440,9 +519,9 @@ def load_study(results_dir: str | os.PathLike[str]) -> StudyData:
         runs.append(run)
 
     series = _make_series(r.key for r in runs)
-    goals: list[float] = []
-    for g in sorted(r.goal_deg for r in runs):
-        if not goals or not math.isclose(goals[-1], g):
+    goals: list[Any] = []
+    for g in sorted((r.goal for r in runs), key=_goal_order):
+        if not any(_same_goal(g, seen) for seen in goals):
             goals.append(g)
     return StudyData(root=root, runs=tuple(runs), series=series, goals=tuple(goals))
 
@@ -478,8 +557,28 @@ def _grid(fig: Figure, nrows: int, ncols: int, **kw: Any) -> np.ndarray:
     return np.asarray(axes)
 
 
-def _goal_title(goal: float) -> str:
+def _goal_text(goal: Any, degree: str = "°") -> str:
+    """``10°`` or ``(100, 50) mm, 45°``."""
+    if isinstance(goal, tuple):
+        return f"({goal[0] * 1e3:g}, {goal[1] * 1e3:g}) mm, {goal[2]:g}{degree}"
+    return f"{goal:g}{degree}"
+
+
+def _goal_title(goal: Any) -> str:
+    if isinstance(goal, tuple):
+        return f"goal ({goal[0] * 1e3:g}, {goal[1] * 1e3:g}) mm, {goal[2]:g}°"
     return f"$\\theta_{{goal}}$ = {goal:g}°"
+
+
+def _goal_tick(goal: Any) -> str:
+    if isinstance(goal, tuple):
+        return f"({goal[0] * 1e3:g}, {goal[1] * 1e3:g}) mm\n{goal[2]:g}°"
+    return f"{goal:g}°"
+
+
+def _goal_yaw(goal: Any) -> float:
+    """The goal yaw in degrees."""
+    return goal[2] if isinstance(goal, tuple) else goal
 
 
 def _empty(ax: Axes, text: str = "no run") -> None:
@@ -570,8 +669,9 @@ def _control_effort_figure(study: StudyData, dpi: int) -> Figure:
         ax.legend(handles, labels)
     else:
         ax.legend()
-    ax.set_xticks(x, [f"{g:g}°" for g in study.goals])
-    ax.set_xlabel("goal yaw $\\theta_{goal}$ [deg]")
+    ax.set_xticks(x, [_goal_tick(g) for g in study.goals])
+    poses = any(isinstance(g, tuple) for g in study.goals)
+    ax.set_xlabel("goal pose (x, y), yaw" if poses else "goal yaw $\\theta_{goal}$ [deg]")
     ax.set_ylabel("control effort $\\Sigma_t\\, u_t^\\top u_t$ [N$^2$]")
     ax.set_title("Accumulated control effort per goal")
     ax.margins(y=0.15)
@@ -607,7 +707,11 @@ def _travel_distance_figure(study: StudyData, dpi: int) -> Figure:
                 handles.append(hd)
                 labels.append(lb)
     handles.append(Line2D([], [], ls="none", marker="o", color="0.6", mec="k", ms=7))
-    labels.append(f"goal reached (|θ − θ_goal| < {GOAL_TOLERANCE_DEG:g}°)")
+    if any(isinstance(g, tuple) for g in study.goals):
+        labels.append(f"goal reached (within {POSE_TOLERANCE_MM:g} mm, "
+                      f"{POSE_TOLERANCE_DEG:g}°)")
+    else:
+        labels.append(f"goal reached (|θ − θ_goal| < {GOAL_TOLERANCE_DEG:g}°)")
     axes[0].legend(handles, labels, fontsize=7, loc="upper left")
     fig.suptitle("Travel distance of the pusher centre (mean of the points)", fontsize=11)
     return fig
@@ -619,8 +723,10 @@ def _yaw_and_force_figure(study: StudyData, dpi: int) -> Figure:
     axes = _grid(fig, 2, G, sharex=True)
     for j, g in enumerate(study.goals):
         ax_y, ax_f = axes[0, j], axes[1, j]
-        ax_y.axhline(g, color="k", ls="--", lw=1.0, label="$\\theta_d$ (goal)")
-        ax_y.axhspan(g - GOAL_TOLERANCE_DEG, g + GOAL_TOLERANCE_DEG, color="0.85", lw=0)
+        yaw, tol = _goal_yaw(g), (POSE_TOLERANCE_DEG if isinstance(g, tuple)
+                                  else GOAL_TOLERANCE_DEG)
+        ax_y.axhline(yaw, color="k", ls="--", lw=1.0, label="$\\theta_d$ (goal)")
+        ax_y.axhspan(yaw - tol, yaw + tol, color="0.85", lw=0)
         for s in study.series:
             run = study.run(s, g)
             if run is None:
@@ -674,18 +780,51 @@ def _force_distribution_figure(study: StudyData, dpi: int) -> Figure:
     return fig
 
 
-def _box_corners(theta: float, side: float) -> np.ndarray:
+def _box_position_figure(study: StudyData, dpi: int) -> Figure:
+    """Box x and y against the goal over time, one column per goal (translating runs)."""
+    goals = [g for g in study.goals
+             if any(r.translating and _same_goal(r.goal, g) for r in study.runs)]
+    G = len(goals)
+    fig = _new_figure(max(6.4, 2.9 * G + 1.4), 5.0, dpi)
+    axes = _grid(fig, 2, G, sharex=True)
+    for j, g in enumerate(goals):
+        for i, ax in enumerate(axes[:, j]):
+            if isinstance(g, tuple):
+                ax.axhline(g[i] * 1e3, color="k", ls="--", lw=1.0, label="goal")
+            ax.grid(alpha=0.3)
+        for s in study.series:
+            run = study.run(s, g)
+            if run is None or not run.translating:
+                continue
+            for i, ax in enumerate(axes[:, j]):
+                ax.plot(run.state_times, run.positions[:, i] * 1e3, color=s.color, lw=1.6,
+                        label=s.label)
+        axes[0, j].set_title(_goal_title(g), fontsize=10)
+        axes[1, j].set_xlabel("time [s]")
+    axes[0, 0].set_ylabel("(a) box x [mm]")
+    axes[1, 0].set_ylabel("(b) box y [mm]")
+    axes[0, 0].legend(fontsize=7, loc="best")
+    fig.suptitle("Box position against the goal (dashed)", fontsize=11)
+    return fig
+
+
+def _box_corners(theta: float, side: float, centre: Any = (0.0, 0.0)) -> np.ndarray:
     h = side / 2
     local = np.array([[-h, -h], [h, -h], [h, h], [-h, h]])
     c, s = math.cos(theta), math.sin(theta)
-    return local @ np.array([[c, s], [-s, c]])  # rows: R(theta) @ corner
+    return np.asarray(centre) + local @ np.array([[c, s], [-s, c]])  # rows: c + R(theta) corner
+
+
+def _goal_centre(run: RunData) -> np.ndarray:
+    return np.zeros(2) if run.goal_pose is None else np.array(run.goal_pose[:2])
 
 
 def _scene_limits(run: RunData) -> tuple[tuple[float, float], tuple[float, float]]:
     r = run.box_side / math.sqrt(2.0)
     pts = run.points.reshape(-1, 2)
-    lo = np.minimum(pts.min(axis=0) - run.pusher_radius, -r)
-    hi = np.maximum(pts.max(axis=0) + run.pusher_radius, r)
+    centres = np.vstack([run.positions, _goal_centre(run)])
+    lo = np.minimum(pts.min(axis=0) - run.pusher_radius, centres.min(axis=0) - r)
+    hi = np.maximum(pts.max(axis=0) + run.pusher_radius, centres.max(axis=0) + r)
     centre, half = (lo + hi) / 2, float(np.max(hi - lo)) / 2 * 1.12
     return ((centre[0] - half) * 1e3, (centre[0] + half) * 1e3), \
            ((centre[1] - half) * 1e3, (centre[1] + half) * 1e3)
@@ -700,8 +839,8 @@ class _Scene:
 
         self.ax, self.run = ax, run
         goal = math.radians(run.goal_deg)
-        ax.add_patch(Polygon(_box_corners(goal, run.box_side) * 1e3, closed=True, fill=False,
-                             ls="--", ec="0.55", lw=0.9))
+        ax.add_patch(Polygon(_box_corners(goal, run.box_side, _goal_centre(run)) * 1e3,
+                             closed=True, fill=False, ls="--", ec="0.55", lw=0.9))
         self.box = Polygon(_box_corners(0.0, run.box_side) * 1e3, closed=True, fc="#f3e3c3",
                            ec="k", lw=1.2)
         ax.add_patch(self.box)
@@ -722,9 +861,11 @@ class _Scene:
     def update(self, k: int) -> None:
         run = self.run
         theta = float(run.state_layout.yaw_of(run.states[k]))
-        self.box.set_xy(_box_corners(theta, run.box_side) * 1e3)
+        centre = run.positions[k]
+        self.box.set_xy(_box_corners(theta, run.box_side, centre) * 1e3)
         h = run.box_side / 2 * 1e3
-        self.axis.set_data([0.0, h * math.cos(theta)], [0.0, h * math.sin(theta)])
+        cx, cy = centre * 1e3
+        self.axis.set_data([cx, cx + h * math.cos(theta)], [cy, cy + h * math.sin(theta)])
         self.trace.set_data(self.centres[: k + 1, 0], self.centres[: k + 1, 1])
         pts = run.points[k] * 1e3
         if run.n_points > 1:  # the virtual spring-damper joining the points
@@ -756,7 +897,7 @@ def _snapshots_figure(study: StudyData, run: RunData, dpi: int) -> Figure:
         _Scene(ax, run, color, limits).update(int(k))
         ax.set_xlabel("x [mm]", fontsize=7)
     axes[0].set_ylabel("y [mm]", fontsize=7)
-    fig.suptitle(f"{run.id}: {label} pusher, goal {run.goal_deg:g}° (dashed outline)",
+    fig.suptitle(f"{run.id}: {label} pusher, goal {_goal_text(run.goal)} (dashed outline)",
                  fontsize=10)
     return fig
 
@@ -770,7 +911,7 @@ def _save_gif(study: StudyData, run: RunData, path: Path, dpi: int) -> Path:
     scene = _Scene(ax, run, color, _scene_limits(run))
     ax.set_xlabel("x [mm]", fontsize=7)
     ax.set_ylabel("y [mm]", fontsize=7)
-    fig.suptitle(f"{label}, goal {run.goal_deg:g}° (dashed)", fontsize=9)
+    fig.suptitle(f"{label}, goal {_goal_text(run.goal)} (dashed)", fontsize=9)
     frames = []
     for k in range(run.horizon + 1):
         scene.update(k)
@@ -812,7 +953,8 @@ def plot_study(results_dir: str | os.PathLike[str],
     list of pathlib.Path
         The files written: ``control_inputs.png``, ``control_effort.png``,
         ``travel_distance.png``, ``yaw_and_force.png``, ``force_distribution.png`` (only
-        if a model with >= 2 points is present), then ``snapshots_<id>.png`` (and
+        if a model with >= 2 points is present), ``box_position.png`` (only if a run's box
+        translates), then ``snapshots_<id>.png`` (and
         ``.gif``) for every run in ``summary.json`` order.
 
     Raises
@@ -845,6 +987,8 @@ def plot_study(results_dir: str | os.PathLike[str],
     ]
     if study.multi_point_series:
         builders.append(("force_distribution.png", _force_distribution_figure))
+    if study.translating:
+        builders.append(("box_position.png", _box_position_figure))
     written: list[Path] = []
     for name, build in builders:
         written.append(_save_png(build(study, dpi), out / name, dpi))
