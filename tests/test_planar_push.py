@@ -584,3 +584,23 @@ def test_task_keys_are_validated_by_the_planar_table():
     with pytest.raises(ConfigError) as err:
         resolve({"task": {"name": "planar_push"}, "cost": {"state_yaw_weight": -1.0}})
     assert err.value.field == "cost.state_yaw_weight"
+
+
+# --------------------------------------------------------------------------- iLQR
+@pytest.mark.parametrize("model", ["point", "fdlc"])
+def test_ilqr_reaches_every_study_goal(model):
+    """The default study (ellipsoid friction, T = 30, the shared continuation schedule),
+    shortened by a looser stopping test (cost_tolerance 1e-4 instead of 1e-6; the full
+    study's numbers are in the README): every goal within 2 mm and 1 degree."""
+    from bilevel.study import plan_runs, run_one
+
+    cfg = {"task": {"name": "planar_push"}, "study": {"contact_models": [model]},
+           "optimizer": {"cost_tolerance": 1e-4}}
+    for spec in plan_runs(cfg):
+        row, arrays, _ = run_one(spec)
+        assert row["final_position_error_mm"] < 2.0, (spec.id, row)
+        assert abs(row["final_yaw_error_deg"]) < 1.0, (spec.id, row)
+        assert 0 <= row["goal_reached_step"] <= spec.config.task.horizon
+        states = arrays["states"]
+        np.testing.assert_allclose(states[-1, :2], np.array(spec.goal[:2]), atol=2e-3)
+        assert math.degrees(states[-1, 2]) == pytest.approx(spec.goal[2], abs=1.0)
