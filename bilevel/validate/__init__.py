@@ -12,12 +12,16 @@ Main entry points
     FDLC plans with N = 2, 3, 4, 8 executed on the same flat pad.
 :func:`execute_plan`
     One open-loop execution (admittance or position playback) of a :class:`Plan`.
-:func:`build_model`
-    The calibrated MuJoCo scene.
+:func:`build_model`, :func:`build_planar_model`
+    The calibrated MuJoCo scenes (box rotation, planar pushing); :func:`scene_for` picks
+    a plan's (:mod:`bilevel.validate.scenes`).
+:class:`Controller`
+    What the execution loop asks for every physics step (:mod:`bilevel.validate.controllers`).
 :func:`load_plan`, :func:`load_results`, :func:`constant_push_plan`
     Plan files: validated loading, and synthetic plans for tests.
 """
 
+from bilevel.validate.controllers import ControlInput, Controller, OpenLoop
 from bilevel.validate.execute import (
     CONTROLLERS,
     AdmittanceGains,
@@ -40,7 +44,10 @@ from bilevel.validate.model import (
     SimConfig,
     build_mjcf,
     build_model,
+    build_planar_mjcf,
+    build_planar_model,
     contact_solref,
+    support_positions,
 )
 from bilevel.validate.perturb import (
     PERTURBATION_NAMES,
@@ -61,11 +68,13 @@ from bilevel.validate.plans import (
     save_plan,
     write_results_dir,
 )
+from bilevel.validate.scenes import SCENES, BoxState, Scene, scene_for
 from bilevel.validate.study import (
     CONTROLLER_CHOICES,
     PAD_CHOICES,
     POINT_COUNTS,
     SUCCESS_DEG,
+    SUCCESS_MM,
     TrialSpec,
     ValidationReport,
     point_count_study,
@@ -82,18 +91,25 @@ __all__ = [
     "PAD_YAW",
     "PERTURBATION_NAMES",
     "POINT_COUNTS",
+    "SCENES",
     "SUCCESS_DEG",
+    "SUCCESS_MM",
     "AdmittanceGains",
     "BoxSpec",
+    "BoxState",
     "ContactCalibration",
+    "ControlInput",
+    "Controller",
     "ContactModelParams",
     "Execution",
+    "OpenLoop",
     "PadSpec",
     "PerturbationSample",
     "Perturbations",
     "Plan",
     "PlanError",
     "PusherSpec",
+    "Scene",
     "SceneModel",
     "SimConfig",
     "TaskParams",
@@ -102,6 +118,8 @@ __all__ = [
     "admittance_gains",
     "build_mjcf",
     "build_model",
+    "build_planar_mjcf",
+    "build_planar_model",
     "constant_push_plan",
     "contact_force_on_box",
     "contact_solref",
@@ -117,7 +135,9 @@ __all__ = [
     "point_count_study",
     "run_trial",
     "save_plan",
+    "scene_for",
     "validate",
+    "support_positions",
     "validate_plans",
     "write_results_dir",
 ]

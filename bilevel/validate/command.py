@@ -129,13 +129,19 @@ def _sim_config(args: argparse.Namespace) -> SimConfig:
 
 
 def _table(rows: list[dict[str, Any]]) -> str:
+    planar = any("mean_position_error_mm" in r for r in rows)
     head = f"{'run':<22} {'controller':<10} {'pad':<5} {'goal':>5} {'mean|e|':>8} " \
            f"{'std e':>7} {'success':>7}"
+    if planar:
+        head += f" {'mean|d| mm':>10}"
     lines = [head, "-" * len(head)]
     for r in rows:
-        lines.append(f"{r['run_id']:<22} {r['controller']:<10} {r['pad']:<5} "
-                     f"{r['goal_deg']:>5.1f} {r['mean_abs_error_deg']:>8.2f} "
-                     f"{r['std_error_deg']:>7.2f} {r['success_rate']:>7.2f}")
+        line = (f"{r['run_id']:<22} {r['controller']:<10} {r['pad']:<5} "
+                f"{r['goal_deg']:>5.1f} {r['mean_abs_error_deg']:>8.2f} "
+                f"{r['std_error_deg']:>7.2f} {r['success_rate']:>7.2f}")
+        if planar:
+            line += f" {r.get('mean_position_error_mm', float('nan')):>10.2f}"
+        lines.append(line)
     return "\n".join(lines)
 
 

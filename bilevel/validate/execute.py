@@ -45,6 +45,7 @@ from typing import Any
 import numpy as np
 
 from bilevel.errors import InvalidInputError
+from bilevel.validate.controllers import ControlInput, Controller, OpenLoop
 from bilevel.validate.model import (
     PAD_KINDS,
     BoxSpec,
@@ -52,11 +53,11 @@ from bilevel.validate.model import (
     PusherSpec,
     SceneModel,
     SimConfig,
-    build_model,
     import_mujoco,
 )
 from bilevel.validate.perturb import PerturbationSample
 from bilevel.validate.plans import Plan
+from bilevel.validate.scenes import scene_for
 
 __all__ = [
     "CONTROLLERS",
@@ -101,6 +102,10 @@ class Execution:
         Yaw at the end of the plan, ``t = T h`` (rad).
     params : dict
         The executed parameters (friction, sizes, pad, gains, calibration).
+    position : ndarray (K, 2)
+        Box centre (m); the origin for the box-rotation hinge.
+    final_position, horizon_position : ndarray (2,)
+        Box centre after the settle period and at ``t = T h`` (m).
     """
 
     time: np.ndarray
@@ -110,6 +115,9 @@ class Execution:
     final_yaw: float
     horizon_yaw: float
     params: dict[str, Any] = field(default_factory=dict)
+    position: np.ndarray = field(default_factory=lambda: np.zeros((0, 2)))
+    final_position: np.ndarray = field(default_factory=lambda: np.zeros(2))
+    horizon_position: np.ndarray = field(default_factory=lambda: np.zeros(2))
 
 
 @dataclass(frozen=True)
@@ -196,11 +204,12 @@ def make_scene(
     plan: Plan, controller: str, pad: str, sim: SimConfig,
     sample: PerturbationSample | None = None,
 ) -> SceneModel:
-    r"""Build the (perturbed) MuJoCo scene to execute ``plan``.
+    r"""Build the (perturbed) MuJoCo scene of the plan's task to execute ``plan``.
 
     Admittance: the pusher has the virtual dynamics of :func:`admittance_gains`.
     Position: the pusher has the planner's mass M (yaw inertia :math:`M \overline{r^2}`)
-    and stiff servos.
+    and stiff servos. The task's scene (:func:`bilevel.validate.scenes.scene_for`) builds
+    the box.
     """
     check_choice("controller", controller, CONTROLLERS)
     check_choice("pad", pad, PAD_KINDS)
@@ -225,7 +234,7 @@ def make_scene(
         offset=s.pad_offset, mu=task.mu_pusher * s.mu_pusher_scale,
     )
     actuation = "force" if controller == "admittance" else "position"
-    return build_model(box, pusher, padspec, sim, actuation)
+    return scene_for(plan).build(plan, box, pusher, padspec, sim, actuation)
 
 
 def contact_force_on_box(model: Any, data: Any) -> np.ndarray:
@@ -279,8 +288,9 @@ def _interp(values: np.ndarray, n_sub: int) -> np.ndarray:
 
 
 def _commands(plan: Plan, controller: str, scene: SceneModel, n_sub: int,
-              dx: float) -> np.ndarray:
-    """Actuator commands (T n_sub, n_act) for the plan's horizon."""
+              shift: np.ndarray) -> np.ndarray:
+    """Actuator commands (T n_sub, n_act) for the plan's horizon; ``shift`` (T+1, 2) moves
+    the planned pusher path by the touch-off offset."""
     T = plan.horizon
     yaw = scene.pusher.yaw
     ref_kind = scene.sim.reference
@@ -289,11 +299,10 @@ def _commands(plan: Plan, controller: str, scene: SceneModel, n_sub: int,
         if yaw:
             ref = np.concatenate([ref, planned_moment(plan, ref_kind)[:, None]], axis=1)
         return np.repeat(ref, n_sub, axis=0)
-    path = _interp(plan.centroid, n_sub) + np.array([dx, 0.0])
+    path = _interp(plan.centroid, n_sub) + _interp(shift, n_sub)
     if scene.sim.position_feedforward:
         f_box = plan.contact_force_world
-        th = plan.yaw[:-1]
-        normal = np.stack([np.cos(th), np.sin(th)], axis=1)
+        normal = plan.contact_normal_world
         comp = f_box / scene.kp + (plan.normal_force / scene.pad.stiffness)[:, None] * normal
         path = path + np.repeat(comp, n_sub, axis=0)
     if yaw:
@@ -309,21 +318,30 @@ def execute_plan(
     pad: str = "point",
     sim: SimConfig | None = None,
     sample: PerturbationSample | None = None,
+    *,
+    policy: Controller | None = None,
 ) -> Execution:
-    """Execute ``plan`` open loop in MuJoCo and record the box yaw.
+    """Execute ``plan`` in MuJoCo and record the box's yaw (and position).
+
+    Every physics step: read the state, compute the pusher command (``policy``), apply it,
+    advance (see :mod:`bilevel.validate.controllers`).
 
     Parameters
     ----------
     plan : Plan
-        The plan.
+        The plan (its ``task_name`` selects the scene).
     controller : {"admittance", "position"}
-        Force tracking with the planner's virtual pusher, or stiff position playback.
+        Force tracking with the planner's virtual pusher, or stiff position playback: the
+        scene's actuation and, without ``policy``, the open-loop command.
     pad : {"point", "flat"}
         Executed pad geometry.
     sim : SimConfig, optional
         Settings (default: calibrated defaults).
     sample : PerturbationSample, optional
         Perturbation of this trial (default: nominal).
+    policy : Controller, optional
+        Computes the commands instead of the open-loop replay of the plan (forces for
+        ``admittance``, positions for ``position``).
 
     Returns
     -------
@@ -332,22 +350,25 @@ def execute_plan(
     mujoco = import_mujoco()
     sim = sim or SimConfig()
     s = sample or PerturbationSample.nominal()
+    task_scene = scene_for(plan)
     scene = make_scene(plan, controller, pad, sim, s)
     m = scene.model
     d = mujoco.MjData(m)
     n_sub = substeps(plan, sim)
     T = plan.horizon
     # touch-off: keep the plan's stand-off from the actual face of a resized box
-    dx = (plan.task.box_side - scene.box.side) / 2.0
-    start = plan.centroid[0] + np.array([dx, 0.0])
-    d.qpos[0] = plan.yaw[0]
-    d.qpos[1:3] = start
-    d.qvel[0] = plan.yaw_rate0
-    d.qvel[1:3] = plan.centroid_velocity0
+    shift = task_scene.touch_off(plan, (plan.task.box_side - scene.box.side) / 2.0)
+    p = scene.pusher_qpos
+    task_scene.set_initial_state(scene, d, plan)
+    d.qpos[p] = plan.centroid[0] + shift[0]
+    d.qvel[p] = plan.centroid_velocity0
     if scene.pusher.yaw:
-        d.qpos[3] = planned_line_angle(plan)[0]
-    cmds = _commands(plan, controller, scene, n_sub, dx)
-    d.ctrl[:] = cmds[0]
+        d.qpos[scene.pad_yaw_qpos] = planned_line_angle(plan)[0]
+    if policy is None:
+        cmds = _commands(plan, controller, scene, n_sub, shift)
+        hold = np.zeros(cmds.shape[1]) if controller == "admittance" else cmds[-1]
+        policy = OpenLoop(cmds, hold)
+        d.ctrl[:] = cmds[0]
     mujoco.mj_forward(m, d)
 
     noise = s.force_noise if s.force_noise is not None else np.zeros((T, 2))
@@ -360,13 +381,16 @@ def execute_plan(
     k = n_total // stride + 1
     rec_t = np.empty(k)
     rec_yaw = np.empty(k)
+    rec_pos = np.empty((k, 2))
     rec_p = np.empty((k, 2))
     rec_f = np.empty((k, 2))
 
     def record(i: int) -> None:
+        box = task_scene.read(scene, d)
         rec_t[i] = d.time
-        rec_yaw[i] = d.qpos[0]
-        rec_p[i] = d.qpos[1:3]
+        rec_yaw[i] = box.yaw
+        rec_pos[i] = box.position
+        rec_p[i] = d.qpos[p]
         rec_f[i] = contact_force_on_box(m, d)[:2]
 
     record(0)
@@ -379,27 +403,33 @@ def execute_plan(
             record(counter["row"])
             counter["row"] += 1
 
+    pad_yaw = scene.pad_yaw_qpos if scene.pusher.yaw else None
     for t in range(T):
-        d.qfrc_applied[1:3] = noise[t]
+        d.qfrc_applied[p] = noise[t]
         for j in range(n_sub):
-            d.ctrl[:] = cmds[t * n_sub + j]
-            advance()
+            state = ControlInput(time=float(d.time), step=t, substep=j, index=t * n_sub + j,
+                                 box=task_scene.read(scene, d), pusher=np.array(d.qpos[p]),
+                                 pad_yaw=float(d.qpos[pad_yaw]) if pad_yaw is not None
+                                 else 0.0)  # read the state
+            d.ctrl[:] = policy.command(state)  # compute and apply the pusher command
+            advance()  # advance the physics
         if not np.all(np.isfinite(d.qpos)):
             raise FloatingPointError(f"simulation of {plan.run_id} diverged at step {t}")
-    horizon_yaw = float(d.qpos[0])
+    end = task_scene.read(scene, d)
+    horizon_yaw, horizon_position = end.yaw, end.position
     d.qfrc_applied[:] = 0.0
     if controller == "admittance":  # the robot stops: no force, at least the damping M/h
         h = plan.task.time_step
-        m.dof_damping[1:3] = max(scene.pusher.damping, scene.pusher.mass / h)
+        m.dof_damping[p] = max(scene.pusher.damping, scene.pusher.mass / h)
         if scene.pusher.yaw:
-            m.dof_damping[3] = max(scene.pusher.yaw_damping, scene.pusher.inertia / h)
-        d.ctrl[:] = 0.0
-    else:
-        d.ctrl[:] = cmds[-1]
+            m.dof_damping[scene.pad_yaw_qpos] = max(scene.pusher.yaw_damping,
+                                                    scene.pusher.inertia / h)
+    d.ctrl[:] = policy.settle_command()
     for _ in range(n_settle):
         advance()
     if not np.all(np.isfinite(d.qpos)):
         raise FloatingPointError(f"simulation of {plan.run_id} diverged while settling")
+    final = task_scene.read(scene, d)
     cal = scene.calibration
     params = {
         **s.scalars(),
@@ -417,14 +447,16 @@ def execute_plan(
         "pusher_mass": scene.pusher.mass,
         "pusher_damping": scene.pusher.damping,
         "pad_yaw": sim.pad_yaw,
-        "final_pad_yaw": float(d.qpos[3]) if scene.pusher.yaw else 0.0,
+        "final_pad_yaw": float(d.qpos[scene.pad_yaw_qpos]) if scene.pusher.yaw else 0.0,
         "kp": scene.kp,
         "kv": scene.kv,
         "max_noise": float(np.max(np.abs(noise))) if noise.size else 0.0,
     }
     r = counter["row"]
     return Execution(time=rec_t[:r], yaw=rec_yaw[:r], pusher=rec_p[:r], force=rec_f[:r],
-                     final_yaw=float(d.qpos[0]), horizon_yaw=horizon_yaw, params=params)
+                     final_yaw=final.yaw, horizon_yaw=horizon_yaw, params=params,
+                     position=rec_pos[:r], final_position=final.position,
+                     horizon_position=horizon_position)
 
 
 def yaw_error_deg(execution: Execution, goal_deg: float) -> float:

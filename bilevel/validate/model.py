@@ -53,8 +53,11 @@ __all__ = [
     "SimConfig",
     "build_mjcf",
     "build_model",
+    "build_planar_mjcf",
+    "build_planar_model",
     "contact_solref",
     "import_mujoco",
+    "support_positions",
 ]
 
 PAD_KINDS = ("point", "flat")
@@ -128,6 +131,9 @@ class SimConfig:
         position servo holding the last command; the final yaw is read at its end.
     record_stride : int
         Record every this many physics steps.
+    support_stiffness : float
+        Planar pushing: total normal stiffness of the box's four support spheres on the
+        floor (N/m); 1e5 N/m sinks the 1.05 kg box by 0.1 mm.
     """
 
     physics_dt: float = 1e-3
@@ -153,9 +159,11 @@ class SimConfig:
     box_damping: float = 0.0
     settle_time: float = 0.25
     record_stride: int = 10
+    support_stiffness: float = 1e5
 
     def __post_init__(self) -> None:
         positive = ("physics_dt", "admittance_time", "point_stiffness", "pad_stiffness",
+                    "support_stiffness",
                     "pad_sphere_radius", "contact_damping_ratio", "contact_max_freq",
                     "impratio", "position_freq", "position_damping_ratio", "solver_tolerance")
         for name in positive:
@@ -379,26 +387,19 @@ def _f(x: float) -> str:
     return f"{float(x):.12g}"
 
 
-def build_mjcf(
-    box: BoxSpec, pusher: PusherSpec, pad: PadSpec, sim: SimConfig, actuation: str = "force",
-    kp: float = 0.0, kv: float = 0.0, kp_yaw: float = 0.0, kv_yaw: float = 0.0,
-) -> str:
-    """MJCF text of the scene (contact ``solref``/``solimp`` are set by :func:`build_model`).
+def _pusher_xml(
+    pusher: PusherSpec, pad: PadSpec, actuation: str, kp: float, kv: float, kp_yaw: float,
+    kv_yaw: float, z: float = 0.0,
+) -> tuple[str, str, str]:
+    """MJCF of the pusher body (at height ``z``), its pad-box contact pairs and actuators.
 
-    Joints: ``yaw`` (box hinge, qpos 0), ``px``, ``py`` (pusher slides, qpos 1-2) and, with
-    ``pusher.yaw``, ``pyaw`` (pad hinge, qpos 3). Actuators in the same order.
-
-    Parameters
-    ----------
-    actuation : {"force", "position"}
-        ``force``: motors (admittance); ``position``: position servos with gains ``kp``
-        (N/m), ``kv`` (N s/m) and, for the pad yaw, ``kp_yaw`` (N m/rad), ``kv_yaw``.
+    Joints ``px``, ``py`` (slides) and, with ``pusher.yaw``, ``pyaw`` (pad hinge);
+    actuators in the same order: motors (``force``) or position servos with gains ``kp``
+    (N/m), ``kv`` (N s/m), ``kp_yaw`` (N m/rad), ``kv_yaw``.
     """
     if actuation not in ACTUATIONS:
         raise InvalidInputError("actuation", f"unknown actuation {actuation!r}; allowed: "
                                 f"{', '.join(ACTUATIONS)}")
-    h = box.side / 2
-    dt = sim.physics_dt
     geoms, pairs = [], []
     for i, (x, y) in enumerate(pad.sphere_positions()):
         geoms.append(
@@ -425,12 +426,48 @@ def build_mjcf(
     yaw_joint = (f'\n      <joint name="pyaw" type="hinge" axis="0 0 1" '
                  f'damping="{_f(pusher.yaw_damping)}"/>' if pusher.yaw else "")
     inertia = _f(pusher.inertia)
+    body = f"""    <body name="pusher" pos="0 0 {_f(z)}">
+      <joint name="px" type="slide" axis="1 0 0" damping="{jd}"/>
+      <joint name="py" type="slide" axis="0 1 0" damping="{jd}"/>{yaw_joint}
+      <inertial pos="0 0 0" mass="{_f(pusher.mass)}"
+                diaginertia="{inertia} {inertia} {inertia}"/>
+{chr(10).join(geoms)}
+    </body>"""
+    return body, "\n".join(pairs), act
+
+
+def _option_xml(sim: SimConfig, gravity: float) -> str:
+    """The ``<option>`` element shared by the scenes."""
+    return (f'  <option timestep="{_f(sim.physics_dt)}" gravity="0 0 {_f(-gravity)}" '
+            f'integrator="implicitfast"\n'
+            f'          cone="elliptic" impratio="{_f(sim.impratio)}" solver="Newton"\n'
+            f'          iterations="{sim.solver_iterations}" '
+            f'tolerance="{_f(sim.solver_tolerance)}"\n'
+            f'          noslip_iterations="{sim.noslip_iterations}"/>')
+
+
+def build_mjcf(
+    box: BoxSpec, pusher: PusherSpec, pad: PadSpec, sim: SimConfig, actuation: str = "force",
+    kp: float = 0.0, kv: float = 0.0, kp_yaw: float = 0.0, kv_yaw: float = 0.0,
+) -> str:
+    """MJCF text of the box-rotation scene (contact ``solref``/``solimp`` are set by
+    :func:`build_model`).
+
+    Joints: ``yaw`` (box hinge, qpos 0), ``px``, ``py`` (pusher slides, qpos 1-2) and, with
+    ``pusher.yaw``, ``pyaw`` (pad hinge, qpos 3). Actuators in the same order.
+
+    Parameters
+    ----------
+    actuation : {"force", "position"}
+        ``force``: motors (admittance); ``position``: position servos with gains ``kp``
+        (N/m), ``kv`` (N s/m) and, for the pad yaw, ``kp_yaw`` (N m/rad), ``kv_yaw``.
+    """
+    h = box.side / 2
+    dt = sim.physics_dt
+    body, pairs, act = _pusher_xml(pusher, pad, actuation, kp, kv, kp_yaw, kv_yaw)
     return f"""<mujoco model="bilevel_box_rotation">
   <compiler angle="radian" autolimits="true"/>
-  <option timestep="{_f(dt)}" gravity="0 0 {_f(-box.gravity)}" integrator="implicitfast"
-          cone="elliptic" impratio="{_f(sim.impratio)}" solver="Newton"
-          iterations="{sim.solver_iterations}" tolerance="{_f(sim.solver_tolerance)}"
-          noslip_iterations="{sim.noslip_iterations}"/>
+{_option_xml(sim, box.gravity)}
   <worldbody>
     <body name="box" pos="0 0 0">
       <joint name="yaw" type="hinge" axis="0 0 1" frictionloss="{_f(box.friction_torque)}"
@@ -439,16 +476,10 @@ def build_mjcf(
       <geom name="box" type="box" size="{_f(h)} {_f(h)} {_f(h)}" mass="{_f(box.mass)}"
             contype="0" conaffinity="0" rgba="0.8 0.6 0.3 1"/>
     </body>
-    <body name="pusher" pos="0 0 0">
-      <joint name="px" type="slide" axis="1 0 0" damping="{jd}"/>
-      <joint name="py" type="slide" axis="0 1 0" damping="{jd}"/>{yaw_joint}
-      <inertial pos="0 0 0" mass="{_f(pusher.mass)}"
-                diaginertia="{inertia} {inertia} {inertia}"/>
-{chr(10).join(geoms)}
-    </body>
+{body}
   </worldbody>
   <contact>
-{chr(10).join(pairs)}
+{pairs}
   </contact>
   <actuator>
 {act}
@@ -473,14 +504,21 @@ class SceneModel:
     kp_yaw: float = 0.0
     kv_yaw: float = 0.0
     xml: str = field(default="", repr=False)
-
-    @property
-    def yaw_qpos(self) -> int:
-        return 0
+    #: which scene (``"box_rotation"``, ``"planar_push"``) and where its coordinates are
+    kind: str = "box_rotation"
+    yaw_qpos: int = 0
+    position_qpos: tuple[int, int] | None = None  # the box's x, y (a translating box)
+    pusher_start: int = 1  # qpos (= dof) index of the pusher's x; y follows, then pad yaw
+    support_calibration: ContactCalibration | None = None
+    support_positions: np.ndarray | None = None  # (4, 2) box frame, planar pushing
 
     @property
     def pusher_qpos(self) -> slice:
-        return slice(1, 3)
+        return slice(self.pusher_start, self.pusher_start + 2)
+
+    @property
+    def pad_yaw_qpos(self) -> int:
+        return self.pusher_start + 2
 
 
 def build_model(
@@ -514,3 +552,131 @@ def build_model(
     return SceneModel(model=model, box=box, pusher=pusher, pad=pad, sim=sim,
                       actuation=actuation, calibration=cal, kp=kp, kv=kv, kp_yaw=kp_yaw,
                       kv_yaw=kv_yaw, xml=xml)
+
+
+# ----------------------------------------------------------------------------- planar pushing
+
+
+def support_positions(side: float, support: str) -> np.ndarray:
+    """(4, 2) box-frame positions of the four support spheres.
+
+    ``corners``: the bottom corners ``(+-a/2, +-a/2)``, the planner's corner model.
+    ``ellipsoid``: on the diagonals at the distance ``c = (1/A) int |r| dA`` from the centre
+    (:func:`bilevel.tasks.planar_push.uniform_pressure_radius`), so that the four-point
+    support has the ellipsoidal limit surface's force limit ``mu_s m g`` and moment limit
+    ``c mu_s m g``.
+    """
+    from bilevel.tasks.planar_push import uniform_pressure_radius
+
+    if support == "corners":
+        r = side / 2
+    elif support == "ellipsoid":
+        r = uniform_pressure_radius(side) / math.sqrt(2.0)
+    else:
+        raise InvalidInputError("support_friction", f"unknown support {support!r}; allowed: "
+                                "corners, ellipsoid")
+    return np.array([[r, r], [-r, r], [-r, -r], [r, -r]])
+
+
+def build_planar_mjcf(
+    box: BoxSpec, pusher: PusherSpec, pad: PadSpec, sim: SimConfig, supports: np.ndarray,
+    actuation: str = "force", kp: float = 0.0, kv: float = 0.0, kp_yaw: float = 0.0,
+    kv_yaw: float = 0.0, sphere_radius: float = 1e-3,
+) -> str:
+    """MJCF text of the planar-push scene: a free box on the floor, the pusher beside it.
+
+    The box (a uniform cube of side ``a``, mass ``m``, yaw inertia ``m a^2 / 6`` like the
+    planner's)
+    moves on joints ``bx``, ``by`` (slides, qpos 0-1), ``bz`` (vertical slide, qpos 2: the
+    floor carries the weight, so that the friction has a normal force) and ``byaw`` (hinge,
+    qpos 3); it cannot roll or pitch. Four spheres of radius ``sphere_radius`` under it at
+    ``supports`` (box frame) touch the floor with elliptic friction cones, friction
+    ``mu_s``. The pusher (qpos 4-5, pad yaw 6) is :func:`build_mjcf`'s, at the height of
+    the box's centre. Contact ``solref``/``solimp`` are set by :func:`build_planar_model`.
+    """
+    h = box.side / 2
+    z0 = h + sphere_radius
+    m = box.mass
+    inertia = _f(m * box.side**2 / 6)  # a uniform cube, about every axis
+    body, pairs, act = _pusher_xml(pusher, pad, actuation, kp, kv, kp_yaw, kv_yaw, z=z0)
+    spheres = "\n".join(
+        f'      <geom name="support{j}" type="sphere" size="{_f(sphere_radius)}" '
+        f'pos="{_f(x)} {_f(y)} {_f(-h)}" contype="0" conaffinity="0" rgba="0.3 0.3 0.3 1"/>'
+        for j, (x, y) in enumerate(supports))
+    mu = _f(box.mu_surface)
+    support_pairs = "\n".join(
+        f'    <pair name="s{j}" geom1="support{j}" geom2="floor" condim="3" '
+        f'friction="{mu} {mu} 0.005 0.0001 0.0001"/>' for j in range(len(supports)))
+    return f"""<mujoco model="bilevel_planar_push">
+  <compiler angle="radian" autolimits="true"/>
+{_option_xml(sim, box.gravity)}
+  <worldbody>
+    <geom name="floor" type="plane" size="2 2 0.05" contype="0" conaffinity="0"
+          rgba="0.9 0.9 0.9 1"/>
+    <body name="box" pos="0 0 {_f(z0)}">
+      <joint name="bx" type="slide" axis="1 0 0"/>
+      <joint name="by" type="slide" axis="0 1 0"/>
+      <joint name="bz" type="slide" axis="0 0 1"/>
+      <joint name="byaw" type="hinge" axis="0 0 1" damping="{_f(box.damping)}"/>
+      <inertial pos="0 0 0" mass="{_f(m)}" diaginertia="{inertia} {inertia} {inertia}"/>
+      <geom name="box" type="box" size="{_f(h)} {_f(h)} {_f(h)}" contype="0"
+            conaffinity="0" rgba="0.8 0.6 0.3 1"/>
+{spheres}
+    </body>
+{body}
+  </worldbody>
+  <contact>
+{pairs}
+{support_pairs}
+  </contact>
+  <actuator>
+{act}
+  </actuator>
+</mujoco>
+"""
+
+
+def build_planar_model(
+    box: BoxSpec, pusher: PusherSpec, pad: PadSpec, sim: SimConfig | None = None,
+    actuation: str = "force", support: str = "corners",
+) -> SceneModel:
+    """Compile the planar-push scene and calibrate its contacts in SI units.
+
+    Pad-box contacts as in :func:`build_model` (``pad.stiffness`` N/m over the pad's
+    spheres, inverse weight of box plus pusher); the four support-floor contacts share
+    ``sim.support_stiffness`` N/m with the box's inverse weight (the floor is fixed), with
+    the same friction rows (impratio, velocity damping ``1/(2 dt)``, noslip). The supports
+    sit where :func:`support_positions` puts them for the plan's ``support`` model.
+    """
+    mujoco = import_mujoco()
+    sim = sim or SimConfig()
+    omega_p = 2 * math.pi * sim.position_freq
+    kp = kv = kp_yaw = kv_yaw = 0.0
+    if actuation == "position":
+        zeta = sim.position_damping_ratio
+        kp, kv = pusher.mass * omega_p**2, 2 * zeta * pusher.mass * omega_p
+        kp_yaw, kv_yaw = pusher.inertia * omega_p**2, 2 * zeta * pusher.inertia * omega_p
+    supports = support_positions(box.side, support)
+    xml = build_planar_mjcf(box, pusher, pad, sim, supports, actuation, kp, kv, kp_yaw, kv_yaw)
+    model = mujoco.MjModel.from_xml_string(xml)
+    b_box = mujoco.mj_name2id(model, mujoco.mjtObj.mjOBJ_BODY, "box")
+    b_pusher = mujoco.mj_name2id(model, mujoco.mjtObj.mjOBJ_BODY, "pusher")
+    w_box = float(model.body_invweight0[b_box, 0])
+    cal = contact_solref(pad.stiffness, w_box + float(model.body_invweight0[b_pusher, 0]),
+                         pad.count, sim.contact_damping_ratio, sim.contact_max_freq,
+                         sim.physics_dt)
+    cal_s = contact_solref(sim.support_stiffness, w_box, len(supports),
+                           sim.contact_damping_ratio, sim.contact_max_freq, sim.physics_dt)
+    # by name: MuJoCo orders the pairs by their geoms, not as written
+    names = [(f"c{i}", cal) for i in range(pad.count)] + [
+        (f"s{j}", cal_s) for j in range(len(supports))]
+    for name, c in names:
+        k = mujoco.mj_name2id(model, mujoco.mjtObj.mjOBJ_PAIR, name)
+        model.pair_solref[k] = np.asarray(c.solref)
+        model.pair_solimp[k] = np.asarray(c.solimp)
+        model.pair_solreffriction[k] = np.asarray(c.solreffriction)
+    return SceneModel(model=model, box=box, pusher=pusher, pad=pad, sim=sim,
+                      actuation=actuation, calibration=cal, kp=kp, kv=kv, kp_yaw=kp_yaw,
+                      kv_yaw=kv_yaw, xml=xml, kind="planar_push", yaw_qpos=3,
+                      position_qpos=(0, 1), pusher_start=4, support_calibration=cal_s,
+                      support_positions=supports)

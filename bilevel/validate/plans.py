@@ -3,15 +3,18 @@
 A results directory holds ``summary.json`` (``{"runs": [{"id", "model", "n_points",
 "goal_deg", ...}, ...]}``) and ``runs/<id>.npz`` with
 
-* ``states`` (T+1, nx): ``[theta_box, x_1, y_1, ..., x_N, y_N]`` (world frame, box centred at
-  the origin, yaw about +z); in ``"dynamic"`` mode the velocities follow, ``nx = 2 (1 + 2N)``;
+* ``states`` (T+1, nx): the task's state, whose layout the plan's ``meta.layout`` gives
+  (without one, the box-rotation layout): box rotation ``[theta_box, x_1, y_1, ..., x_N,
+  y_N]`` (world frame, box centred at the origin, yaw about +z), planar pushing ``[x_box,
+  y_box, theta_box, x_1, y_1, ...]``; in ``"dynamic"`` mode the velocities follow;
 * ``controls`` (T, 2N): force on each pusher point ``[u_x1, u_y1, ...]`` in N, held over each
   planner step of ``h`` seconds;
-* ``contact_forces`` (T, N, 2): per point ``[f_n, f_t]`` in N, the force the point exerts on
-  the box in the box frame: ``f_n`` along the box +x axis (into the left face), ``f_t`` along
-  the box +y axis;
-* ``meta``: 0-d string array with JSON (``model``, ``n_points``, ``goal_deg``, ``mode``,
-  ``task`` and ``contact_model``).
+* ``contact_forces`` (T, N, 2): per point ``[f_n, f_t]`` in N along the contact normal
+  and tangent (box rotation: ``f_n`` along the box +x axis, into the left face, ``f_t``
+  along the box +y axis);
+* ``meta``: 0-d string array with JSON (``model``, ``n_points``, ``mode``, ``task``,
+  ``contact_model`` and the goal: ``goal_deg`` for a yaw goal, or ``goal`` = ``[x m, y m,
+  yaw deg]`` for a pose goal; optionally ``task_name`` and ``layout``).
 """
 
 from __future__ import annotations
@@ -29,6 +32,7 @@ import numpy as np
 
 from bilevel.errors import InvalidInputError
 from bilevel.executors import atomic_write_bytes, atomic_write_text
+from bilevel.tasks.base import StateLayout
 from bilevel.tasks.box_rotation import BoxParameters
 
 __all__ = [
@@ -45,7 +49,7 @@ __all__ = [
 ]
 
 PLAN_KEYS = ("states", "controls", "contact_forces", "meta")
-META_KEYS = ("model", "n_points", "goal_deg", "mode", "task", "contact_model")
+META_KEYS = ("model", "n_points", "mode", "task", "contact_model")  # and goal_deg or goal
 TASK_KEYS = (
     "box_side", "box_mass", "mu_surface", "mu_pusher", "time_step", "gravity",
     "pusher_mass", "pusher_radius",
@@ -75,9 +79,20 @@ class ContactModelParams:
     damping: float = 0.0
 
 
+def box_rotation_layout(n_points: int, dynamic: bool) -> StateLayout:
+    """The box-rotation state layout ``[theta, x_1, y_1, ...]`` (plans without a layout)."""
+    nq = 1 + 2 * n_points
+    return StateLayout(nq, n_points, (0, 1), (1, nq), 0, None, dynamic)
+
+
 @dataclass(frozen=True, eq=False)
 class Plan:
-    """One planned trajectory (see the module docstring for the arrays)."""
+    """One planned trajectory (see the module docstring for the arrays).
+
+    ``goal_deg`` is the goal yaw in degrees; ``goal_pose`` the goal pose ``(x m, y m, yaw
+    deg)`` of a task whose box translates (planar pushing), else None. ``task_name`` selects
+    the MuJoCo scene (:func:`bilevel.validate.scenes.scene_for`).
+    """
 
     run_id: str
     model: str
@@ -91,6 +106,16 @@ class Plan:
     contact_model: ContactModelParams
     meta: Mapping[str, Any] = field(default_factory=dict)
     source: str = field(default="", metadata={"hash": False})
+    task_name: str = "box_rotation"
+    layout: StateLayout | None = None
+    goal_pose: tuple[float, float, float] | None = None
+
+    @property
+    def state_layout(self) -> StateLayout:
+        """Where the box and the points are in a state."""
+        if self.layout is not None:
+            return self.layout
+        return box_rotation_layout(self.n_points, self.dynamic)
 
     @property
     def horizon(self) -> int:
@@ -103,54 +128,121 @@ class Plan:
         return self.mode == "dynamic"
 
     @property
+    def translating(self) -> bool:
+        """Whether the box translates (its position is part of the state)."""
+        return self.state_layout.position is not None
+
+    @property
     def n_config(self) -> int:
-        return 1 + 2 * self.n_points
+        return self.state_layout.nq
 
     @property
     def yaw(self) -> np.ndarray:
         """Planned box yaw (T+1,) in rad."""
-        return self.states[:, 0]
+        return self.states[:, self.state_layout.yaw]
+
+    @property
+    def position(self) -> np.ndarray:
+        """Planned box centre (T+1, 2) in m (zeros for a box that only yaws)."""
+        return self.state_layout.position_of(self.states)
+
+    @property
+    def goal_position(self) -> np.ndarray:
+        """Goal box centre (2,) in m (the origin for a yaw goal)."""
+        return np.zeros(2) if self.goal_pose is None else np.array(self.goal_pose[:2])
 
     @property
     def points(self) -> np.ndarray:
         """Planned pusher points (T+1, N, 2) in m."""
-        return self.states[:, 1 : self.n_config].reshape(-1, self.n_points, 2)
+        return self.state_layout.points_of(self.states[:, : self.n_config])
 
     @property
     def centroid(self) -> np.ndarray:
         """Mean of the pusher points (T+1, 2): the rigid pusher's reference position."""
         return self.points.mean(axis=1)
 
+    def _velocity0(self) -> np.ndarray:
+        """Initial generalized velocity (nq,): from the states in dynamic mode, else zero."""
+        if not self.dynamic:
+            return np.zeros(self.n_config)
+        return self.states[0, self.n_config :]
+
     @property
     def centroid_velocity0(self) -> np.ndarray:
         """Initial pusher velocity (2,): from the states in dynamic mode, else zero."""
         if not self.dynamic:
             return np.zeros(2)
-        v = self.states[0, self.n_config + 1 :].reshape(self.n_points, 2)
-        return v.mean(axis=0)
+        return self.state_layout.points_of(self._velocity0()).mean(axis=0)
 
     @property
     def yaw_rate0(self) -> float:
-        return float(self.states[0, self.n_config]) if self.dynamic else 0.0
+        return float(self._velocity0()[self.state_layout.yaw]) if self.dynamic else 0.0
+
+    @property
+    def box_velocity0(self) -> np.ndarray:
+        """Initial box velocity (2,) (zero in quasi-dynamic mode or for a yaw-only box)."""
+        return self.state_layout.position_of(self._velocity0())
 
     @property
     def total_control(self) -> np.ndarray:
         """Net planned force on the pusher :math:`\\sum_i u_i` (T, 2), world frame."""
         return self.controls.reshape(self.horizon, self.n_points, 2).sum(axis=1)
 
+    def contact_frames(self) -> tuple[np.ndarray, np.ndarray]:
+        """Planned inward normal and tangent of every point's contact, (T, N, 2) each.
+
+        Box rotation: the left face, :math:`\\hat n = (\\cos\\theta, \\sin\\theta)`,
+        :math:`\\hat t = (-\\sin\\theta, \\cos\\theta)` at the planned yaw at the start of each
+        step. A translating box: the planned contact geometry (the closest face or corner of
+        the square, :func:`bilevel.tasks.geometry.square_geometry`), inward normal
+        :math:`-n` and tangent :math:`-t` (the planner's ``f_n, f_t`` act on the point along
+        ``n, t``).
+        """
+        T, N = self.horizon, self.n_points
+        if not self.translating:
+            th = self.yaw[:-1, None]
+            c, s = np.cos(th) * np.ones((T, N)), np.sin(th) * np.ones((T, N))
+            return np.stack([c, s], axis=-1), np.stack([-s, c], axis=-1)
+        from bilevel.tasks.geometry import J90, square_geometry
+
+        normal = np.empty((T, N, 2))
+        cols = np.tile(np.arange(5), (N, 1))
+        for t in range(T):
+            g = square_geometry(self.position[t], float(self.yaw[t]), self.points[t],
+                                self.task.box_side / 2, self.task.pusher_radius, cols,
+                                translating=True, derivatives=False)
+            normal[t] = -g.Jn[:, 3:5]  # Jn's point columns are the outward normal n
+        return normal, normal @ J90.T
+
     @property
     def contact_force_world(self) -> np.ndarray:
         """Net planned force on the box (T, 2), world frame.
 
-        :math:`F_t = \\sum_i f_{n,i} \\hat n(\\theta_t) + f_{t,i} \\hat t(\\theta_t)` with
-        :math:`\\hat n = (\\cos\\theta, \\sin\\theta)`, :math:`\\hat t = (-\\sin\\theta,
-        \\cos\\theta)` and :math:`\\theta_t` the planned yaw at the start of step t.
+        :math:`F_t = \\sum_i f_{n,i} \\hat n_i + f_{t,i} \\hat t_i` with the inward normals
+        and tangents of :meth:`contact_frames` (box rotation: the left face at the planned
+        yaw :math:`\\theta_t` at the start of step t).
         """
-        th = self.yaw[:-1]
-        fn = self.contact_forces[:, :, 0].sum(axis=1)
-        ft = self.contact_forces[:, :, 1].sum(axis=1)
-        c, s = np.cos(th), np.sin(th)
-        return np.stack([fn * c - ft * s, fn * s + ft * c], axis=1)
+        if not self.translating:  # the box-rotation formula, unchanged
+            th = self.yaw[:-1]
+            fn = self.contact_forces[:, :, 0].sum(axis=1)
+            ft = self.contact_forces[:, :, 1].sum(axis=1)
+            c, s = np.cos(th), np.sin(th)
+            return np.stack([fn * c - ft * s, fn * s + ft * c], axis=1)
+        n, t = self.contact_frames()
+        f = self.contact_forces
+        return np.sum(f[..., :1] * n + f[..., 1:] * t, axis=1)
+
+    @property
+    def contact_normal_world(self) -> np.ndarray:
+        """Planned inward contact normal of the pad (T, 2): the normal-force-weighted mean
+        of the points' (box rotation: the left face's, ``(cos theta, sin theta)``)."""
+        if not self.translating:
+            th = self.yaw[:-1]
+            return np.stack([np.cos(th), np.sin(th)], axis=1)
+        n, _ = self.contact_frames()
+        w = np.maximum(self.contact_forces[..., 0], 0.0) + 1e-12
+        mean = np.sum(w[..., None] * n, axis=1)
+        return mean / np.linalg.norm(mean, axis=1, keepdims=True)
 
     @property
     def normal_force(self) -> np.ndarray:
@@ -242,7 +334,20 @@ def plan_from_arrays(
     mode = meta["mode"]
     if not isinstance(mode, str):
         raise _err(src, "meta.mode", f"must be a string, got {mode!r}")
-    goal = _number(src, "meta.goal_deg", meta["goal_deg"])
+    goal_pose = _goal_pose(src, meta)
+    goal = goal_pose[2] if goal_pose is not None else _number(src, "meta.goal_deg",
+                                                              meta["goal_deg"])
+    task_name = meta.get("task_name", "box_rotation")
+    if not isinstance(task_name, str):
+        raise _err(src, "meta.task_name", f"must be a string, got {task_name!r}")
+    layout = None
+    if meta.get("layout") is not None:
+        try:
+            layout = StateLayout.from_dict(meta["layout"]).with_velocity(mode == "dynamic")
+        except (KeyError, TypeError, ValueError) as exc:
+            raise _err(src, "meta.layout", f"is not a state layout ({exc})") from None
+        if layout.n_points != n:
+            raise _err(src, "meta.layout", f"has {layout.n_points} points, meta.n_points = {n}")
     t = meta["task"]
     task = TaskParams(
         box_side=_number(src, "meta.task.box_side", t["box_side"], positive=True),
@@ -268,7 +373,7 @@ def plan_from_arrays(
                           nonneg=True),
         damping=_number(src, "meta.contact_model.damping", c["damping"] or 0.0, nonneg=True),
     )
-    nq = 1 + 2 * n
+    nq = layout.nq if layout is not None else 1 + 2 * n
     nx = 2 * nq if mode == "dynamic" else nq
     states = np.asarray(states, dtype=np.float64)
     controls = np.asarray(controls, dtype=np.float64)
@@ -290,7 +395,20 @@ def plan_from_arrays(
             raise _err(src, name, "contains NaN or infinite values")
     return Plan(run_id=run_id, model=model, n_points=n, goal_deg=goal, mode=mode,
                 states=states, controls=controls, contact_forces=contact_forces, task=task,
-                contact_model=cm, meta=meta, source=source)
+                contact_model=cm, meta=meta, source=source, task_name=task_name,
+                layout=layout, goal_pose=goal_pose)
+
+
+def _goal_pose(src: str, meta: Mapping[str, Any]) -> tuple[float, float, float] | None:
+    """A pose goal ``(x m, y m, yaw deg)`` from ``meta.goal``; None with ``meta.goal_deg``."""
+    if "goal_deg" in meta:
+        return None
+    goal = meta.get("goal")
+    if not isinstance(goal, (list, tuple)) or len(goal) != 3:
+        raise _err(src, "meta.goal_deg", "missing; meta needs goal_deg (a yaw goal) or goal "
+                   "= [x m, y m, yaw deg] (a pose goal)")
+    x, y, yaw = (_number(src, f"meta.goal[{i}]", v) for i, v in enumerate(goal))
+    return (x, y, yaw)
 
 
 def load_plan(path: str | os.PathLike[str], run_id: str | None = None) -> Plan:
@@ -358,7 +476,7 @@ def load_results(results_dir: str | os.PathLike[str]) -> list[Plan]:
             raise PlanError(f"{summ}:runs[{i}].id", "each run needs a non-empty string 'id'")
         plan = load_plan(root / "runs" / f"{run['id']}.npz", run_id=run["id"])
         for k in ("model", "n_points", "goal_deg"):
-            if k in run and run[k] != plan.meta[k]:
+            if k in run and k in plan.meta and run[k] != plan.meta[k]:
                 raise PlanError(f"{summ}:runs[{i}].{k}", f"= {run[k]!r} disagrees with "
                                 f"meta.{k} = {plan.meta[k]!r} in {plan.source}")
         plans.append(plan)
@@ -371,9 +489,16 @@ def load_results(results_dir: str | os.PathLike[str]) -> list[Plan]:
 def plan_meta(plan: Plan) -> dict[str, Any]:
     meta = dict(plan.meta)
     meta.update(
-        model=plan.model, n_points=plan.n_points, goal_deg=plan.goal_deg, mode=plan.mode,
-        task=dict(vars(plan.task)), contact_model=dict(vars(plan.contact_model)),
+        model=plan.model, n_points=plan.n_points, mode=plan.mode,
+        task={**dict(meta.get("task") or {}), **dict(vars(plan.task))},
+        contact_model=dict(vars(plan.contact_model)),
     )
+    if plan.goal_pose is None:
+        meta["goal_deg"] = plan.goal_deg
+    else:
+        meta["goal"] = list(plan.goal_pose)
+    if plan.layout is not None:
+        meta["layout"], meta["task_name"] = plan.layout.to_dict(), plan.task_name
     return meta
 
 
@@ -391,8 +516,11 @@ def write_results_dir(results_dir: str | os.PathLike[str], plans: Iterable[Plan]
     runs = []
     for plan in plans:
         save_plan(root / "runs" / f"{plan.run_id}.npz", plan)
-        runs.append({"id": plan.run_id, "model": plan.model, "n_points": plan.n_points,
-                     "goal_deg": plan.goal_deg, "mode": plan.mode})
+        run = {"id": plan.run_id, "model": plan.model, "n_points": plan.n_points,
+               "mode": plan.mode}
+        if plan.goal_pose is None:
+            run["goal_deg"] = plan.goal_deg
+        runs.append(run)
     atomic_write_text(root / "summary.json", json.dumps({"runs": runs}, indent=2))
     return root
 

@@ -12,6 +12,11 @@ and the key, results stored under ``OUT/tasks`` for resume). With final yaw
    s_e = \\sqrt{\\frac{1}{n-1} \\sum_k (e_k - \\bar e)^2}, \\qquad
    \\text{success} = \\frac1n \\#\\{k : |e_k| < 2^\\circ\\}.
 
+Plans whose box translates (planar pushing) also get the final position error
+:math:`d_k = |p_k - p_g|` (mm): ``mean_position_error_mm``, ``std_position_error_mm``,
+``nominal_position_error_mm``, ``planned_position_error_mm``, and a trial succeeds when
+:math:`|e_k| < 2^\\circ` and :math:`d_k <` :data:`SUCCESS_MM` (5 mm).
+
 Outputs (all written atomically) in ``OUT``: ``validation.json`` and ``validation.csv``
 (one row per plan, controller and pad), ``trials/<run id>__<controller>__<pad>.npz`` (yaw
 over time per trial, perturbation parameters, the nominal run and the plan's yaw) and
@@ -51,8 +56,10 @@ __all__ = [
     "CONTROLLER_CHOICES",
     "PAD_CHOICES",
     "POINT_COUNTS",
+    "POSITION_FIELDS",
     "ROW_FIELDS",
     "SUCCESS_DEG",
+    "SUCCESS_MM",
     "TrialSpec",
     "ValidationReport",
     "point_count_study",
@@ -68,6 +75,8 @@ CONTROLLER_CHOICES = (*CONTROLLERS, "both")
 PAD_CHOICES = ("matched", "point", "flat", "all")
 #: Success threshold on the final yaw error (degrees).
 SUCCESS_DEG = 2.0
+#: Success threshold on the final position error of a translating box (mm).
+SUCCESS_MM = 5.0
 #: Default FDLC point counts of the point-count study.
 POINT_COUNTS = (2, 3, 4, 8)
 
@@ -76,6 +85,11 @@ ROW_FIELDS = (
     "mean_abs_error_deg", "std_error_deg", "success_rate", "mean_error_deg",
     "mean_final_deg", "std_final_deg", "nominal_final_deg", "nominal_error_deg",
     "planned_final_deg",
+)
+#: extra columns of plans whose box translates (planar pushing)
+POSITION_FIELDS = (
+    "goal_x_mm", "goal_y_mm", "mean_position_error_mm", "std_position_error_mm",
+    "nominal_position_error_mm", "planned_position_error_mm",
 )
 
 
@@ -111,6 +125,9 @@ def run_trial(spec: TrialSpec, seed: np.random.SeedSequence) -> dict[str, Any]:
         "pusher": ex.pusher,
         "force": ex.force,
         "params": ex.params,
+        "position": ex.position,
+        "final_position": ex.final_position,
+        "horizon_position": ex.horizon_position,
     }
 
 
@@ -190,11 +207,29 @@ def _stack(arrays: list[np.ndarray]) -> np.ndarray:
     return out
 
 
+def _position_errors_mm(plan: Plan, trials: list[dict[str, Any]]) -> np.ndarray:
+    finals = np.array([t["final_position"] for t in trials], dtype=float).reshape(-1, 2)
+    return 1e3 * np.linalg.norm(finals - plan.goal_position, axis=1)
+
+
 def _summarise(plan: Plan, controller: str, pad: str, nominal: dict[str, Any],
                trials: list[dict[str, Any]]) -> dict[str, Any]:
     finals = np.array([t["final_yaw_deg"] for t in trials], dtype=float)
     err = finals - plan.goal_deg
     n = len(trials)
+    success = np.abs(err) < SUCCESS_DEG
+    position: dict[str, Any] = {}
+    if plan.translating:
+        dist = _position_errors_mm(plan, trials)
+        success = success & (dist < SUCCESS_MM)
+        goal = plan.goal_position
+        position = {
+            "goal_x_mm": float(1e3 * goal[0]), "goal_y_mm": float(1e3 * goal[1]),
+            "mean_position_error_mm": float(np.mean(dist)) if n else float("nan"),
+            "std_position_error_mm": float(np.std(dist, ddof=1)) if n > 1 else 0.0,
+            "nominal_position_error_mm": float(_position_errors_mm(plan, [nominal])[0]),
+            "planned_position_error_mm": float(1e3 * np.linalg.norm(plan.position[-1] - goal)),
+        }
     return {
         "run_id": plan.run_id,
         "model": plan.model,
@@ -205,13 +240,14 @@ def _summarise(plan: Plan, controller: str, pad: str, nominal: dict[str, Any],
         "trials": n,
         "mean_abs_error_deg": float(np.mean(np.abs(err))) if n else float("nan"),
         "std_error_deg": float(np.std(err, ddof=1)) if n > 1 else 0.0,
-        "success_rate": float(np.mean(np.abs(err) < SUCCESS_DEG)) if n else float("nan"),
+        "success_rate": float(np.mean(success)) if n else float("nan"),
         "mean_error_deg": float(np.mean(err)) if n else float("nan"),
         "mean_final_deg": float(np.mean(finals)) if n else float("nan"),
         "std_final_deg": float(np.std(finals, ddof=1)) if n > 1 else 0.0,
         "nominal_final_deg": float(nominal["final_yaw_deg"]),
         "nominal_error_deg": float(nominal["final_yaw_deg"] - plan.goal_deg),
         "planned_final_deg": float(np.degrees(plan.yaw[-1])),
+        **position,
     }
 
 
@@ -313,6 +349,15 @@ def validate_plans(
                   for k in ("mu_pusher", "mu_surface", "pad_width", "pad_offset", "box_side",
                             "friction_torque", "max_noise")}
         path = out / "trials" / f"{_safe(p.run_id)}__{c}__{pd}.npz"
+        positions = {}
+        if p.translating:
+            positions = {
+                "position": _stack([t["position"] for t in trs]),
+                "final_position": np.array([t["final_position"] for t in trs]),
+                "nominal_position": nominal["position"],
+                "plan_position": p.position,
+                "goal_position": p.goal_position,
+            }
         files.append(_save_npz(
             path,
             time=trs[0]["time"],
@@ -331,24 +376,29 @@ def validate_plans(
                                       "n_points": p.n_points, "controller": c, "pad": pd,
                                       "seed": seed, "trials": trials})),
             **{f"param_{k}": v for k, v in params.items()},
+            **positions,
         ))
         series.append({"row": row, "time": trs[0]["time"], "yaw_deg": yaw,
                        "plan_time": np.arange(p.horizon + 1) * p.task.time_step,
-                       "plan_yaw_deg": np.degrees(p.yaw)})
+                       "plan_yaw_deg": np.degrees(p.yaw), **positions})
 
+    translating = any(p.translating for p in plans)
     settings = {
         "trials": trials, "seed": seed, "controller": controller, "pad": pad,
         "success_threshold_deg": SUCCESS_DEG, "perturbations": perturb.as_dict(),
+        **({"success_threshold_mm": SUCCESS_MM} if translating else {}),
         "sim": asdict(sim),
         **(extra_settings or {}),
     }
     doc = {"runs": _json_safe(rows), "settings": _json_safe(settings)}
     files.append(atomic_write_text(out / f"{name}.json", json.dumps(doc, indent=2) + "\n"))
-    files.append(atomic_write_text(out / f"{name}.csv", _csv_text(rows, ROW_FIELDS)))
+    fields = ROW_FIELDS + POSITION_FIELDS if translating else ROW_FIELDS
+    files.append(atomic_write_text(out / f"{name}.csv", _csv_text(rows, fields)))
     if figure:
-        from bilevel.validate.figure import experiment_figure
+        from bilevel.validate.figure import experiment_figure, planar_figure
 
-        files.append(experiment_figure(series, out / f"{name}.png"))
+        draw = planar_figure if translating else experiment_figure
+        files.append(draw(series, out / f"{name}.png"))
     return ValidationReport(rows=rows, out=out, files=files, settings=settings)
 
 

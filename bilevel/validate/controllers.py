@@ -1,0 +1,79 @@
+r"""Pusher controllers of the MuJoCo execution loop.
+
+:func:`bilevel.validate.execute.execute_plan` runs, every physics step,
+
+1. read the state (:class:`ControlInput`: time, planner step, the box's state, the
+   pusher's position),
+2. compute the pusher command (``controller.command(state)``),
+3. apply it (``data.ctrl``),
+4. advance the physics one step,
+
+so that a controller sees only :class:`ControlInput` and returns actuator commands: forces
+(and the pad-yaw moment) for an admittance scene, positions (and the pad yaw) for a
+position scene. The two controllers here are open loop: :class:`OpenLoop` replays commands
+computed from the plan before the run (the admittance force reference or the position path,
+see :mod:`bilevel.validate.execute`). A closed-loop controller (e.g. MPC) implements the
+same ``command`` and ``settle_command`` and is passed to ``execute_plan(controller=...)``.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from typing import Protocol, runtime_checkable
+
+import numpy as np
+
+from bilevel.validate.scenes import BoxState
+
+__all__ = ["ControlInput", "Controller", "OpenLoop"]
+
+
+@dataclass(frozen=True)
+class ControlInput:
+    """What a controller may read before each physics step.
+
+    ``step`` is the planner step (0..T-1), ``substep`` the physics step within it
+    (0..n_sub-1); ``index = step * n_sub + substep``.
+    """
+
+    time: float
+    step: int
+    substep: int
+    index: int
+    box: BoxState
+    pusher: np.ndarray  # (2,) pusher body position [m]
+    pad_yaw: float  # 0 without a pad-yaw joint
+
+
+@runtime_checkable
+class Controller(Protocol):
+    """A pusher controller of the execution loop (module docstring)."""
+
+    def command(self, state: ControlInput) -> np.ndarray:
+        """Actuator commands (n_act,) for the next physics step."""
+        ...
+
+    def settle_command(self) -> np.ndarray:
+        """Actuator commands held while the scene settles after the plan."""
+        ...
+
+
+class OpenLoop:
+    """Replays precomputed actuator commands, one row per physics step of the horizon.
+
+    Parameters
+    ----------
+    commands : (T n_sub, n_act) array
+    hold : (n_act,) array
+        The command after the horizon (admittance: zero force; position: the last point).
+    """
+
+    def __init__(self, commands: np.ndarray, hold: np.ndarray):
+        self.commands = np.asarray(commands, dtype=float)
+        self.hold = np.asarray(hold, dtype=float)
+
+    def command(self, state: ControlInput) -> np.ndarray:
+        return self.commands[state.index]
+
+    def settle_command(self) -> np.ndarray:
+        return self.hold
