@@ -182,6 +182,7 @@ def cvxpy_step(dyn, x, u, friction, eps=0.0):
     ("slide", "quasi_dynamic", 0.02), ("stick", "quasi_dynamic", 0.02),
 ])
 @pytest.mark.filterwarnings("ignore:Solution may be inaccurate")
+@pytest.mark.filterwarnings("ignore:divide by zero:RuntimeWarning")  # cvxpy's violation()
 def test_step_matches_independent_cvxpy_model(friction, model, kind, mode, eps):
     dyn = planar(friction, model, mode)
     if eps > 0:
