@@ -83,6 +83,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     sim.add_argument("--box-damping", type=float, default=None, metavar="NMS_PER_RAD",
                      help="hinge viscous damping (default 0; I/h reproduces the "
                      "quasi-dynamic planner's box)")
+    sim.add_argument("--box-linear-damping", type=float, default=None, metavar="NS_PER_M",
+                     help="planar pushing: viscous damping of the box's slides (default 0; "
+                     "m/h with --box-damping I/h reproduces the quasi-dynamic planner's box)")
     sim.add_argument("--settle", type=float, default=None, metavar="S",
                      help="time simulated after the plan before reading the yaw (0.25 s)")
     ex = parser.add_argument_group("execution")
@@ -120,7 +123,8 @@ def _sim_config(args: argparse.Namespace) -> SimConfig:
                       ("point_stiffness", "point_stiffness"),
                       ("admittance_mass", "admittance_mass"),
                       ("admittance_damping", "admittance_damping"), ("settle", "settle_time"),
-                      ("pad_yaw", "pad_yaw"), ("box_damping", "box_damping")):
+                      ("pad_yaw", "pad_yaw"), ("box_damping", "box_damping"),
+                      ("box_linear_damping", "box_linear_damping")):
         v = getattr(args, opt, None)
         if v is not None:
             changes[name] = v

@@ -134,6 +134,9 @@ class SimConfig:
     support_stiffness : float
         Planar pushing: total normal stiffness of the box's four support spheres on the
         floor (N/m); 1e5 N/m sinks the 1.05 kg box by 0.1 mm.
+    box_linear_damping : float
+        Planar pushing: viscous damping of the box's x and y slides (N s/m); 0 is the
+        physical box, ``m/h`` (with ``box_damping = I/h``) the quasi-dynamic planner's.
     """
 
     physics_dt: float = 1e-3
@@ -160,6 +163,7 @@ class SimConfig:
     settle_time: float = 0.25
     record_stride: int = 10
     support_stiffness: float = 1e5
+    box_linear_damping: float = 0.0
 
     def __post_init__(self) -> None:
         positive = ("physics_dt", "admittance_time", "point_stiffness", "pad_stiffness",
@@ -175,7 +179,7 @@ class SimConfig:
             v = getattr(self, name)
             if v is not None and not (isinstance(v, (int, float)) and v > 0):
                 raise InvalidInputError(f"sim.{name}", f"must be None or > 0, got {v!r}")
-        for name in ("admittance_damping", "box_damping", "settle_time"):
+        for name in ("admittance_damping", "box_damping", "box_linear_damping", "settle_time"):
             v = getattr(self, name)
             if v is not None and not (isinstance(v, (int, float)) and v >= 0):
                 raise InvalidInputError(f"sim.{name}", f"must be >= 0, got {v!r}")
@@ -586,13 +590,14 @@ def build_planar_mjcf(
     """MJCF text of the planar-push scene: a free box on the floor, the pusher beside it.
 
     The box (a uniform cube of side ``a``, mass ``m``, yaw inertia ``m a^2 / 6`` like the
-    planner's)
-    moves on joints ``bx``, ``by`` (slides, qpos 0-1), ``bz`` (vertical slide, qpos 2: the
-    floor carries the weight, so that the friction has a normal force) and ``byaw`` (hinge,
-    qpos 3); it cannot roll or pitch. Four spheres of radius ``sphere_radius`` under it at
-    ``supports`` (box frame) touch the floor with elliptic friction cones, friction
-    ``mu_s``. The pusher (qpos 4-5, pad yaw 6) is :func:`build_mjcf`'s, at the height of
-    the box's centre. Contact ``solref``/``solimp`` are set by :func:`build_planar_model`.
+    planner's) moves on joints ``bx``, ``by`` (slides with damping
+    ``sim.box_linear_damping``, qpos 0-1), ``bz`` (vertical slide, qpos 2: the floor
+    carries the weight, so that the friction has a normal force) and ``byaw`` (hinge with
+    damping ``box.damping``, qpos 3); it cannot roll or pitch. Four spheres of radius
+    ``sphere_radius`` under it at ``supports`` (box frame) touch the floor with elliptic
+    friction cones, friction ``mu_s``. The pusher (qpos 4-5, pad yaw 6) is
+    :func:`build_mjcf`'s, at the height of the box's centre. Contact ``solref``/``solimp``
+    are set by :func:`build_planar_model`.
     """
     h = box.side / 2
     z0 = h + sphere_radius
@@ -614,8 +619,8 @@ def build_planar_mjcf(
     <geom name="floor" type="plane" size="2 2 0.05" contype="0" conaffinity="0"
           rgba="0.9 0.9 0.9 1"/>
     <body name="box" pos="0 0 {_f(z0)}">
-      <joint name="bx" type="slide" axis="1 0 0"/>
-      <joint name="by" type="slide" axis="0 1 0"/>
+      <joint name="bx" type="slide" axis="1 0 0" damping="{_f(sim.box_linear_damping)}"/>
+      <joint name="by" type="slide" axis="0 1 0" damping="{_f(sim.box_linear_damping)}"/>
       <joint name="bz" type="slide" axis="0 0 1"/>
       <joint name="byaw" type="hinge" axis="0 0 1" damping="{_f(box.damping)}"/>
       <inertial pos="0 0 0" mass="{_f(m)}" diaginertia="{inertia} {inertia} {inertia}"/>
