@@ -561,6 +561,15 @@ def test_default_study_runs_the_planar_goals_with_both_models():
                                                       "goal_yaw_deg": 45.0}
 
 
+def test_the_annotated_study_file_is_the_default_planar_study():
+    from pathlib import Path
+
+    from bilevel.config import load
+
+    annotated = resolve(load(Path(__file__).parent.parent / "experiments/planar_push.toml"))
+    assert annotated.to_dict() == resolve({"task": {"name": "planar_push"}}).to_dict()
+
+
 @pytest.mark.parametrize("goals, field", [
     ([[0.1, 0.0]], "study.goals[0]"),
     ([[0.1, 0.0, float("nan")]], "study.goals[0]"),
