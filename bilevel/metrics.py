@@ -25,6 +25,8 @@ from bilevel.errors import InvalidInputError
 from bilevel.tasks.base import StateLayout
 
 GOAL_TOLERANCE_DEG = 0.5
+#: a pose goal (planar pushing) is reached within these
+POSE_TOLERANCE_MM, POSE_TOLERANCE_DEG = 2.0, 1.0
 ZERO_FORCE_N = 1e-3
 SEPARATED, STICKING, SLIDING = 0, 1, 2
 

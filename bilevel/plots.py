@@ -72,6 +72,8 @@ from bilevel.errors import InvalidInputError
 from bilevel.io import atomic_open
 from bilevel.metrics import (
     GOAL_TOLERANCE_DEG,
+    POSE_TOLERANCE_DEG,
+    POSE_TOLERANCE_MM,
     cumulative_travel,
     goal_reached_step,
     pose_goal_reached_step,
@@ -108,9 +110,6 @@ FIGURE_NAMES = (
     "force_distribution.png",
     "box_position.png",
 )
-
-#: pose goals (planar pushing) count as reached within these (the planar task's)
-POSE_TOLERANCE_MM, POSE_TOLERANCE_DEG = 2.0, 1.0
 
 N_SNAPSHOTS = 6
 

@@ -557,6 +557,10 @@ def test_default_study_runs_the_planar_goals_with_both_models():
     assert ids == ["point_x100_y0_yaw0", "point_x100_y50_yaw45", "point_x0_y0_yaw90",
                    "fdlc2_x100_y0_yaw0", "fdlc2_x100_y50_yaw45", "fdlc2_x0_y0_yaw90"]
     assert PlanarPush.goal_id([-0.0125, 0.0, -30.0]) == "x-12.5_y0_yaw-30"
+    from bilevel.metrics import POSE_TOLERANCE_DEG, POSE_TOLERANCE_MM  # the figures' criterion
+
+    assert (PlanarPush.position_tolerance_mm, PlanarPush.yaw_tolerance_deg) == \
+        (POSE_TOLERANCE_MM, POSE_TOLERANCE_DEG)
     assert PlanarPush.goal_row([0.1, 0.05, 45.0]) == {"goal_x_mm": 100.0, "goal_y_mm": 50.0,
                                                       "goal_yaw_deg": 45.0}
 
@@ -614,3 +618,32 @@ def test_ilqr_reaches_every_study_goal(model):
         states = arrays["states"]
         np.testing.assert_allclose(states[-1, :2], np.array(spec.goal[:2]), atol=2e-3)
         assert math.degrees(states[-1, 2]) == pytest.approx(spec.goal[2], abs=1.0)
+
+
+def test_planar_study_writes_runs_and_figures(tmp_path):
+    """A short planar study end to end: run files with the layout and pose goal, the summary's
+    goal columns, and the figures (a translating box) drawn from the files alone; the
+    figures' goal-reached step is the summary's."""
+    pytest.importorskip("matplotlib")
+    from bilevel.plots import FIGURE_NAMES, load_study
+    from bilevel.study import run_study
+
+    cfg = {"task": {"name": "planar_push", "horizon": 6},
+           "study": {"contact_models": ["point", "fdlc"],
+                     "goals": [[0.02, 0.0, 0.0], [0.01, 0.0, 5.0]]},
+           "optimizer": {"max_iterations": 8, "kappa_schedule": [1e-4],
+                         "friction_smoothing_schedule": [0.0]}}
+    out = tmp_path / "study"
+    summary = run_study(cfg, out)
+    header = (out / "summary.csv").read_text().splitlines()[0].split(",")
+    assert header[3:6] == ["goal_x_mm", "goal_y_mm", "goal_yaw_deg"]
+    study = load_study(out)
+    assert study.goals == ((0.02, 0.0, 0.0), (0.01, 0.0, 5.0))
+    assert all(r.translating for r in study.runs)
+    for run, row in zip(study.runs, summary["runs"]):
+        np.testing.assert_allclose(run.positions, run.states[:, :2])
+        assert run.reached_step == row["goal_reached_step"]
+        assert run.goal_deg == row["goal_yaw_deg"]
+    figures = {p.name for p in (out / "figures").iterdir()}
+    assert set(FIGURE_NAMES) <= figures
+    assert "snapshots_fdlc2_x20_y0_yaw0.png" in figures

@@ -417,7 +417,7 @@ class PlanarPush(Task):
     # ------------------------------------------------------------------ the study
     #: translate 10 cm along x; translate and turn to (10 cm, 5 cm, 45 deg); turn 90 deg
     default_goals = ((0.1, 0.0, 0.0), (0.1, 0.05, 45.0), (0.0, 0.0, 90.0))
-    #: a goal counts as reached within these
+    #: a goal counts as reached within these (bilevel.metrics.POSE_TOLERANCE_MM, _DEG)
     position_tolerance_mm = 2.0
     yaw_tolerance_deg = 1.0
 
