@@ -145,7 +145,9 @@ class PlanarPush(Task):
 
     Attributes beyond :class:`~bilevel.tasks.base.Task`'s: ``corners`` (4, 2) box-frame
     corner positions, ``corner_loads`` (4,) ``N_j`` [N], ``f_max`` [N], ``c`` (the
-    limit surface's ``m_max / f_max``) [m], ``friction_rows`` (slice).
+    limit surface's ``m_max / f_max``) [m], ``inertia`` [kg m^2], ``friction_rows``
+    (slice), ``n_t`` (epigraph variables: 4 or 1) and ``block`` (rows per friction cone).
+    Primal variables ``[v (nq), t (n_t)]``; rows ``[friction cones, contact rows]``.
     """
 
     name = "planar_push"
