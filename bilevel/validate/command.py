@@ -83,6 +83,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     sim.add_argument("--box-damping", type=float, default=None, metavar="NMS_PER_RAD",
                      help="hinge viscous damping (default 0; I/h reproduces the "
                      "quasi-dynamic planner's box)")
+    sim.add_argument("--box-linear-damping", type=float, default=None, metavar="NS_PER_M",
+                     help="planar pushing: viscous damping of the box's slides (default 0; "
+                     "m/h with --box-damping I/h reproduces the quasi-dynamic planner's box)")
     sim.add_argument("--settle", type=float, default=None, metavar="S",
                      help="time simulated after the plan before reading the yaw (0.25 s)")
     ex = parser.add_argument_group("execution")
@@ -120,7 +123,8 @@ def _sim_config(args: argparse.Namespace) -> SimConfig:
                       ("point_stiffness", "point_stiffness"),
                       ("admittance_mass", "admittance_mass"),
                       ("admittance_damping", "admittance_damping"), ("settle", "settle_time"),
-                      ("pad_yaw", "pad_yaw"), ("box_damping", "box_damping")):
+                      ("pad_yaw", "pad_yaw"), ("box_damping", "box_damping"),
+                      ("box_linear_damping", "box_linear_damping")):
         v = getattr(args, opt, None)
         if v is not None:
             changes[name] = v
@@ -129,13 +133,19 @@ def _sim_config(args: argparse.Namespace) -> SimConfig:
 
 
 def _table(rows: list[dict[str, Any]]) -> str:
+    planar = any("mean_position_error_mm" in r for r in rows)
     head = f"{'run':<22} {'controller':<10} {'pad':<5} {'goal':>5} {'mean|e|':>8} " \
            f"{'std e':>7} {'success':>7}"
+    if planar:
+        head += f" {'mean|d| mm':>10}"
     lines = [head, "-" * len(head)]
     for r in rows:
-        lines.append(f"{r['run_id']:<22} {r['controller']:<10} {r['pad']:<5} "
-                     f"{r['goal_deg']:>5.1f} {r['mean_abs_error_deg']:>8.2f} "
-                     f"{r['std_error_deg']:>7.2f} {r['success_rate']:>7.2f}")
+        line = (f"{r['run_id']:<22} {r['controller']:<10} {r['pad']:<5} "
+                f"{r['goal_deg']:>5.1f} {r['mean_abs_error_deg']:>8.2f} "
+                f"{r['std_error_deg']:>7.2f} {r['success_rate']:>7.2f}")
+        if planar:
+            line += f" {r.get('mean_position_error_mm', float('nan')):>10.2f}"
+        lines.append(line)
     return "\n".join(lines)
 
 
