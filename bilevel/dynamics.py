@@ -266,9 +266,10 @@ class BoxRotationDynamics:
         return float((z[0] - z[1]) / self.h)
 
     def jacobians(
-        self, x: Any, u: Any, kappa: float | None = None
+        self, x: Any, u: Any, t: int | None = None, kappa: float | None = None
     ) -> tuple[np.ndarray, np.ndarray]:
-        """``(A, B)``: ``A = dx+/dx`` (nx, nx), ``B = dx+/du`` (nx, nu).
+        """``(A, B)``: ``A = dx+/dx`` (nx, nx), ``B = dx+/du`` (nx, nu); ``t`` is the time
+        index (the optimizers pass it; unused here).
 
         ``kappa=None`` uses the configured ``gradient.kappa``; ``0.0`` is the exact
         derivative; ``kappa > 0`` differentiates at the central-path point

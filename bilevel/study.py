@@ -108,10 +108,27 @@ def initial_controls(dynamics: Any, horizon: int, total_force: float) -> np.ndar
     return np.tile(per_point, (horizon, 1))
 
 
-def _schedule(cfg: Config) -> list[ContinuationStage]:
+def _schedule(cfg: Config, dynamics: Any) -> list[ContinuationStage]:
+    """The continuation stages: ``kappa_schedule`` for the gradients, and per stage a forward
+    model smoothed by ``friction_smoothing_schedule`` (``dynamics.smoothed(eps)``, one model
+    per distinct eps, shared by its stages; eps = 0 is ``dynamics`` itself)."""
     kappas = cfg.optimizer.kappa_schedule
-    eps = cfg.optimizer.friction_smoothing_schedule or [0.0] * len(kappas)
-    return [ContinuationStage(kappa=k, friction_smoothing=e) for k, e in zip(kappas, eps)]
+    eps_list = cfg.optimizer.friction_smoothing_schedule or [0.0] * len(kappas)
+    models: dict[float, Any] = {}
+    stages = []
+    for kappa, eps in zip(kappas, eps_list):
+        if eps > 0 and eps not in models:
+            models[eps] = dynamics.smoothed(eps)
+        stages.append(ContinuationStage(kappa=kappa, dynamics=models.get(eps),
+                                        label=f"friction_smoothing={eps:g}"))
+    return stages
+
+
+def _contact_forces(dynamics: Any, states: np.ndarray, controls: np.ndarray) -> np.ndarray:
+    """(T, n_points, 2) normal and tangential force per point along the replayed trajectory
+    (the dynamics keeps its recent solves, so this re-solves nothing)."""
+    return np.stack([np.asarray(dynamics.contact_forces(x, u), dtype=float)
+                     for x, u in zip(states[:-1], controls)])
 
 
 def run_one(
@@ -126,12 +143,10 @@ def run_one(
     u_init = initial_controls(dynamics, horizon, cfg.optimizer.initial_force)
     optimizer = get_optimizer(cfg.optimizer.name)
     result = optimizer(
-        dynamics, cost, dynamics.x0, u_init, schedule=_schedule(cfg),
+        dynamics, cost, dynamics.x0, u_init, schedule=_schedule(cfg, dynamics),
         options=cfg.optimizer.options(), progress=progress,
     )
-    forces = result.contact_forces
-    if forces is None:
-        forces = np.zeros((horizon, dynamics.n_points, 2))
+    forces = _contact_forces(dynamics, result.states, result.controls)
     metrics = run_metrics(
         result.states, result.controls, forces, goal=goal, n_points=dynamics.n_points,
         mu_pusher=cfg.task.mu_pusher, control_weight=cfg.cost.control_weight,

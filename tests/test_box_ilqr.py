@@ -35,5 +35,6 @@ def test_reaches_goal_within_half_a_degree(model, goal_deg):
     forces = arrays["contact_forces"]
     assert np.all(forces[..., 0] >= -1e-6)
     assert np.all(np.abs(forces[..., 1]) <= 0.5 * forces[..., 0] + 1e-6)
-    # continuation ends with the exact forward model
-    assert result.stages[-1].friction_smoothing == 0.0
+    # continuation ends with the exact forward model: the problem's own dynamics
+    assert result.stages[-1].label == "friction_smoothing=0"
+    assert not result.info["stages"][-1]["own_dynamics"]

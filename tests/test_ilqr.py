@@ -14,6 +14,7 @@ from bilevel.optimizers import ContinuationStage, ILQROptions, get_optimizer, il
 from bilevel.optimizers.base import OptimizerResult, StageDerivatives
 from bilevel.optimizers.ilqr import (
     CostDerivatives,
+    Feedback,
     backward_pass,
     box_qp,
     linearize,
@@ -38,11 +39,11 @@ class LTI:
         self.step_us: list[np.ndarray] = []
         self.jacobian_kappas: list[float | None] = []
 
-    def step(self, x, u):
+    def step(self, x, u, t=None):
         self.step_us.append(np.array(u))
         return self.A @ x + self.B @ u
 
-    def jacobians(self, x, u, kappa=None):
+    def jacobians(self, x, u, t=None, kappa=None):
         self.jacobian_kappas.append(kappa)
         return self.A.copy(), self.B.copy()
 
@@ -56,14 +57,14 @@ class Pendulum:
         self.h, self.g, self.l, self.m, self.b = h, g, length, m, b
         self.step_us: list[np.ndarray] = []
 
-    def step(self, x, u):
+    def step(self, x, u, t=None):
         self.step_us.append(np.array(u))
         th, om = x
         acc = -self.g / self.l * np.sin(th) - self.b * om + u[0] / (self.m * self.l**2)
         om2 = om + self.h * acc
         return np.array([th + self.h * om2, om2])
 
-    def jacobians(self, x, u, kappa=None):
+    def jacobians(self, x, u, t=None, kappa=None):
         th, _ = x
         h = self.h
         dom = np.array([-h * self.g / self.l * np.cos(th), 1 - h * self.b])
@@ -145,7 +146,6 @@ def test_lti_jacobians_only_for_accepted_trajectories():
     trials = sum(e.get("trials", 0) for e in res.info["log"])
     assert len(dyn.step_us) == T * (1 + trials + 1)
     assert res.lower_level_solves == len(dyn.step_us)  # no solve_count: step calls
-    assert res.contact_forces is None
 
 
 def test_stages_on_the_same_model_reuse_the_rollout():
@@ -223,7 +223,7 @@ def test_regularization_recovers_from_indefinite_quu():
     x0, u0 = np.zeros(2), np.zeros((T, 1))
     # precondition: Q_uu is indefinite at the start (check at the last stage, t = T-1)
     dyn = Pendulum()
-    xs = rollout(dyn, x0, u0)
+    xs = rollout(dyn, x0, u0).xs
     As, Bs = linearize(dyn, xs, u0, 0.0)
     d = quadratize(cost, xs, u0)
     Quu = d.luu[-1] + Bs[-1].T @ d.lxx[-1] @ Bs[-1]
@@ -255,13 +255,13 @@ class FailingAbove(LTI):
         super().__init__(A, B)
         self.threshold, self.mode, self.failures = threshold, mode, 0
 
-    def step(self, x, u):
+    def step(self, x, u, t=None):
         if np.abs(u).max() > self.threshold:
             self.failures += 1
             if self.mode == "raise":
                 raise SolverError("dual_infeasible", "pretend the cone program failed")
             return np.full(self.nx, np.nan)
-        return super().step(x, u)
+        return super().step(x, u, t)
 
 
 @pytest.mark.parametrize("mode", ["raise", "nan"])
@@ -293,10 +293,10 @@ def test_failed_trials_are_rejected_not_propagated(mode):
 
 def test_other_exceptions_propagate():
     class Buggy(LTI):
-        def step(self, x, u):
+        def step(self, x, u, t=None):
             if np.abs(u).max() > 0.5:
                 raise ZeroDivisionError("a bug, not a lower-level failure")
-            return super().step(x, u)
+            return super().step(x, u, t)
 
     A, B, Q, R, Q_T, x0, _ = lti_problem()
     with pytest.raises(ZeroDivisionError):
@@ -351,21 +351,18 @@ class Stiction:
         else:
             self._own += 1
 
-    def step(self, x, u):
+    def step(self, x, u, t=None):
         self._count()
         self.log.append(("step", self.eps, None))
         return x + self.h * dead_zone(u, self.f, self.eps)[0]
 
-    def jacobians(self, x, u, kappa=None):
+    def jacobians(self, x, u, t=None, kappa=None):
         self.log.append(("jacobians", self.eps, kappa))
         smooth = max(self.eps, kappa or 0.0)
         return np.eye(2), self.h * np.diag(dead_zone(u, self.f, smooth)[1])
 
     def smoothed(self, eps):
         return Stiction(self.f, self.h, eps, self.log, self.counter)
-
-    def contact_forces(self, x, u):
-        return np.array([[abs(u[0]), dead_zone(u, self.f, 0.0)[0][0]]])  # (1 point, 2)
 
 
 def stiction_cost(goal=(1.0, -0.5)):
@@ -376,8 +373,9 @@ def test_continuation_uses_stage_models_and_replays_exact():
     T = 15
     dyn = Stiction()
     schedule = [
-        ContinuationStage(kappa=1e-1, friction_smoothing=0.3, max_iterations=30),
-        ContinuationStage(kappa=1e-3, friction_smoothing=0.0),
+        ContinuationStage(kappa=1e-1, dynamics=dyn.smoothed(0.3), max_iterations=30,
+                          label="eps=0.3"),
+        ContinuationStage(kappa=1e-3),
     ]
     res = ilqr(dyn, stiction_cost(), np.zeros(2), np.zeros((T, 2)), schedule=schedule)
     log = dyn.log
@@ -392,17 +390,14 @@ def test_continuation_uses_stage_models_and_replays_exact():
     assert all(s == 0.0 for s in stage_of_call[first_exact:])  # then only the exact model
     # the final T calls are the replay of the final controls through the exact model
     assert [e[:2] for e in log[-T:]] == [("step", 0.0)] * T
-    xs = rollout(Stiction(), np.zeros(2), res.controls)
+    xs = rollout(Stiction(), np.zeros(2), res.controls).xs
     np.testing.assert_array_equal(res.states, xs)
     assert res.cost == pytest.approx(stiction_cost().terminal(xs[-1]) + sum(
         stiction_cost().stage(xs[t], res.controls[t], t) for t in range(T)))
     assert [s.kappa for s in res.stages] == [1e-1, 1e-3]
-    assert [s.friction_smoothing for s in res.stages] == [0.3, 0.0]
+    assert [s.label for s in res.stages] == ["eps=0.3", None]
     assert res.stages[0].iterations == n1 <= 30
     np.testing.assert_allclose(res.states[-1], [1.0, -0.5], atol=2e-2)
-    assert res.contact_forces.shape == (T, 1, 2)
-    np.testing.assert_array_equal(
-        res.contact_forces, [dyn.contact_forces(xs[t], res.controls[t]) for t in range(T)])
     # independent counters on the two objects: every step of both is one solve
     assert res.lower_level_solves == sum(1 for e in log if e[0] == "step")
 
@@ -410,7 +405,7 @@ def test_continuation_uses_stage_models_and_replays_exact():
 def test_shared_solve_counter_is_not_double_counted():
     shared = {"n": 0}
     dyn = Stiction(counter=shared)
-    schedule = [ContinuationStage(1e-1, 0.3, 10), ContinuationStage(1e-3, 0.0, 10)]
+    schedule = [ContinuationStage(1e-1, dyn.smoothed(0.3), 10), ContinuationStage(1e-3, None, 10)]
     res = ilqr(dyn, stiction_cost(), np.zeros(2), np.zeros((10, 2)), schedule=schedule)
     assert res.lower_level_solves == shared["n"] == res.info["step_calls"]
 
@@ -422,12 +417,16 @@ def test_exact_model_alone_is_stuck_at_zero():
     np.testing.assert_array_equal(res.controls, 0.0)
 
 
-def test_smoothing_without_smoothed_method_is_a_clear_error():
+@pytest.mark.parametrize("model, message", [
+    (object(), "no step"),
+    (LTI(np.eye(3), np.ones((3, 2))), "nx=3"),
+])
+def test_a_stage_model_that_does_not_fit_is_a_clear_error(model, message):
     A, B, Q, R, Q_T, x0, u0 = lti_problem()
-    with pytest.raises(InvalidInputError, match="smoothed") as info:
+    with pytest.raises(InvalidInputError, match=message) as info:
         ilqr(LTI(A, B), QuadraticCost(Q, R, Q_T, np.zeros(4)), x0, u0,
-             schedule=[ContinuationStage(kappa=0.0, friction_smoothing=1e-3)])
-    assert info.value.field == "schedule"
+             schedule=[ContinuationStage(kappa=0.0), ContinuationStage(0.0, dynamics=model)])
+    assert info.value.field == "schedule[1].dynamics"
 
 
 class WrongSignBelow(LTI):
@@ -437,8 +436,8 @@ class WrongSignBelow(LTI):
         super().__init__(np.eye(1), np.eye(1))
         self.threshold = threshold
 
-    def jacobians(self, x, u, kappa=None):
-        A, B = super().jacobians(x, u, kappa)
+    def jacobians(self, x, u, t=None, kappa=None):
+        A, B = super().jacobians(x, u, t, kappa)
         return (A, -B) if (kappa or 0.0) < self.threshold else (A, B)
 
 
@@ -662,7 +661,7 @@ def test_box_rotation_smoke(contact_model):
     u0 = np.zeros((T, dyn.nu))
     u0[:, 0::2] = 1.0 / N  # the paper's initial guess: equal force along +x on each point
     cost = box_rotation_cost(dyn, np.deg2rad(20.0), horizon=T)
-    schedule = [ContinuationStage(1e-3, friction_smoothing=1e-3, max_iterations=3),
+    schedule = [ContinuationStage(1e-3, dynamics=dyn.smoothed(1e-3), max_iterations=3),
                 ContinuationStage(1e-7, max_iterations=2)]
     exact_before = dyn.solve_count
     res = ilqr(dyn, cost, dyn.x0, u0, schedule=schedule)
@@ -670,8 +669,7 @@ def test_box_rotation_smoke(contact_model):
     assert res.info["stages"][0]["cost"] < res.info["stages"][0]["initial_cost"]
     assert res.states[-1, 0] > 0.01  # the box turned (toward the goal)
     # the result is a replay through the exact model
-    np.testing.assert_allclose(res.states, rollout(dyn, dyn.x0, res.controls), atol=1e-12)
-    assert res.contact_forces.shape == (T, N, 2)
+    np.testing.assert_allclose(res.states, rollout(dyn, dyn.x0, res.controls).xs, atol=1e-12)
     assert np.abs(res.controls).max() <= 50.0
     # solves of the exact model are part of the total; the smoothed copy's add to it
     assert 0 < exact_solves < res.lower_level_solves
@@ -688,10 +686,10 @@ def test_early_rejection_keeps_the_same_solution():
     class Pendulum:
         nx, nu, h = 2, 1, 0.1
 
-        def step(self, x, u):
+        def step(self, x, u, t=None):
             return np.array([x[0] + self.h * x[1], x[1] + self.h * (-9.81 * np.sin(x[0]) + u[0])])
 
-        def jacobians(self, x, u, kappa=None):
+        def jacobians(self, x, u, t=None, kappa=None):
             A = np.array([[1.0, self.h], [-self.h * 9.81 * np.cos(x[0]), 1.0]])
             return A, np.array([[0.0], [self.h]])
 
@@ -711,3 +709,132 @@ def test_early_rejection_keeps_the_same_solution():
     np.testing.assert_array_equal(fast.controls, full.controls)
     assert fast.cost_history == full.cost_history
     assert fast.info["step_calls"] < full.info["step_calls"]
+
+
+# --------------------------------------------------------------------------------------
+# The interface: one rollout function, the time index, stage models
+# --------------------------------------------------------------------------------------
+
+
+class TimeVarying:
+    """x+ = A x + (1 + 0.5 t) B u: the step depends on t, and every call is recorded."""
+
+    def __init__(self, A, B, name="tv", events=None):
+        self.A, self.B = np.asarray(A, float), np.asarray(B, float)
+        self.nx, self.nu = self.B.shape
+        self.name = name
+        self.events = [] if events is None else events
+
+    def B_t(self, t):
+        return (1.0 + 0.5 * t) * self.B
+
+    def step(self, x, u, t=None):
+        self.events.append((self.name, "step", t, np.array(x), np.array(u)))
+        return self.A @ x + self.B_t(t) @ u
+
+    def jacobians(self, x, u, t=None, kappa=None):
+        self.events.append((self.name, "jacobians", t, np.array(x), np.array(u)))
+        return self.A.copy(), self.B_t(t)
+
+
+def time_varying_riccati(A, Bt, Q, R, Q_T, x0, T):
+    P, gains = Q_T, []
+    for t in reversed(range(T)):
+        B = Bt(t)
+        K = np.linalg.solve(R + B.T @ P @ B, B.T @ P @ A)
+        gains.append(K)
+        P = Q + A.T @ P @ A - A.T @ P @ B @ K
+    gains.reverse()
+    xs, us = [np.asarray(x0, float)], []
+    for t in range(T):
+        us.append(-gains[t] @ xs[-1])
+        xs.append(A @ xs[-1] + Bt(t) @ us[-1])
+    return np.array(xs), np.array(us)
+
+
+def test_the_time_index_reaches_every_step_and_jacobian():
+    A, B, Q, R, Q_T, x0, u_init = lti_problem(seed=3, T=12)
+    T = u_init.shape[0]
+    dyn = TimeVarying(A, B)
+    res = ilqr(dyn, QuadraticCost(Q, R, Q_T, np.zeros(4)), x0, u_init,
+               options=dict(gradient_tolerance=1e-12, **UNBOUNDED))
+    steps = [e for e in dyn.events if e[1] == "step"]
+    jacs = [e for e in dyn.events if e[1] == "jacobians"]
+    # every rollout (initial, trials, replay) runs t = 0..T-1 in order; a trial may stop
+    # early only for a partial cost above its bound, and then restarts at t = 0
+    ts = [e[2] for e in steps]
+    assert all(isinstance(t, int) for t in ts)
+    for prev, t in zip(ts, ts[1:]):
+        assert t == prev + 1 or t == 0
+    assert ts[:T] == list(range(T)) and ts[-T:] == list(range(T))
+    # each step's t is the index of its state: the state passed at t=0 is x0
+    assert all(np.array_equal(e[3], x0) for e in steps if e[2] == 0)
+    # linearizations go from T-1 down to 0, at the states of an accepted trajectory
+    assert [e[2] for e in jacs] == list(range(T - 1, -1, -1)) * (len(jacs) // T)
+    # the optimum is the time-varying LQR solution, which a wrong t would miss
+    xs_star, us_star = time_varying_riccati(A, dyn.B_t, 2 * Q, 2 * R, 2 * Q_T, x0, T)
+    np.testing.assert_allclose(res.controls, us_star, atol=1e-7)
+    np.testing.assert_allclose(res.states, xs_star, atol=1e-7)
+
+
+def test_the_rollouts_agree_open_loop_closed_loop_and_replay():
+    dyn = Pendulum()
+    cost = pendulum_cost()
+    T = 40
+    rng = np.random.default_rng(4)
+    x0 = np.array([0.1, 0.0])
+    us = rng.uniform(-2, 2, (T, 1))
+    lower, upper = -np.full(1, 3.0), np.full(1, 3.0)
+    nominal = rollout(dyn, x0, us, cost=cost)
+    assert nominal.completed
+    assert nominal.cost == pytest.approx(
+        sum(cost.stage(nominal.xs[t], us[t], t) for t in range(T)) + cost.terminal(nominal.xs[T]),
+        rel=1e-14)
+    # alpha = 0 around the nominal trajectory is the open-loop rollout, bit for bit
+    k = rng.standard_normal((T, 1))
+    K = rng.standard_normal((T, 1, 2))
+    same = rollout(dyn, x0, us, cost=cost, feedback=Feedback(nominal.xs, k, K, 0.0),
+                   lower=lower, upper=upper)
+    np.testing.assert_array_equal(same.xs, nominal.xs)
+    np.testing.assert_array_equal(same.us, us)
+    assert same.cost == nominal.cost
+    # a closed-loop trial is the open-loop rollout of the controls it applied
+    trial = rollout(dyn, x0, us, cost=cost, feedback=Feedback(nominal.xs, k, 0.1 * K, 0.5),
+                    lower=lower, upper=upper)
+    assert not np.array_equal(trial.us, us) and np.abs(trial.us).max() <= 3.0
+    again = rollout(dyn, x0, trial.us, cost=cost)
+    np.testing.assert_array_equal(again.xs, trial.xs)
+    assert again.cost == trial.cost
+    # the result is the replay of its controls: the last accepted trial, through the same
+    # (only) model, with the same cost
+    res = ilqr(Pendulum(), cost, x0, us, options=dict(control_lower=-3.0, control_upper=3.0))
+    replay = rollout(Pendulum(), x0, res.controls, cost=cost)
+    np.testing.assert_array_equal(res.states, replay.xs)
+    assert res.cost == replay.cost == res.cost_history[-1]
+    # early rejection: a bound below the first stage cost stops at t = 0 with cost inf
+    stopped = rollout(dyn, x0, us, cost=cost, reject_above=0.5 * cost.stage(x0, us[0], 0))
+    assert stopped.xs is None and stopped.cost == np.inf and stopped.failure is None
+
+
+def test_a_stage_model_is_used_for_its_stages_only():
+    A, B, Q, R, Q_T, x0, u_init = lti_problem(seed=5, T=8)
+    T = u_init.shape[0]
+    events: list = []
+    problem = TimeVarying(A, B, "problem", events)
+    other = TimeVarying(A, 0.9 * B, "other", events)
+    schedule = [ContinuationStage(1e-2, dynamics=other, max_iterations=2, label="other"),
+                ContinuationStage(0.0, max_iterations=2),
+                ContinuationStage(1e-3, dynamics=other, max_iterations=2)]
+    res = ilqr(problem, QuadraticCost(Q, R, Q_T, np.zeros(4)), x0, u_init, schedule=schedule,
+               options=UNBOUNDED)
+    names = [e[0] for e in events]
+    # three contiguous blocks (other, problem, other) and the replay through the problem
+    blocks = [n for i, n in enumerate(names) if i == 0 or names[i - 1] != n]
+    assert blocks == ["other", "problem", "other", "problem"]
+    assert names[-T:] == ["problem"] * T and all(e[1] == "step" for e in events[-T:])
+    assert [s.label for s in res.stages] == ["other", None, None]
+    assert [s["own_dynamics"] for s in res.info["stages"]] == [True, False, True]
+    # the result is the problem's replay although the last stage optimized `other`
+    np.testing.assert_array_equal(res.states, rollout(TimeVarying(A, B), x0, res.controls).xs)
+    assert res.info["final_stage_cost"] != res.cost
+

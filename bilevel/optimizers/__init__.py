@@ -1,7 +1,8 @@
 """Upper-level optimizers: a registry (built-in ``ilqr`` + entry-point group
 ``bilevel.optimizers``) and the shared interfaces in :mod:`bilevel.optimizers.base`.
 
-A registered optimizer is a callable with the signature of :func:`~bilevel.optimizers.ilqr.ilqr`::
+A registered optimizer is a callable with the signature of :func:`~bilevel.optimizers.ilqr.ilqr`
+(a stage of ``schedule`` may carry its own forward model)::
 
     optimizer(dynamics, cost, x0, u_init, *, schedule=None, options=None, progress=None)
         -> OptimizerResult
@@ -16,7 +17,6 @@ from bilevel.optimizers.base import (
     Cost,
     Dynamics,
     OptimizerResult,
-    SmoothableDynamics,
     StageDerivatives,
     StageReport,
 )
@@ -44,7 +44,6 @@ __all__ = [
     "ILQROptions",
     "Optimizer",
     "OptimizerResult",
-    "SmoothableDynamics",
     "StageDerivatives",
     "StageReport",
     "get_optimizer",

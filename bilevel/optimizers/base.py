@@ -16,28 +16,25 @@ import numpy as np
 
 @runtime_checkable
 class Dynamics(Protocol):
-    """Discrete dynamics ``x_{t+1} = f(x_t, u_t)`` with Jacobians.
+    """Discrete dynamics ``x_{t+1} = f(x_t, u_t, t)`` with Jacobians (docs/architecture.md).
 
-    ``step`` raises :class:`bilevel.errors.SolverError` when the lower level fails; the
-    optimizer treats that (and any non-finite output) as a rejected line-search trial.
+    The optimizer always passes the time index ``t`` (0..T-1), positionally. ``step``
+    raises :class:`bilevel.errors.SolverError` when the lower level fails; the optimizer
+    treats that (and any non-finite output) as a rejected line-search trial. An optional
+    integer ``solve_count`` (lower-level solves so far) is what the optimizer reports as
+    ``lower_level_solves``; without it every ``step`` call counts as one.
     """
 
     nx: int
     nu: int
 
-    def step(self, x: np.ndarray, u: np.ndarray) -> np.ndarray: ...
+    def step(self, x: np.ndarray, u: np.ndarray, t: int | None) -> np.ndarray: ...
 
     def jacobians(
-        self, x: np.ndarray, u: np.ndarray, kappa: float | None = None
+        self, x: np.ndarray, u: np.ndarray, t: int | None, kappa: float | None = None
     ) -> tuple[np.ndarray, np.ndarray]:
         """``(A, B)`` with ``A = df/dx`` (nx, nx) and ``B = df/du`` (nx, nu)."""
         ...
-
-
-class SmoothableDynamics(Dynamics, Protocol):
-    """Dynamics that can return a copy whose forward model is smoothed (continuation)."""
-
-    def smoothed(self, friction_smoothing: float) -> Dynamics: ...
 
 
 @dataclass(frozen=True)
@@ -68,26 +65,33 @@ class Cost(Protocol):
 
 @dataclass(frozen=True)
 class ContinuationStage:
-    """One stage of the smoothing continuation.
+    """One stage of a continuation schedule.
 
-    ``kappa`` is the complementarity at which Jacobians are taken (0 = exact);
-    ``friction_smoothing`` > 0 asks the dynamics for a smoothed forward model
-    (``Dynamics.smoothed``); 0 uses the exact forward model.
+    ``kappa`` is the complementarity at which Jacobians are taken (0 = exact).
+    ``dynamics`` is the stage's forward model (e.g. a smoothed copy of the problem's
+    dynamics, built by the caller); ``None`` means the problem's own dynamics. Its
+    Jacobians are those of the same forward model. ``max_iterations`` overrides the
+    optimizer's limit for this stage; ``label`` (free text, e.g. ``"eps=1e-3"``) is copied
+    into the stage's report.
     """
 
     kappa: float
-    friction_smoothing: float = 0.0
+    dynamics: Dynamics | None = None
     max_iterations: int | None = None
+    label: str | None = None
 
 
 @dataclass
 class StageReport:
+    """How one continuation stage ended. ``kappa`` is the value finally used (after
+    ``retries`` stall restarts, each multiplying it by ``stall_kappa_factor``)."""
+
     kappa: float
-    friction_smoothing: float
     iterations: int
     cost: float
     stop_reason: str
     retries: int = 0
+    label: str | None = None
 
 
 @dataclass
@@ -95,7 +99,7 @@ class OptimizerResult:
     """What an upper-level solve returns.
 
     Every number here comes from replaying ``controls`` through the exact model (the
-    dynamics passed in, not a smoothed copy).
+    dynamics passed in, not a stage's own forward model).
     """
 
     states: np.ndarray  # (T+1, nx)
@@ -108,5 +112,4 @@ class OptimizerResult:
     wall_time_s: float
     stop_reason: str
     converged: bool
-    contact_forces: np.ndarray | None = None  # (T, n_points, 2) normal, tangential [N]
     info: dict[str, Any] = field(default_factory=dict)

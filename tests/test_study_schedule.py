@@ -1,0 +1,55 @@
+"""The study's side of the optimizer interface: stage models and the force replay."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from bilevel.config import resolve
+from bilevel.dynamics import make_dynamics
+from bilevel.errors import ConfigError
+from bilevel.optimizers.ilqr import rollout
+from bilevel.study import _contact_forces, _schedule, initial_controls
+
+
+def test_schedule_builds_one_smoothed_model_per_distinct_eps():
+    cfg = resolve({"contact_model": {"name": "fdlc"},
+                   "optimizer": {"kappa_schedule": [1e-3, 1e-4, 1e-5, 1e-7],
+                                 "friction_smoothing_schedule": [1e-3, 1e-3, 1e-4, 0.0]}})
+    dyn = make_dynamics(cfg)
+    stages = _schedule(cfg, dyn)
+    assert [s.kappa for s in stages] == [1e-3, 1e-4, 1e-5, 1e-7]
+    assert stages[0].dynamics is stages[1].dynamics  # shared: its rollout is reused
+    assert stages[2].dynamics is not stages[0].dynamics
+    assert stages[3].dynamics is None  # the exact stage runs on the problem's dynamics
+    assert [s.dynamics.friction_smoothing for s in stages[:3]] == [1e-3, 1e-3, 1e-4]
+    assert stages[0].label == "friction_smoothing=0.001"
+
+
+def test_force_replay_reuses_the_replayed_solves():
+    dyn = make_dynamics({"contact_model": {"name": "fdlc"}})
+    T = 26
+    us = initial_controls(dyn, T, 8.0)
+    us[:, 1::2] = 1.0
+    xs = rollout(dyn, dyn.x0, us).xs
+    before = dyn.solve_count
+    forces = _contact_forces(dyn, xs, us)
+    assert dyn.solve_count == before  # every (x_t, u_t) was just solved by the replay
+    assert forces.shape == (T, dyn.n_points, 2)
+    fresh = make_dynamics({"contact_model": {"name": "fdlc"}})
+    np.testing.assert_array_equal(forces, [fresh.contact_forces(x, u) for x, u in zip(xs, us)])
+    assert fresh.solve_count == T
+    assert np.all(forces[:, :, 0] > 0)  # the pad pushes the box
+
+
+@pytest.mark.parametrize("key, value, words", [
+    ("line_search_armijo", 2.0, "less than 1"),
+    ("max_iterations", 0, "greater than or equal to 1"),
+    ("regularization_init", 1e12, "regularization_max"),
+    ("max_iter", 3, "known: max_iterations"),
+])
+def test_config_validates_optimizer_options_through_ilqr_options(key, value, words):
+    with pytest.raises(ConfigError) as info:
+        resolve({"optimizer": {key: value}})
+    assert info.value.field == f"optimizer.{key}"
+    assert words in str(info.value)
