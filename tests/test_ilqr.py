@@ -120,13 +120,14 @@ def test_lti_reaches_riccati_solution_in_two_iterations(bounds, zero_start):
     xs_star, us_star, J_star = riccati_lqr(A, B, Q, R, Q_T, x0, T)
     assert np.abs(us_star).max() < 10  # the default box (+-50) is not active at the optimum
     cost = QuadraticCost(Q, R, Q_T, np.zeros(A.shape[0]))
-    # gradient_tolerance tightened so that the stop comes from the cost test after the
-    # second (regularization-corrected) Newton step, not before it.
-    opts = ILQROptions(gradient_tolerance=1e-12, **bounds)
+    # the stop comes after the second (regularization-corrected) Newton step, not before
+    # it: the gradient test is tightened and the expected-decrease test (which stops after
+    # the first step, at the cost tolerance) is off
+    opts = ILQROptions(gradient_tolerance=1e-12, expected_decrease_stop=False, **bounds)
     res = ilqr(LTI(A, B), cost, x0, u_init, options=opts)
     assert isinstance(res, OptimizerResult)
-    assert res.iterations <= 2
-    assert res.converged and res.stop_reason == "cost_tolerance"
+    assert sum(e["accepted"] for e in res.info["log"]) <= 2
+    assert res.converged
     np.testing.assert_allclose(res.controls, us_star, rtol=0, atol=1e-8)
     np.testing.assert_allclose(res.states, xs_star, rtol=0, atol=1e-8)
     # paper convention x'Qx (no 1/2): the Riccati value x0' P0 x0 is the optimal cost
@@ -154,7 +155,8 @@ def test_stages_on_the_same_model_reuse_the_rollout():
     dyn = LTI(A, B)
     schedule = [ContinuationStage(1e-2, max_iterations=1), ContinuationStage(0.0)]
     res = ilqr(dyn, QuadraticCost(Q, R, Q_T, np.zeros(4)), x0, u_init, schedule=schedule,
-               options=dict(gradient_tolerance=1e-12, **UNBOUNDED))
+               options=dict(gradient_tolerance=1e-12, expected_decrease_stop=False,
+                            **UNBOUNDED))
     trials = sum(e.get("trials", 0) for e in res.info["log"])
     assert len(dyn.step_us) == T * (1 + trials + 1)  # one initial rollout for both stages
     accepted = sum(e["accepted"] for e in res.info["log"])
@@ -611,8 +613,13 @@ def test_option_defaults_and_alphas():
     assert (o.max_iterations, o.cost_tolerance, o.gradient_tolerance) == (100, 1e-6, 1e-6)
     assert (o.regularization_init, o.regularization_min, o.regularization_max) == (
         1e-6, 1e-9, 1e10)
-    assert (o.line_search_steps, o.stall_retries, o.stall_kappa_factor) == (10, 2, 10.0)
-    a = o.alphas()
+    assert (o.line_search_steps, o.stall_retries, o.stall_kappa_factor) == (4, 2, 10.0)
+    assert (o.line_search, o.line_search_first_step, o.line_search_growth) == (
+        "interpolating", "previous", 2.0)
+    assert (o.regularization_decrease_step, o.regularization_decrease_ratio) == (0.5, 0.5)
+    assert (o.expected_decrease_stop, o.intermediate_cost_tolerance, o.stagnation_window) == (
+        True, 1e-4, 5)
+    a = ILQROptions(line_search_steps=10).alphas()
     assert a[0] == 1.0 and a[-1] == pytest.approx(1e-3) and a.size == 10
     assert np.all(np.diff(a) < 0)
     lo, hi = ILQROptions(control_lower=[-1, -2], control_upper=3).control_bounds(2)
@@ -703,7 +710,9 @@ def test_early_rejection_keeps_the_same_solution():
                 raise AttributeError(name)
             return getattr(cost, name)
 
-    kwargs = dict(options={"control_lower": -5.0, "control_upper": 5.0, "max_iterations": 60})
+    # the fixed grid: the next step length does not depend on the rejected trial's cost
+    kwargs = dict(options={"control_lower": -5.0, "control_upper": 5.0, "max_iterations": 60,
+                           "line_search": "backtracking", "line_search_steps": 10})
     fast = ilqr(Pendulum(), cost, np.zeros(2), np.zeros((30, 1)), **kwargs)
     full = ilqr(Pendulum(), Opaque(), np.zeros(2), np.zeros((30, 1)), **kwargs)
     np.testing.assert_array_equal(fast.controls, full.controls)
@@ -757,7 +766,8 @@ def test_the_time_index_reaches_every_step_and_jacobian():
     T = u_init.shape[0]
     dyn = TimeVarying(A, B)
     res = ilqr(dyn, QuadraticCost(Q, R, Q_T, np.zeros(4)), x0, u_init,
-               options=dict(gradient_tolerance=1e-12, **UNBOUNDED))
+               options=dict(gradient_tolerance=1e-12, expected_decrease_stop=False,
+                            **UNBOUNDED))
     steps = [e for e in dyn.events if e[1] == "step"]
     jacs = [e for e in dyn.events if e[1] == "jacobians"]
     # every rollout (initial, trials, replay) runs t = 0..T-1 in order; a trial may stop
@@ -838,3 +848,113 @@ def test_a_stage_model_is_used_for_its_stages_only():
     np.testing.assert_array_equal(res.states, rollout(TimeVarying(A, B), x0, res.controls).xs)
     assert res.info["final_stage_cost"] != res.cost
 
+
+
+def test_linear_quadratic_converges_in_one_full_newton_step():
+    A, B, Q, R, Q_T, x0, u_init = lti_problem(seed=6)
+    T = u_init.shape[0]
+    dyn = LTI(A, B)
+    res = ilqr(dyn, QuadraticCost(Q, R, Q_T, np.zeros(4)), x0, u_init, options=UNBOUNDED)
+    accepted = [e for e in res.info["log"] if e["accepted"]]
+    assert len(accepted) == 1
+    assert accepted[0]["alpha"] == 1.0 and accepted[0]["trials"] == 1
+    assert res.info["rejected_trials"] == 0
+    # the exact model predicts the decrease of a linear-quadratic step
+    assert accepted[0]["actual_decrease"] == pytest.approx(accepted[0]["expected_decrease"],
+                                                           rel=1e-9)
+    # then the model promises less than the cost tolerance: stop without another rollout
+    assert res.converged and res.stop_reason == "expected_decrease"
+    assert len(dyn.step_us) == 3 * T  # initial rollout, the one trial, the replay
+    _, us_star, J_star = riccati_lqr(A, B, 2 * Q, 2 * R, 2 * Q_T, x0, T)
+    assert res.cost == pytest.approx(0.5 * J_star, rel=1e-6)
+    np.testing.assert_allclose(res.controls, us_star, atol=1e-4)
+
+
+class Cubic:
+    """x+ = x + u + b u^3 (one state, one control): the Gauss-Newton step from u = 0 is
+    far too long, by a factor 5 for b = 100 and a unit goal."""
+
+    nx = nu = 1
+
+    def __init__(self, b):
+        self.b = b
+
+    def step(self, x, u, t=None):
+        return x + u + self.b * u**3
+
+    def jacobians(self, x, u, t=None, kappa=None):
+        return np.eye(1), np.array([[1.0 + 3.0 * self.b * u[0] ** 2]])
+
+
+@pytest.mark.parametrize("b", [100.0, 1e3, 1e4])
+def test_interpolating_line_search_needs_fewer_trials_than_the_grid(b):
+    # J(u) = 1e3 (u + b u^3 - 1)^2 + a small control cost. From u = 0 the Gauss-Newton
+    # model's minimizer is alpha = 1; the true one is the root of alpha + b alpha^3 = 1
+    # (0.2 for b = 100): the full step overshoots by a factor 5 to 20.
+    cost = QuadraticCost([[0.0]], [[1e-6]], [[1e3]], [1.0])
+    common = dict(control_lower=-10.0, control_upper=10.0, line_search_steps=10,
+                  cost_tolerance=1e-10, max_iterations=50)
+    grid = ilqr(Cubic(b), cost, np.zeros(1), np.zeros((1, 1)),
+                options=dict(line_search="backtracking", **common))
+    interp = ilqr(Cubic(b), cost, np.zeros(1), np.zeros((1, 1)),
+                  options=dict(line_search="interpolating", **common))
+    first_grid, first_interp = grid.info["log"][0], interp.info["log"][0]
+    assert first_interp["trials"] < first_grid["trials"]
+    if b == 100.0:
+        # the grid rejects 1 and 0.46 (J = 1e7 and 9e4 against J(0) = 1e3) and accepts 0.22;
+        # the parabola through J(0), J'(0) and J(1) has its minimum near 1e-4, clamped to
+        # 0.1 alpha: J(0.1) = 640, accepted
+        assert (first_grid["trials"], first_grid["alpha"]) == (3, pytest.approx(0.2154,
+                                                                                abs=1e-4))
+        assert (first_interp["trials"], first_interp["alpha"]) == (2, pytest.approx(0.1))
+    # both reach the same optimum (the root of u + b u^3 = 1, moved < 1e-6 by R)
+    root = np.roots([b, 0.0, 1.0, -1.0])
+    u_star = float(root[np.argmin(np.abs(root.imag))].real)
+    for res in (grid, interp):
+        assert res.converged
+        assert res.controls[0, 0] == pytest.approx(u_star, abs=1e-5)
+
+
+def test_stagnation_is_the_average_decrease_over_a_window():
+    from bilevel.optimizers.ilqr.continuation import CountedModel
+    from bilevel.optimizers.ilqr.solver import RunLog, StageSolver
+
+    A, B, Q, R, Q_T, x0, u_init = lti_problem(seed=7, T=5)
+    opts = ILQROptions(stagnation_window=3, cost_tolerance=1e-3, **UNBOUNDED)
+    lower, upper = opts.control_bounds(2)
+
+    def solver():
+        return StageSolver(CountedModel(LTI(A, B)), QuadraticCost(Q, R, Q_T, np.zeros(4)), x0,
+                           u_init, 0.0, opts, lower, upper, RunLog(0.0, None), 0, 0)
+
+    s = solver()
+    J0 = s.J
+    # accepted, rejected, rejected: a decrease of 0.5% over 3 iterations, above 3 * 1e-3
+    for _ in range(3):
+        s.J = 0.995 * J0
+        assert not s.stagnated()
+    s.J = 0.995 * J0 * (1 - 4e-4)  # the last 3 iterations: 4e-4 < 3e-3 relative
+    assert s.stagnated()
+    # an attempt that never moved does not stagnate (it ends on regularization_max)
+    s = solver()
+    assert not any(s.stagnated() for _ in range(10))
+
+
+def test_a_run_that_never_moves_is_not_converged():
+    cost = QuadraticCost([[1.0]], [[1e-3]], [[10.0]], [1.0])
+    res = ilqr(WrongSignBelow(threshold=5e-3), cost, np.zeros(1), np.zeros((5, 1)),
+               schedule=[ContinuationStage(kappa=1e-3)], options=dict(stall_retries=0))
+    assert res.stop_reason == "regularization_max" and not res.converged
+    assert not any(e["accepted"] for e in res.info["log"])
+
+
+def test_interpolated_step_is_the_parabola_minimizer_within_its_safeguards():
+    from bilevel.optimizers.ilqr.line_search import interpolated_step
+
+    # phi(a) = 1 - 2 a + 4 a^2: minimum at 0.25; a trial at 1 costs 3, at 0.8 costs 1.96
+    assert interpolated_step(1.0, 1.0, -2.0, 3.0) == pytest.approx(0.25)
+    assert interpolated_step(0.8, 1.0, -2.0, 1.96) == pytest.approx(0.25)
+    assert interpolated_step(1.0, 1.0, -2.0, 1e6) == pytest.approx(0.1)  # at most / 10
+    assert interpolated_step(1.0, 1.0, -2.0, 0.9) == pytest.approx(0.5)  # at least / 2
+    assert interpolated_step(1.0, 1.0, -2.0, None) == pytest.approx(0.1)  # failed rollout
+    assert interpolated_step(1.0, 1.0, 0.0, 3.0) == pytest.approx(0.5)  # no descent slope

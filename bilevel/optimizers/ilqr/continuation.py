@@ -208,7 +208,8 @@ def run_schedule(
                     break
                 retries += 1
                 kappa *= stall_kappa_factor
-                xs_start = outcome.xs  # nothing was accepted: still the rollout of ``us``
+                # nothing was accepted: the attempt's start, i.e. its warm-start trajectory
+                us, xs_start = outcome.us, outcome.xs
         finally:
             solves.close(model, window)
         prev_model = model

@@ -27,6 +27,13 @@ accepted and the rollout stops there (cost ``inf``, no failure).
 Acceptance (Armijo on the model's expected decrease ``Delta(alpha)``): a trial is accepted
 when the actual decrease ``J - J_new`` is positive and, if ``Delta(alpha) > 0``, at least
 ``armijo * Delta(alpha)``.
+
+Next step after a rejection (:func:`interpolated_step`, Nocedal & Wright, Sec. 3.5): the
+minimizer of the parabola ``phi(a) = J + J'(0) a + c a^2`` through the rejected trial's
+cost ``phi(alpha)``, where ``J'(0) = dV[0] = sum_t k_t' Q_u`` is the model's slope, kept in
+``[0.1, 0.5] alpha``. An early-rejected trial gives only a lower bound of its cost (its
+partial cost), so the step computed from it is an upper bound of the parabola's; a failed
+rollout gives ``0.1 alpha``.
 """
 
 from __future__ import annotations
@@ -39,7 +46,15 @@ import numpy as np
 from bilevel.errors import BilevelError, InvalidInputError
 from bilevel.optimizers.base import Cost
 
-__all__ = ["Feedback", "Trial", "accepts", "rejection_bound", "rollout", "trajectory_cost"]
+__all__ = [
+    "Feedback",
+    "Trial",
+    "accepts",
+    "interpolated_step",
+    "rejection_bound",
+    "rollout",
+    "trajectory_cost",
+]
 
 
 @dataclass(frozen=True)
@@ -70,6 +85,8 @@ class Trial:
     failure: str | None = None
     failed_at: int | None = None
     status: str | None = None
+    #: for a trial rejected early, the partial cost at the stop (a lower bound of its cost)
+    partial_cost: float | None = None
 
     @property
     def completed(self) -> bool:
@@ -139,7 +156,7 @@ def rollout(
         if cost is not None:
             J += cost.stage(x, u, t)
             if J > reject_above:
-                return Trial(alpha, None, None, math.inf, None, t)
+                return Trial(alpha, None, None, math.inf, None, t, partial_cost=float(J))
         try:
             x = _checked_step(dynamics, x, u, t)
         except InvalidInputError as exc:
@@ -174,6 +191,17 @@ def rejection_bound(J: float, expected: float, armijo: float, nonnegative: bool)
         return math.inf
     bound = J - armijo * expected if expected > 0 else J
     return bound + 1e-9 * max(1.0, abs(J))
+
+
+def interpolated_step(alpha: float, J: float, slope: float, J_trial: float | None) -> float:
+    """The step after a rejected trial of length ``alpha`` and cost ``J_trial`` (None: the
+    rollout failed), from ``J = J(0)`` and the slope ``J'(0)`` (module docstring)."""
+    if J_trial is None or not math.isfinite(J_trial):
+        return 0.1 * alpha
+    curvature = (J_trial - J - slope * alpha) / (alpha * alpha)
+    if slope < 0 and curvature > 0:
+        return alpha * min(max(-slope / (2.0 * curvature * alpha), 0.1), 0.5)
+    return 0.5 * alpha
 
 
 def accepts(J: float, J_new: float, expected: float, armijo: float) -> bool:

@@ -12,7 +12,7 @@ from __future__ import annotations
 
 import math
 from collections.abc import Mapping, Sequence
-from typing import Annotated, Any
+from typing import Annotated, Any, Literal
 
 import numpy as np
 from pydantic import (
@@ -90,13 +90,44 @@ class ILQROptions(BaseModel):
         gives up (1e10), and start (1e-6, inside ``[min, max]``).
     regularization_factor : float, default 10.0
         Tassa's ``delta_0`` of the quadratic schedule (Tassa's own value is 1.6).
-    line_search_steps : int, default 10
-        Number of step lengths, ``geomspace(1, line_search_min_step, line_search_steps)``
-        (1, 0.46, 0.22, 0.1, ..., 1e-3 by default, Tassa's).
+    line_search : {"interpolating", "backtracking"}, default "interpolating"
+        ``backtracking``: the fixed grid ``geomspace(1, line_search_min_step,
+        line_search_steps)`` (Tassa's). ``interpolating``: after a rejected trial the next
+        step is the minimizer of the parabola through ``J(0)``, ``J'(0)`` and the trial's
+        cost, kept in ``[0.1, 0.5]`` times the rejected step (Nocedal & Wright, Sec. 3.5).
+    line_search_steps : int, default 4
+        The most trials per line search (the grid's size for ``backtracking``).
     line_search_min_step : float, default 1e-3
         Smallest step length tried.
+    line_search_first_step : {"previous", "one"}, default "previous"
+        Where an ``interpolating`` search starts: ``one`` at 1; ``previous`` at
+        ``min(1, line_search_growth * alpha)`` with ``alpha`` the step accepted in the
+        previous iteration of the stage (1 at a stage's start and after a rejected
+        iteration): on the contact task the step the model allows persists over iterations.
+    line_search_growth : float, default 2.0
+        See ``line_search_first_step``.
     line_search_armijo : float, default 1e-4
         Accept when ``J - J_new >= line_search_armijo * expected`` (and ``J_new < J``).
+    regularization_decrease_step, regularization_decrease_ratio : float, default 0.5, 0.5
+        After an accepted step, ``mu`` is decreased only if the step length was at least the
+        first and the ratio of actual to expected decrease at least the second; otherwise it
+        is kept (0 and 0: always decreased, Tassa's schedule). A short or poorly predicted
+        step means the model is trusted too far: decreasing ``mu`` then made the next
+        iteration's line search fail (the accept / reject cycles of the old default).
+    expected_decrease_stop : bool, default True
+        Stop (``"expected_decrease"``, converged) when the model's decrease for the full
+        step is below ``cost_tolerance * |J|`` while ``mu`` is small enough for the gradient
+        test: the last trial that would have been rejected or accepted for nothing is not
+        rolled out.
+    intermediate_cost_tolerance : float or None, default 1e-4
+        ``cost_tolerance`` of every continuation stage but the last (None: the same as the
+        last). An intermediate stage only prepares the next one's warm start.
+    stagnation_window : int, default 5
+        Stop (``"stagnation"``, converged) when the cost fell by less than
+        ``w * cost_tolerance`` (relative) over the last ``w`` iterations, rejected ones
+        included, once the stage has accepted a step (0: off). It is the cost test over a
+        window instead of one step: on the non-smooth exact stage, rejected iterations
+        between small accepted steps otherwise run on to ``regularization_max``.
     control_lower, control_upper : float or sequence of float, default -50 / +50
         Box on every ``u_t`` (broadcast to ``nu``; +-inf allowed), enforced in the backward
         pass and clipped in every rollout.
@@ -104,6 +135,17 @@ class ILQROptions(BaseModel):
         Restarts of a continuation stage that accepts no step in its first iteration.
     stall_kappa_factor : float, default 10.0
         Factor applied to ``kappa`` at each such restart.
+
+    Notes
+    -----
+    Why these defaults (measured on the default study, 8 runs, ``bilevel run``): the old
+    defaults (``backtracking``, 10 steps, ``one``, decrease steps and ratio 0, no
+    expected-decrease stop, intermediate tolerance = ``cost_tolerance``, no stagnation
+    window; they reproduce the old results exactly) took 177,501 lower-level solves, 26,710
+    for fdlc 20 degrees, and 38% of the iterations accepted no step, each of those costing
+    10 rollouts. The defaults here take 42,957 (fdlc 20 degrees: 3,588); every run reaches
+    its goal within 0.001 degrees and converges. The effort and travel of the plans move,
+    as iLQR lands in other local optima (the README's study table).
     """
 
     model_config = ConfigDict(frozen=True, extra="forbid")
@@ -116,13 +158,21 @@ class ILQROptions(BaseModel):
     regularization_max: Real = _finite(default=1e10)
     regularization_init: Real = _finite(default=1e-6)
     regularization_factor: Real = _finite(default=10.0, gt=1)
-    line_search_steps: Integer = Field(10, ge=1)
+    line_search_steps: Integer = Field(4, ge=1)
     line_search_min_step: Real = _finite(default=1e-3, gt=0, le=1)
     line_search_armijo: Real = _finite(default=1e-4, ge=0, lt=1)
     control_lower: Bound = -50.0
     control_upper: Bound = 50.0
     stall_retries: Integer = Field(2, ge=0)
     stall_kappa_factor: Real = _finite(default=10.0, gt=1)
+    line_search: Literal["interpolating", "backtracking"] = "interpolating"
+    line_search_first_step: Literal["previous", "one"] = "previous"
+    line_search_growth: Real = _finite(default=2.0, ge=1)
+    regularization_decrease_step: Real = _finite(default=0.5, ge=0, le=1)
+    regularization_decrease_ratio: Real = _finite(default=0.5, ge=0, lt=1)
+    expected_decrease_stop: bool = True
+    intermediate_cost_tolerance: Real | None = _finite(default=1e-4, gt=0)
+    stagnation_window: Integer = Field(5, ge=0)
 
     def __init__(self, **data: Any) -> None:
         try:

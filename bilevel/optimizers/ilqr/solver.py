@@ -17,28 +17,43 @@ of :class:`StageSolver` (crocoddyl's ``SolverDDP`` layout):
 2. :meth:`~StageSolver.backward_pass`: the LQR recursion of
    :mod:`~bilevel.optimizers.ilqr.lqr` at the current Levenberg-Marquardt ``mu``; a pass
    that fails (``Q_uu + mu I`` not positive definite) raises ``mu`` and is repeated.
-3. :meth:`~StageSolver.line_search` over ``alpha`` in
-   ``geomspace(1, line_search_min_step, line_search_steps)``, each trial a closed-loop
+3. :meth:`~StageSolver.line_search`: trials of step length ``alpha``, each a closed-loop
    rollout (:func:`~bilevel.optimizers.ilqr.line_search.rollout`) tried by
    :meth:`~StageSolver.try_step`: accepted on the Armijo test, and only if the derivatives
-   of the new trajectory can be computed (else the search goes on).
+   of the new trajectory can be computed (else the search goes on). The first ``alpha``
+   is 1, or twice the step accepted in the previous iteration
+   (``line_search_first_step = "previous"``); after a rejection the next one is the
+   minimizer of the parabola through ``J(0)``, ``J'(0) = dV[0]`` and the rejected trial's
+   cost, kept in ``[0.1, 0.5] alpha`` (``line_search = "interpolating"``), or the next
+   value of ``geomspace(1, line_search_min_step, line_search_steps)``
+   (``"backtracking"``); at most ``line_search_steps`` trials.
 4. **Regularization** (Tassa 2012, "quadratic" schedule, factor ``r``)::
 
        increase: delta = max(r, delta * r);   mu = max(mu_min, mu * delta)
        decrease: delta = min(1 / r, delta / r); mu = max(mu_min, mu * delta)
+       keep:     delta = 1
 
-   increase on a failed backward pass or a rejected line search, decrease on acceptance.
-   Default ``r = 10`` (Tassa uses 1.6); with consecutive failures ``mu`` grows
-   super-exponentially (x10, x100, x1000, ...). Unlike Tassa, ``mu`` is floored at
-   ``regularization_min`` instead of dropping to 0.
+   increase on a failed backward pass or a rejected line search; after an accepted step of
+   length ``alpha`` with ``rho = actual / expected`` decrease, decrease if
+   ``alpha >= regularization_decrease_step`` and ``rho >= regularization_decrease_ratio``,
+   else keep (both 0: always decrease, Tassa's rule). Default ``r = 10`` (Tassa uses 1.6);
+   with consecutive failures ``mu`` grows super-exponentially (x10, x100, x1000, ...).
+   Unlike Tassa, ``mu`` is floored at ``regularization_min`` instead of dropping to 0.
 
 Stopping (:meth:`~StageSolver.solve`, per stage; ``stop_reason``)
 ----------------------------------------------------------------
-- ``"cost_tolerance"``: an accepted step with ``(J - J_new) / |J| < cost_tolerance``.
+``tol`` is ``cost_tolerance`` in the last stage and ``intermediate_cost_tolerance`` in the
+others; the first four count as converged.
+
+- ``"cost_tolerance"``: an accepted step with ``(J - J_new) / |J| < tol``.
 - ``"gradient_tolerance"``: the feedforward norm
   ``g = mean_t max_i |k_{t,i}| / (|u_{t,i}| + 1) < gradient_tolerance``, checked as in
   Tassa only while ``mu <= max(1e-5, regularization_min)`` (a step made short by
   regularization is not convergence); no step is taken.
+- ``"expected_decrease"`` (``expected_decrease_stop``): the model's decrease of the full
+  step ``Delta(1) < tol |J|``, under the same condition on ``mu``; no step is taken.
+- ``"stagnation"`` (``stagnation_window = w > 0``): ``(J_{i-w} - J_i) / |J_{i-w}| < w tol``
+  over the last ``w`` iterations (rejected ones included), once the stage accepted a step.
 - ``"regularization_max"``: ``mu > regularization_max`` (after failed backward passes or a
   rejected line search).
 - ``"max_iterations"``: the stage's iteration limit.
@@ -73,6 +88,7 @@ from bilevel.optimizers.ilqr.line_search import (
     Feedback,
     Trial,
     accepts,
+    interpolated_step,
     rejection_bound,
     rollout,
     trajectory_cost,
@@ -105,6 +121,10 @@ class Regularization:
     def decrease(self) -> None:
         self.delta = min(1.0 / self.factor, self.delta / self.factor)
         self.mu = max(self.mu_min, self.mu * self.delta)
+
+    def keep(self) -> None:
+        """Keep ``mu``; the next increase or decrease starts from one factor again."""
+        self.delta = 1.0
 
     @property
     def exceeded(self) -> bool:
@@ -151,20 +171,25 @@ class _Accepted:
 class StageSolver:
     """iLQR on one forward model at one kappa, from the controls ``us``.
 
-    ``xs_start`` is the rollout of ``us`` through ``model`` when already known.
+    ``xs_start`` is the rollout of ``us`` through ``model`` when already known;
+    ``cost_tolerance`` overrides the options' (intermediate stages).
     """
 
     def __init__(self, model: CountedModel, cost: Cost, x0: np.ndarray, us: np.ndarray,
                  kappa: float, opts: ILQROptions, lower: np.ndarray, upper: np.ndarray,
                  run: RunLog, stage_index: int, attempt: int,
-                 xs_start: np.ndarray | None = None):
+                 xs_start: np.ndarray | None = None, cost_tolerance: float | None = None):
         self.model, self.cost, self.x0, self.kappa = model, cost, x0, kappa
         self.opts, self.lower, self.upper = opts, lower, upper
         self.run, self.stage_index, self.attempt = run, stage_index, attempt
+        self.cost_tolerance = opts.cost_tolerance if cost_tolerance is None else cost_tolerance
         self.nonnegative = bool(getattr(cost, "nonnegative", False))
         self.alphas = opts.alphas()
         self.reg = Regularization(opts)
         self.k_warm: np.ndarray | None = None
+        # the step length accepted in the last iteration (None at the start and after a
+        # rejected iteration): the next line search starts from it
+        self.last_alpha: float | None = None
         if xs_start is None:
             start = rollout(model, x0, us, cost=cost)
             if not start.completed:
@@ -180,6 +205,7 @@ class StageSolver:
                 raise SolverError("nonfinite", f"stage {stage_index}: initial cost is not finite")
         self.xs, self.us, self.J = xs, us, J
         self.initial_cost = J
+        self.history = [J]  # the cost before each iteration of this attempt, and now
         self.As, self.Bs, self.d = self.compute_derivatives(xs, us)
 
     # -------------------------------------------------------------- the pieces
@@ -208,18 +234,17 @@ class StageSolver:
                        feedback=Feedback(self.xs, bp.k, bp.K, alpha),
                        lower=self.lower, upper=self.upper, reject_above=reject_above)
 
-    def try_step(self, bp: BackwardPass, alpha: float, it: int) -> tuple[_Accepted | None, bool]:
-        """Roll ``alpha`` out and test it; returns ``(accepted or None, failed)`` where
-        ``failed`` says the rollout itself failed (a lower-level failure)."""
+    def try_step(self, bp: BackwardPass, alpha: float, it: int) -> tuple[_Accepted | None, Trial]:
+        """Roll ``alpha`` out and test it; returns ``(accepted or None, trial)``."""
         expected = bp.expected_decrease(alpha)
         bound = rejection_bound(self.J, expected, self.opts.line_search_armijo, self.nonnegative)
         trial = self.forward_pass(bp, alpha, bound)
         if trial.failure is not None:
             self.run.failure(f"stage {self.stage_index} it {it} alpha {alpha:.3g} "
                              f"t={trial.failed_at}: {trial.failure}")
-            return None, True
+            return None, trial
         if not accepts(self.J, trial.cost, expected, self.opts.line_search_armijo):
-            return None, False
+            return None, trial
         try:
             As, Bs, d = self.compute_derivatives(trial.xs, trial.us)
         except BilevelError as exc:
@@ -228,19 +253,72 @@ class StageSolver:
             self.run.jacobian_failures += 1
             self.run.failure(f"stage {self.stage_index} it {it} alpha {alpha:.3g}: "
                              f"derivatives failed: {exc}")
-            return None, False
-        return _Accepted(trial, As, Bs, d), False
+            return None, trial
+        return _Accepted(trial, As, Bs, d), trial
+
+    def first_step(self) -> float:
+        """The first step length of a line search (see :class:`ILQROptions`)."""
+        if (self.opts.line_search == "interpolating" and self.last_alpha is not None
+                and self.opts.line_search_first_step == "previous"):
+            return min(1.0, self.opts.line_search_growth * self.last_alpha)
+        return float(self.alphas[0])
+
+    def next_step(self, bp: BackwardPass, alpha: float, trial: Trial,
+                  trials: int) -> float | None:
+        """The step length after a rejected ``trial`` of length ``alpha`` (None: give up).
+
+        ``backtracking``: the next value of the grid. ``interpolating``:
+        :func:`~bilevel.optimizers.ilqr.line_search.interpolated_step` from the trial's cost
+        (its partial cost when it was rejected early).
+        """
+        opts = self.opts
+        if opts.line_search == "backtracking":
+            return float(self.alphas[trials]) if trials < self.alphas.size else None
+        if trials >= opts.line_search_steps:
+            return None
+        J_trial = trial.cost if trial.completed else trial.partial_cost
+        alpha = interpolated_step(alpha, self.J, float(bp.dV[0]), J_trial)
+        return alpha if alpha >= opts.line_search_min_step * (1.0 - 1e-12) else None
 
     def line_search(self, bp: BackwardPass, it: int) -> tuple[_Accepted | None, int, int]:
-        """Step lengths largest first until one is accepted: ``(accepted, trials, failed)``."""
+        """Step lengths until one is accepted: ``(accepted, trials, failed rollouts)``."""
         trials = failed = 0
-        for alpha in self.alphas:
+        alpha = self.first_step()
+        while True:
             trials += 1
-            accepted, rollout_failed = self.try_step(bp, alpha, it)
-            failed += rollout_failed
+            accepted, trial = self.try_step(bp, alpha, it)
+            failed += trial.failure is not None
             if accepted is not None:
                 return accepted, trials, failed
-        return None, trials, failed
+            next_alpha = self.next_step(bp, alpha, trial, trials)
+            if next_alpha is None:
+                return None, trials, failed
+            alpha = next_alpha
+
+    def update_regularization(self, alpha: float, actual: float, expected: float) -> None:
+        """After an accepted step: decrease ``mu`` only when the model was trusted, i.e. the
+        step length is at least ``regularization_decrease_step`` and the ratio of actual to
+        expected decrease at least ``regularization_decrease_ratio``; else keep it."""
+        opts = self.opts
+        ratio = actual / expected if expected > 0 else math.inf
+        if (alpha >= opts.regularization_decrease_step
+                and ratio >= opts.regularization_decrease_ratio):
+            self.reg.decrease()
+        else:
+            self.reg.keep()
+
+    def stagnated(self) -> bool:
+        """Record the current cost; True when it fell by less than ``w * cost_tolerance``
+        (relative) over the last ``w = stagnation_window`` iterations of this attempt
+        (rejected iterations count with no decrease), once the attempt has accepted a step:
+        an attempt that never moved ends on ``regularization_max``, not converged."""
+        w = self.opts.stagnation_window
+        self.history.append(self.J)
+        if w <= 0 or len(self.history) <= w or self.history[-1] == self.history[0]:
+            return False
+        J_then = self.history[-1 - w]
+        return (J_then - self.J) < w * self.cost_tolerance * max(abs(J_then),
+                                                                  np.finfo(float).tiny)
 
     # -------------------------------------------------------------- the iterations
     def solve(self, max_iterations: int, abort_on_stall: bool) -> StageOutcome:
@@ -248,6 +326,7 @@ class StageSolver:
         first iteration that accepts nothing ends the attempt as ``stalled``."""
         opts, reg, run, si = self.opts, self.reg, self.run, self.stage_index
         mu_check = max(GRADIENT_CHECK_MAX_REGULARIZATION, opts.regularization_min)
+        tiny = np.finfo(float).tiny
         stop = "max_iterations"
         it = 0
         for it in range(1, max_iterations + 1):
@@ -269,7 +348,17 @@ class StageSolver:
                            **entry)
                 stop = "gradient_tolerance"
                 break
+            full_step = bp.expected_decrease(1.0)
+            if (opts.expected_decrease_stop and reg.mu <= mu_check
+                    and full_step < self.cost_tolerance * max(abs(self.J), tiny)):
+                run.record(si, it, self.J, accepted=False, alpha=None, regularization=reg.mu,
+                           expected_decrease=full_step, **entry)
+                stop = "expected_decrease"
+                break
+            steps_before = self.model.steps
+            first = self.first_step()
             accepted, trials, failed = self.line_search(bp, it)
+            entry.update(first_alpha=first, steps=self.model.steps - steps_before)
             run.failed_trials += failed
             run.rejected_trials += trials - (accepted is not None)
             if accepted is not None:
@@ -277,21 +366,28 @@ class StageSolver:
                 trial = accepted.trial
                 self.xs, self.us, self.J = trial.xs, trial.us, trial.cost
                 self.As, self.Bs, self.d = accepted.As, accepted.Bs, accepted.d
-                reg.decrease()
+                self.last_alpha = trial.alpha
+                expected = bp.expected_decrease(trial.alpha)
+                self.update_regularization(trial.alpha, J_old - self.J, expected)
                 run.record(si, it, self.J, accepted=True, alpha=trial.alpha,
                            regularization=reg.mu, trials=trials, failed_trials=failed,
-                           expected_decrease=bp.expected_decrease(trial.alpha),
-                           actual_decrease=J_old - self.J, **entry)
-                if (J_old - self.J) < opts.cost_tolerance * max(abs(J_old),
-                                                                np.finfo(float).tiny):
+                           expected_decrease=expected, actual_decrease=J_old - self.J, **entry)
+                if (J_old - self.J) < self.cost_tolerance * max(abs(J_old), tiny):
                     stop = "cost_tolerance"
                     break
+                if self.stagnated():
+                    stop = "stagnation"
+                    break
             else:
+                self.last_alpha = None
                 reg.increase()
                 run.record(si, it, self.J, accepted=False, alpha=None, regularization=reg.mu,
                            trials=trials, failed_trials=failed, **entry)
                 if it == 1 and abort_on_stall:
                     return self._outcome(it, "stalled", True)
+                if self.stagnated():
+                    stop = "stagnation"
+                    break
                 if reg.exceeded:
                     stop = "regularization_max"
                     break
@@ -404,8 +500,10 @@ def ilqr(
     run = RunLog(t0=t0, progress=progress)
 
     def solve_stage(model, us, xs_start, kappa, max_it, si, attempt, can_retry):
+        last = si == len(stages) - 1
+        tolerance = None if last else opts.intermediate_cost_tolerance
         solver = StageSolver(model, cost, x0, us, kappa, opts, lower, upper, run, si, attempt,
-                             xs_start)
+                             xs_start, tolerance)
         return solver.solve(max_it, can_retry)
 
     sched = run_schedule(stages, models, us, solve_stage, solves,
@@ -450,6 +548,7 @@ def ilqr(
         lower_level_solves=int(solves.total),
         wall_time_s=time.perf_counter() - t0,
         stop_reason=stop_reason,
-        converged=stop_reason in ("cost_tolerance", "gradient_tolerance"),
+        converged=stop_reason in ("cost_tolerance", "gradient_tolerance", "expected_decrease",
+                                 "stagnation"),
         info=info,
     )
