@@ -17,6 +17,14 @@ so the Hessian of the quadratic terms is ``2 Q`` / ``2 R`` / ``2 Q_T``, while th
 keeps the paper's 1/2 (Hessian ``w J' J``). The paper sums ``t = 1..T-1`` with controls
 ``u_1..u_{T-1}``; here the horizon is indexed ``u_0..u_{T-1}``, ``x_0..x_T`` (the same
 problem shifted by one). The ``t = 0`` state terms are constants (``x_0`` is fixed).
+
+Batched evaluation (optional, for the optimizer's hot loop): ``stage_derivatives_batch(xs,
+us)`` takes the stage states ``xs`` (T, nx) and controls ``us`` (T, nu) of ``t = 0..T-1``
+and returns a :class:`~bilevel.optimizers.base.StageDerivatives` whose fields carry a
+leading time axis (``lx`` (T, nx), ``lu`` (T, nu), ``lxx`` (T, nx, nx), ``luu`` (T, nu, nu),
+``lux`` (T, nu, nx)); ``stage_batch(xs, us)`` returns the (T,) values. The costs here
+implement both with the arithmetic of the per-step methods; a cost without them (a third
+party's) is evaluated step by step (:func:`stage_derivatives_batch`).
 """
 
 from __future__ import annotations
@@ -26,13 +34,15 @@ from collections.abc import Callable
 import numpy as np
 
 from bilevel.errors import InvalidInputError
-from bilevel.optimizers.base import Cost, StageDerivatives
+from bilevel.optimizers.base import Cost, StageDerivatives, stage_batch, stage_derivatives_batch
 
 __all__ = [
     "QuadraticCost",
     "SignedDistancePenalty",
     "SumCost",
     "box_rotation_cost",
+    "stage_batch",
+    "stage_derivatives_batch",
     "yaw_ramp_reference",
 ]
 
@@ -164,6 +174,44 @@ class QuadraticCost:
             lx=self._2Q @ dx, lu=self._2R @ du, lxx=self._2Q, luu=self._2R, lux=self._lux
         )
 
+    def _refs(self, T: int) -> tuple[np.ndarray, np.ndarray | None]:
+        """``x_ref_t`` (T, nx) or (nx,) and ``u_ref_t`` (T, nu), (nu,) or None, t < T."""
+        xr = self.x_goal
+        if self.x_ref is not None:
+            if self.x_ref.shape[0] < T:
+                raise InvalidInputError(
+                    "x_ref", f"has {self.x_ref.shape[0]} rows but stage t={T - 1} was requested"
+                )
+            xr = self.x_ref[:T]
+        ur = self.u_ref
+        if ur is not None and ur.ndim == 2:
+            if ur.shape[0] < T:
+                raise InvalidInputError(
+                    "u_ref", f"has {ur.shape[0]} rows but stage t={T - 1} was requested"
+                )
+            ur = ur[:T]
+        return xr, ur
+
+    def stage_batch(self, xs, us):
+        """(T,) stage values at ``xs`` (T, nx), ``us`` (T, nu)."""
+        xr, ur = self._refs(us.shape[0])
+        dx = xs - xr
+        du = us if ur is None else us - ur
+        return np.einsum("ti,ti->t", dx @ self.Q, dx) + np.einsum("ti,ti->t", du @ self.R, du)
+
+    def stage_derivatives_batch(self, xs, us):
+        """Stacked :meth:`stage_derivatives` (module docstring)."""
+        T = us.shape[0]
+        xr, ur = self._refs(T)
+        dx = xs - xr
+        du = us if ur is None else us - ur
+        return StageDerivatives(
+            lx=dx @ self._2Q.T, lu=du @ self._2R.T,
+            lxx=np.broadcast_to(self._2Q, (T, self.nx, self.nx)),
+            luu=np.broadcast_to(self._2R, (T, self.nu, self.nu)),
+            lux=np.broadcast_to(self._lux, (T, self.nu, self.nx)),
+        )
+
     def terminal(self, x):
         dx = np.asarray(x, dtype=float) - self.x_goal
         return float(dx @ self.Q_T @ dx)
@@ -249,6 +297,29 @@ class SignedDistancePenalty:
             lx=lx, lu=np.zeros(nu), lxx=lxx, luu=np.zeros((nu, nu)), lux=np.zeros((nu, lx.size))
         )
 
+    def stage_batch(self, xs, us):
+        """(T,) stage values at ``xs`` (T, nx)."""
+        return np.array([self._value(x) for x in xs])
+
+    def stage_derivatives_batch(self, xs, us):
+        """Stacked :meth:`stage_derivatives`: ``phi`` and its Jacobian per state, then the
+        products for all steps at once."""
+        T, nx = xs.shape
+        nu = us.shape[1]
+        phis, Js = [], []
+        for x in xs:
+            x, d = self._eval(x)
+            phis.append(d)
+            Js.append(self._jac(x, d.size))
+        phi, J = np.stack(phis), np.stack(Js)  # (T, N), (T, N, nx)
+        Jt = np.swapaxes(J, 1, 2)  # stacked matmul: the per-step products, bit for bit
+        return StageDerivatives(
+            lx=self.weight * (Jt @ phi[:, :, None])[:, :, 0],
+            lu=np.zeros((T, nu)),
+            lxx=self.weight * (Jt @ J),
+            luu=np.zeros((T, nu, nu)), lux=np.zeros((T, nu, nx)),
+        )
+
     def terminal(self, x):
         return self._value(x) if self.apply_terminal else 0.0
 
@@ -284,6 +355,22 @@ class SumCost:
 
     def stage_derivatives(self, x, u, t):
         ds = [c.stage_derivatives(x, u, t) for c in self.costs]
+        tot = {k: np.array(getattr(ds[0], k), dtype=float) for k in _DERIV_FIELDS}
+        for d in ds[1:]:
+            for k in _DERIV_FIELDS:
+                tot[k] = tot[k] + getattr(d, k)
+        return StageDerivatives(**tot)
+
+    def stage_batch(self, xs, us):
+        """(T,) stage values: the parts' batches summed (per step for a part without one)."""
+        total = np.array(stage_batch(self.costs[0], xs, us), dtype=float)
+        for c in self.costs[1:]:
+            total = total + stage_batch(c, xs, us)
+        return total
+
+    def stage_derivatives_batch(self, xs, us):
+        """Stacked derivatives: the parts' batches summed in order."""
+        ds = [stage_derivatives_batch(c, xs, us) for c in self.costs]
         tot = {k: np.array(getattr(ds[0], k), dtype=float) for k in _DERIV_FIELDS}
         for d in ds[1:]:
             for k in _DERIV_FIELDS:

@@ -248,3 +248,91 @@ def test_box_rotation_cost(n_points, mode):
     with pytest.raises(InvalidInputError) as info:
         box_rotation_cost(dyn, goal, horizon=26, sdf_weight=-1.0)
     assert info.value.field == "sdf_weight"
+
+
+class PerStepOnly:
+    """A third party's cost: the per-step protocol only (no batched methods)."""
+
+    nonnegative = True
+
+    def __init__(self, nx, nu, rng):
+        self.W = random_psd(rng, nx)
+        self.c = rng.standard_normal(nx)
+
+    def stage(self, x, u, t):
+        dx = x - (1 + t) * self.c
+        return float(np.sin(t) ** 2 * dx @ self.W @ dx + u @ u)
+
+    def stage_derivatives(self, x, u, t):
+        from bilevel.optimizers.base import StageDerivatives
+
+        dx = x - (1 + t) * self.c
+        s = np.sin(t) ** 2
+        return StageDerivatives(lx=2 * s * self.W @ dx, lu=2 * u, lxx=2 * s * self.W,
+                                luu=2 * np.eye(u.size), lux=np.zeros((u.size, x.size)))
+
+    def terminal(self, x):
+        return 0.0
+
+    def terminal_derivatives(self, x):
+        return np.zeros(x.size), np.zeros((x.size, x.size))
+
+
+@pytest.mark.parametrize("seed", range(3))
+def test_batched_costs_equal_the_per_step_costs(seed):
+    from bilevel.costs import stage_batch, stage_derivatives_batch
+
+    rng = np.random.default_rng(seed)
+    nx, nu, T = 3, 2, 7
+    xs, us = rng.standard_normal((T, nx)), rng.standard_normal((T, nu))
+    quad = QuadraticCost(random_psd(rng, nx), random_psd(rng, nu), random_psd(rng, nx),
+                         rng.standard_normal(nx), u_ref=rng.standard_normal((T, nu)),
+                         x_ref=rng.standard_normal((T + 1, nx)))
+    quad_const_ref = QuadraticCost(random_psd(rng, nx), random_psd(rng, nu),
+                                   random_psd(rng, nx), rng.standard_normal(nx),
+                                   u_ref=rng.standard_normal(nu))
+    pen = SignedDistancePenalty(nonlinear_phi, nonlinear_phi_jac, 7.0)
+    third = PerStepOnly(nx, nu, rng)
+    total = SumCost(quad, pen, third)
+    for cost in (quad, quad_const_ref, pen, third, total):
+        values = stage_batch(cost, xs, us)
+        per_step = [cost.stage(xs[t], us[t], t) for t in range(T)]
+        np.testing.assert_allclose(values, per_step, rtol=1e-12, atol=1e-12)
+        batch = stage_derivatives_batch(cost, xs, us)
+        for k in ("lx", "lu", "lxx", "luu", "lux"):
+            ref = np.stack([getattr(cost.stage_derivatives(xs[t], us[t], t), k)
+                            for t in range(T)])
+            np.testing.assert_allclose(getattr(batch, k), ref, rtol=1e-12, atol=1e-12,
+                                       err_msg=f"{type(cost).__name__}.{k}")
+    assert not hasattr(third, "stage_derivatives_batch")  # the fallback was exercised
+    with pytest.raises(InvalidInputError) as info:  # fewer reference rows than stages
+        stage_derivatives_batch(quad, rng.standard_normal((T + 2, nx)),
+                                rng.standard_normal((T + 2, nu)))
+    assert info.value.field == "x_ref"
+
+
+@pytest.mark.parametrize("n_points", [1, 2])
+def test_box_cost_batch_is_bit_identical_to_the_per_step_path(n_points):
+    """The optimizer's quadratize takes the batched path; on the box task it gives the
+    per-step numbers exactly, so the study's iterates do not change."""
+    from bilevel.dynamics import make_dynamics
+    from bilevel.optimizers.ilqr import quadratize
+
+    model = {"name": "point"} if n_points == 1 else {"name": "fdlc", "n_points": 2}
+    dyn = make_dynamics({"contact_model": model})
+    T = 200
+    cost = box_rotation_cost(dyn, np.radians(20.0), horizon=T)
+    rng = np.random.default_rng(5)
+    xs = dyn.x0 + 2e-3 * rng.standard_normal((T + 1, dyn.nx))
+    xs[:, 0] = rng.uniform(-0.5, 0.5, T + 1)
+    us = rng.uniform(-10, 10, (T, dyn.nu))
+
+    class Opaque:  # the same cost without its batched methods
+        def __getattr__(self, name):
+            if name.endswith("_batch"):
+                raise AttributeError(name)
+            return getattr(cost, name)
+
+    a, b = quadratize(cost, xs, us), quadratize(Opaque(), xs, us)
+    for k in ("lx", "lu", "lxx", "luu", "lux"):
+        np.testing.assert_array_equal(getattr(a, k), getattr(b, k))

@@ -50,7 +50,14 @@ class StageDerivatives:
 
 @runtime_checkable
 class Cost(Protocol):
-    """Trajectory cost ``sum_t l(x_t, u_t, t) + l_T(x_T)``."""
+    """Trajectory cost ``sum_t l(x_t, u_t, t) + l_T(x_T)``.
+
+    Optional, for speed: ``stage_batch(xs, us) -> (T,)`` and ``stage_derivatives_batch(xs,
+    us) -> StageDerivatives`` with a leading time axis on every field, for the stage states
+    ``xs`` (T, nx) and controls ``us`` (T, nu) of ``t = 0..T-1`` (see
+    :func:`stage_derivatives_batch`, which falls back to per-step calls). An optional
+    ``nonnegative = True`` promises every value is >= 0 (early rejection of rollouts).
+    """
 
     def stage(self, x: np.ndarray, u: np.ndarray, t: int) -> float: ...
 
@@ -113,3 +120,31 @@ class OptimizerResult:
     stop_reason: str
     converged: bool
     info: dict[str, Any] = field(default_factory=dict)
+
+
+_DERIV_FIELDS = ("lx", "lu", "lxx", "luu", "lux")
+
+
+def stage_batch(cost: Cost, xs: np.ndarray, us: np.ndarray) -> np.ndarray:
+    """(T,) stage values ``cost.stage(xs[t], us[t], t)``, batched when the cost can."""
+    batch = getattr(cost, "stage_batch", None)
+    if callable(batch):
+        return np.asarray(batch(xs, us), dtype=float)
+    return np.array([cost.stage(xs[t], us[t], t) for t in range(us.shape[0])], dtype=float)
+
+
+def stage_derivatives_batch(cost: Cost, xs: np.ndarray, us: np.ndarray) -> StageDerivatives:
+    """Stacked ``cost.stage_derivatives(xs[t], us[t], t)`` for ``t < T`` (module docstring):
+    the cost's own ``stage_derivatives_batch`` if it has one, else step by step."""
+    batch = getattr(cost, "stage_derivatives_batch", None)
+    if callable(batch):
+        return batch(xs, us)
+    T, nx = xs.shape
+    nu = us.shape[1]
+    out = {"lx": np.empty((T, nx)), "lu": np.empty((T, nu)), "lxx": np.empty((T, nx, nx)),
+           "luu": np.empty((T, nu, nu)), "lux": np.empty((T, nu, nx))}
+    for t in range(T):
+        d = cost.stage_derivatives(xs[t], us[t], t)
+        for k in _DERIV_FIELDS:
+            out[k][t] = getattr(d, k)
+    return StageDerivatives(**out)

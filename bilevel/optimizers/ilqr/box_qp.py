@@ -16,7 +16,8 @@ from __future__ import annotations
 from dataclasses import dataclass
 
 import numpy as np
-from scipy.linalg import cho_solve
+from scipy.linalg.lapack import dpotrf as potrf
+from scipy.linalg.lapack import dpotrs as potrs
 
 __all__ = ["BoxQPResult", "box_qp"]
 
@@ -103,9 +104,8 @@ def box_qp(
             status = "all_clamped"
             break
         if chol is None or clamped_prev is None or np.any(clamped != clamped_prev):
-            try:
-                chol = np.linalg.cholesky(H[np.ix_(free, free)])
-            except np.linalg.LinAlgError:
+            chol, info = potrf(H[np.ix_(free, free)], lower=1)  # np.linalg.cholesky's LAPACK
+            if info != 0:
                 return BoxQPResult(x, "not_pd", None, free)
             clamped_prev = clamped
         if np.linalg.norm(grad[free]) < min_gradient:
@@ -113,7 +113,7 @@ def box_qp(
             break
         grad_clamped = g + H @ (x * clamped)
         search = np.zeros(n)
-        search[free] = -cho_solve((chol, True), grad_clamped[free]) - x[free]
+        search[free] = -potrs(chol, grad_clamped[free], lower=1)[0] - x[free]
         sdotg = float(search @ grad)
         if sdotg >= 0:
             # With H_ff positive definite, sdotg = -grad_f' H_ff^{-1} grad_f, so this means

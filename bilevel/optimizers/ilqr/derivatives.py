@@ -12,7 +12,7 @@ from __future__ import annotations
 import numpy as np
 
 from bilevel.errors import BilevelError, InvalidInputError, SolverError
-from bilevel.optimizers.base import Cost
+from bilevel.optimizers.base import Cost, stage_derivatives_batch
 from bilevel.optimizers.ilqr.lqr import CostDerivatives
 
 __all__ = ["linearize", "quadratize"]
@@ -50,7 +50,8 @@ def linearize(
 
 
 def quadratize(cost: Cost, xs: np.ndarray, us: np.ndarray) -> CostDerivatives:
-    """Stack ``cost.stage_derivatives`` and ``cost.terminal_derivatives`` (see CostDerivatives).
+    """Stacked stage derivatives (``cost.stage_derivatives_batch`` when the cost has it,
+    else ``cost.stage_derivatives`` step by step) and ``cost.terminal_derivatives``.
 
     Raises :class:`~bilevel.errors.InvalidInputError` (field ``cost``) on a wrong shape and
     :class:`~bilevel.errors.SolverError` (``"nonfinite"``) on non-finite values.
@@ -62,9 +63,8 @@ def quadratize(cost: Cost, xs: np.ndarray, us: np.ndarray) -> CostDerivatives:
         luu=np.empty((T, nu, nu)), lux=np.empty((T, nu, nx)),
     )
     try:
-        for t in range(T):
-            s = cost.stage_derivatives(xs[t], us[t], t)
-            d.lx[t], d.lu[t], d.lxx[t], d.luu[t], d.lux[t] = s.lx, s.lu, s.lxx, s.luu, s.lux
+        s = stage_derivatives_batch(cost, xs[:T], us)
+        d.lx[:T], d.lu[:], d.lxx[:T], d.luu[:], d.lux[:] = s.lx, s.lu, s.lxx, s.luu, s.lux
         d.lx[T], d.lxx[T] = cost.terminal_derivatives(xs[T])
     except ValueError as exc:
         if isinstance(exc, BilevelError):

@@ -94,15 +94,6 @@ class Trial:
         return self.failure is None and self.xs is not None
 
 
-def _checked_step(dynamics, x: np.ndarray, u: np.ndarray, t: int) -> np.ndarray:
-    x_next = np.asarray(dynamics.step(x, u, t), dtype=float)
-    if x_next.shape != x.shape:
-        raise InvalidInputError(
-            "dynamics", f"step returned shape {x_next.shape}, expected {x.shape}"
-        )
-    return x_next
-
-
 def rollout(
     dynamics,
     x0: np.ndarray,
@@ -142,6 +133,10 @@ def rollout(
     us_new = np.empty_like(us) if feedback is not None else us
     xs_new[0] = x = x0
     J = 0.0
+    step, stage = dynamics.step, (None if cost is None else cost.stage)
+    if feedback is not None:
+        xs_bar, k, K = feedback.xs, feedback.k, feedback.K
+    maximum, minimum, isfinite = np.maximum, np.minimum, np.isfinite
 
     def failed(message: str, t: int, status: str) -> Trial:
         return Trial(alpha, None, None, math.inf, message, t, status)
@@ -149,23 +144,29 @@ def rollout(
     for t in range(T):
         if feedback is None:
             u = us[t]
-        else:
-            u = np.clip(us[t] + alpha * feedback.k[t] + feedback.K[t] @ (x - feedback.xs[t]),
-                        lower, upper)
+        else:  # clip(u_bar + alpha k + K (x - x_bar), lower, upper)
+            u = minimum(maximum(us[t] + alpha * k[t] + K[t] @ (x - xs_bar[t]), lower), upper)
             us_new[t] = u
-        if cost is not None:
-            J += cost.stage(x, u, t)
+        if stage is not None:
+            J += stage(x, u, t)
             if J > reject_above:
                 return Trial(alpha, None, None, math.inf, None, t, partial_cost=float(J))
         try:
-            x = _checked_step(dynamics, x, u, t)
+            x_next = step(x, u, t)
         except InvalidInputError as exc:
             if exc.field == "dynamics":
                 raise
             return failed(f"{type(exc).__name__}: {exc}", t, "invalid_input")
         except BilevelError as exc:
             return failed(f"{type(exc).__name__}: {exc}", t, getattr(exc, "status", "failed"))
-        if not np.all(np.isfinite(x)):
+        if type(x_next) is not np.ndarray or x_next.dtype != np.float64:
+            x_next = np.asarray(x_next, dtype=float)
+        if x_next.shape != x.shape:
+            raise InvalidInputError(
+                "dynamics", f"step returned shape {x_next.shape}, expected {x.shape}"
+            )
+        x = x_next
+        if not isfinite(x).all():
             return failed(f"non-finite state at t={t}", t, "nonfinite")
         xs_new[t + 1] = x
     if cost is not None:

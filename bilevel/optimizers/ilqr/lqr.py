@@ -42,7 +42,8 @@ from __future__ import annotations
 from dataclasses import dataclass
 
 import numpy as np
-from scipy.linalg import cho_solve
+from scipy.linalg.lapack import dpotrf as potrf
+from scipy.linalg.lapack import dpotrs as potrs
 
 from bilevel.optimizers.ilqr.box_qp import box_qp
 
@@ -123,13 +124,17 @@ def backward_pass(
     clamped = np.zeros((T, nu), dtype=bool)
     dV = np.zeros(2)
     bounded = bool(np.any(np.isfinite(lower)) or np.any(np.isfinite(upper)))
-    eye = np.eye(nu)
+    lo_all, hi_all = lower - us, upper - us  # the box on k_t
+    mu_eye = mu * np.eye(nu)
+    rhs = np.empty((nu, 1 + nx))  # [Q_u, Q_ux], solved together
     Vx = d.lx[T].copy()
     Vxx = d.lxx[T].copy()
 
     def fail(t):
         return BackwardPass(k, K, dV, False, t, np.inf, clamped)
 
+    # LAPACK's potrf / potrs directly: the routines behind np.linalg.cholesky and
+    # scipy's cho_solve (the same numbers) without their per-call checks
     for t in range(T - 1, -1, -1):
         A, B = As[t], Bs[t]
         VxxA = Vxx @ A
@@ -139,33 +144,32 @@ def backward_pass(
         Quu = d.luu[t] + B.T @ Vxx @ B
         Qux = d.lux[t] + B.T @ VxxA
         Quu = 0.5 * (Quu + Quu.T)
-        Quu_reg = Quu + mu * eye
+        Quu_reg = Quu + mu_eye
         kt = Kt = None
-        try:
-            L = np.linalg.cholesky(Quu_reg)
-        except np.linalg.LinAlgError:
-            L = None
-        if L is not None:
-            sol = -cho_solve((L, True), np.column_stack([Qu, Qux]))
+        L, info = potrf(Quu_reg, lower=1)
+        if info == 0:
+            rhs[:, 0] = Qu
+            rhs[:, 1:] = Qux
+            sol, _ = potrs(L, rhs, lower=1)
+            sol = -sol
             kt, Kt = sol[:, 0], sol[:, 1:]
-            if bounded:
-                lo, hi = lower - us[t], upper - us[t]
-                if not (np.all(kt >= lo) and np.all(kt <= hi)):
-                    kt = Kt = None
+            if bounded and not ((kt >= lo_all[t]).all() and (kt <= hi_all[t]).all()):
+                kt = Kt = None
         elif not bounded:
             return fail(t)
         if kt is None:
-            lo, hi = lower - us[t], upper - us[t]
-            res = box_qp(Quu_reg, Qu, lo, hi, None if k_warm is None else k_warm[t])
+            res = box_qp(Quu_reg, Qu, lo_all[t], hi_all[t],
+                         None if k_warm is None else k_warm[t])
             if not res.ok:
                 return fail(t)
             kt = res.x
             Kt = np.zeros((nu, nx))
             if res.free.any() and res.chol is not None:
-                Kt[res.free] = -cho_solve((res.chol, True), Qux[res.free])
+                Kt[res.free] = -potrs(res.chol, Qux[res.free], lower=1)[0]
             clamped[t] = ~res.free
         k[t], K[t] = kt, Kt
-        dV += (kt @ Qu, 0.5 * kt @ Quu @ kt)
+        dV[0] += kt @ Qu
+        dV[1] += 0.5 * kt @ Quu @ kt
         KtQuu = Kt.T @ Quu
         Vx = Qx + KtQuu @ kt + Kt.T @ Qu + Qux.T @ kt
         Vxx = Qxx + KtQuu @ Kt + Kt.T @ Qux + Qux.T @ Kt
