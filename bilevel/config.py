@@ -106,8 +106,11 @@ class GradientTable(_Table):
 
 class OptimizerTable(BaseModel):
     """``name``, the continuation schedule and the initial guess; every other key is an
-    option of the named optimizer, checked by that optimizer's ``options_type`` (for
-    ``ilqr``: :class:`bilevel.optimizers.ilqr.ILQROptions`)."""
+    option of the named optimizer, validated through that optimizer's ``options_type`` (for
+    ``ilqr``: the frozen pydantic model :class:`bilevel.optimizers.ilqr.ILQROptions`, the one
+    place that holds those options' defaults and ranges). The study builds one smoothed
+    forward model per distinct ``friction_smoothing_schedule`` value and hands it to the
+    optimizer with its stage (``ContinuationStage.dynamics``)."""
 
     model_config = ConfigDict(extra="allow")
     name: str = "ilqr"
