@@ -184,8 +184,11 @@ class GradientTable(_Table):
 
 class OptimizerTable(BaseModel):
     """``name``, the continuation schedule and the initial guess; every other key is an
-    option of the named optimizer, checked by that optimizer's ``options_type`` (for
-    ``ilqr``: :class:`bilevel.optimizers.ilqr.ILQROptions`)."""
+    option of the named optimizer, validated through that optimizer's ``options_type`` (for
+    ``ilqr``: the frozen pydantic model :class:`bilevel.optimizers.ilqr.ILQROptions`, the one
+    place that holds those options' defaults and ranges). The study builds one smoothed
+    forward model per distinct ``friction_smoothing_schedule`` value and hands it to the
+    optimizer with its stage (``ContinuationStage.dynamics``)."""
 
     model_config = ConfigDict(extra="allow", allow_inf_nan=False)
     name: str = Field("ilqr", description="upper-level optimizer (bilevel list shows them)")
@@ -231,11 +234,14 @@ def config_model(task_cls: Any) -> type[Config]:
     """The :class:`Config` schema of one task: its ``[task]`` and ``[cost]`` tables."""
     model = _CONFIG_MODELS.get(task_cls)
     if model is None:
+        name = "Config_" + re.sub(r"\W", "_", task_cls.name)
         model = create_model(
-            f"Config_{task_cls.name}", __base__=Config,
+            name, __base__=Config, __module__=__name__,
             task=(task_cls.Table, Field(default_factory=task_cls.Table)),
             cost=(task_cls.CostTable, Field(default_factory=task_cls.CostTable)),
         )
+        # reachable by name, so that resolved configs pickle (process pools, Dask)
+        globals()[name] = model
         _CONFIG_MODELS[task_cls] = model
     return model
 
@@ -398,9 +404,12 @@ def _check_plugin_names(cfg: Config) -> None:
             raise ConfigError(f"optimizer.{exc.field}", str(exc).split(": ", 1)[-1]) from None
         except InvalidInputError as exc:
             raise ConfigError(f"optimizer.{exc.field}", str(exc).split(": ", 1)[-1]) from None
-        if dataclasses.is_dataclass(options):
-            # the resolved table lists every option, so that config.toml shows them and
-            # equal configurations (defaults given or left out) have equal hashes
+        # the resolved table lists every option, so that config.toml shows them and equal
+        # configurations (defaults given or left out) have equal hashes
+        if isinstance(options, BaseModel):
+            for name, value in options.model_dump().items():
+                setattr(cfg.optimizer, name, list(value) if isinstance(value, tuple) else value)
+        elif dataclasses.is_dataclass(options):
             for option in dataclasses.fields(options):
                 setattr(cfg.optimizer, option.name, getattr(options, option.name))
     elif extra:

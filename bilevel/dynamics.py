@@ -266,7 +266,8 @@ class OptimizationDynamics:
     def jacobians(
         self, x: Any, u: Any, t: int | None = None, kappa: float | None = None
     ) -> tuple[np.ndarray, np.ndarray]:
-        """``(A, B)``: ``A = dx+/dx`` (nx, nx), ``B = dx+/du`` (nx, nu).
+        """``(A, B)``: ``A = dx+/dx`` (nx, nx), ``B = dx+/du`` (nx, nu); ``t`` is the time
+        index (the optimizers pass it; unused here).
 
         ``kappa=None`` uses ``options.kappa``; ``0.0`` is the exact derivative; ``kappa >
         0`` differentiates at the central-path point ``s o z = kappa e``. A preceding

@@ -30,9 +30,9 @@ GOAL_TOLERANCE_DEG = 0.5
 #: a pose goal (planar pushing) is reached within these
 POSE_TOLERANCE_MM, POSE_TOLERANCE_DEG = 2.0, 1.0
 ZERO_FORCE_N = 1e-3
-#: A point separates from the face when its normal velocity exceeds this [m/s]. On the
-#: default study's plans every step with a normal impulse has either ``J_n v <= 1e-9``
-#: (sticking, or Coulomb sliding) or ``J_n v > 1e-6`` (Anitescu sliding), so any value in
+#: A point separates from the face when the gap opens faster than this [m/s]. On the
+#: default study's plans every step with a normal impulse separates either at most 1e-9
+#: (sticking, or Coulomb sliding) or more than 1e-6 m/s (Anitescu sliding), so any value in
 #: between counts the same steps.
 SEPARATION_SPEED = 1e-7
 SEPARATED, STICKING, SLIDING = 0, 1, 2
@@ -120,36 +120,40 @@ def contact_modes(forces: np.ndarray, mu: float) -> np.ndarray:
     return np.where(normal < ZERO_FORCE_N, SEPARATED, modes)
 
 
-def relaxation_artefact(forces: np.ndarray, normal_velocity: np.ndarray, h: float,
-                        tol: float = SEPARATION_SPEED) -> dict[str, float]:
+def relaxation_artefact(forces: np.ndarray, normal_velocity: np.ndarray, gap: np.ndarray,
+                        h: float, tol: float = SEPARATION_SPEED) -> dict[str, float]:
     r"""How much of a plan's contact relies on Anitescu's relaxed cone.
 
     In the relaxed cone a point that slides along the face at zero gap separates at
     :math:`\mu_p |v_t|` while it delivers a normal impulse; a real contact delivers a
     normal impulse only while the gap stays closed. Per step ``t`` and point ``i`` with
-    normal impulse :math:`\lambda_{ti} = h f_{n,ti}` and normal velocity
-    :math:`w_{ti} = J_n v`:
+    normal impulse :math:`\lambda_{ti} = h f_{n,ti}`, gap :math:`\phi_{ti}` at the start of
+    the step and normal velocity :math:`w_{ti} = J_n v`, the point separates at
+    :math:`s_{ti} = \phi_{ti}/h + w_{ti}`, the rate at which the (linearized) gap at the end
+    of the step opens (a point that only backs out of a penetration, ``w = -phi/h``, does not
+    separate):
 
-    - ``artefact_impulse`` :math:`= \sum \lambda_{ti}` over ``w_ti > tol`` [N s];
+    - ``artefact_impulse`` :math:`= \sum \lambda_{ti}` over ``s_ti > tol`` [N s];
     - ``artefact_impulse_fraction``: that over :math:`\sum \lambda_{ti}` (0 without contact);
-    - ``max_relaxation_gap`` :math:`= \max h\, w_{ti}` over the steps with a normal impulse:
-      the gap opened while pushing [m].
+    - ``max_relaxation_gap`` :math:`= \max h\, s_{ti}` over the steps with a normal impulse:
+      the gap at the end of a step that pushed [m].
 
     Parameters
     ----------
     forces : (T, N, 2) normal and tangential force [N].
     normal_velocity : (T, N) ``J_n v`` over each step [m/s].
+    gap : (T, N) signed distance at the start of each step [m].
     h : time step [s].
     """
     impulse = h * np.asarray(forces, dtype=float)[..., 0]
-    w = np.asarray(normal_velocity, dtype=float)
+    separation = np.asarray(gap, dtype=float) / h + np.asarray(normal_velocity, dtype=float)
     pushing = impulse > ZERO_FORCE_N * h
-    artefact = float(impulse[pushing & (w > tol)].sum())
+    artefact = float(impulse[pushing & (separation > tol)].sum())
     total = float(impulse[pushing].sum())
-    gap = float(np.max(h * w[pushing], initial=0.0))
+    opened = float(np.max(h * separation[pushing], initial=0.0))
     return {"artefact_impulse": artefact,
             "artefact_impulse_fraction": artefact / total if total > 0 else 0.0,
-            "max_relaxation_gap": max(gap, 0.0)}
+            "max_relaxation_gap": max(opened, 0.0)}
 
 
 def run_metrics(
@@ -162,11 +166,12 @@ def run_metrics(
     mu_pusher: float,
     control_weight: float,
     normal_velocity: np.ndarray | None = None,
+    gap: np.ndarray | None = None,
     time_step: float | None = None,
 ) -> dict[str, float | int]:
     """The metric row of one run (see the module docstring). ``goal`` is the goal yaw in
     radians; ``layout`` says where the yaw and the pusher points are in a state; the
-    artefact metrics need ``normal_velocity`` (T, N) and ``time_step``."""
+    artefact metrics need ``normal_velocity``, ``gap`` (T, N) and ``time_step``."""
     yaw = layout.yaw_of(states)
     reached = goal_reached_step(yaw, np.degrees(goal))
     horizon = len(controls)
@@ -183,7 +188,7 @@ def run_metrics(
         "zero_force_steps": int(np.sum(total_normal[:before] < ZERO_FORCE_N)),
         "mode_switches": int(np.sum(modes[1:] != modes[:-1])),
         **({} if normal_velocity is None else
-           relaxation_artefact(forces, normal_velocity, float(time_step))),
+           relaxation_artefact(forces, normal_velocity, gap, float(time_step))),
     }
 
 

@@ -175,10 +175,20 @@ def plan_runs(config: Config | Mapping[str, Any] | None = None) -> list[RunSpec]
     return runs
 
 
-def _schedule(cfg: Config) -> list[ContinuationStage]:
+def _schedule(cfg: Config, dynamics: Any) -> list[ContinuationStage]:
+    """The continuation stages: ``kappa_schedule`` for the gradients, and per stage a forward
+    model smoothed by ``friction_smoothing_schedule`` (``dynamics.smoothed(eps)``, one model
+    per distinct eps, shared by its stages; eps = 0 is ``dynamics`` itself)."""
     kappas = cfg.optimizer.kappa_schedule
-    eps = cfg.optimizer.friction_smoothing_schedule or [0.0] * len(kappas)
-    return [ContinuationStage(kappa=k, friction_smoothing=e) for k, e in zip(kappas, eps)]
+    eps_list = cfg.optimizer.friction_smoothing_schedule or [0.0] * len(kappas)
+    models: dict[float, Any] = {}
+    stages = []
+    for kappa, eps in zip(kappas, eps_list):
+        if eps > 0 and eps not in models:
+            models[eps] = dynamics.smoothed(eps)
+        stages.append(ContinuationStage(kappa=kappa, dynamics=models.get(eps),
+                                        label=f"friction_smoothing={eps:g}"))
+    return stages
 
 
 def run_one(
@@ -193,7 +203,7 @@ def run_one(
     u_init = task.initial_controls(horizon, cfg.optimizer.initial_force)
     optimizer = get_optimizer(cfg.optimizer.name)
     result = optimizer(
-        dynamics, cost, dynamics.x0, u_init, schedule=_schedule(cfg),
+        dynamics, cost, dynamics.x0, u_init, schedule=_schedule(cfg, dynamics),
         options=cfg.optimizer.options(), progress=progress,
     )
     readouts = replay_readouts(dynamics, result.states, result.controls)

@@ -113,15 +113,16 @@ def test_an_impossible_budget_is_a_typed_failure():
 
 def test_relaxation_artefact_by_hand():
     h = 0.05
-    # two steps, two points: (force N, normal velocity m/s)
+    # two steps, two points: (force N, normal velocity m/s, gap at the start m)
     forces = np.array([[[10.0, 0.0], [4.0, 1.0]], [[0.0, 0.0], [6.0, 3.0]]])
-    normal_velocity = np.array([[0.0, 0.02], [0.05, 1e-12]])
-    m = relaxation_artefact(forces, normal_velocity, h)
+    normal_velocity = np.array([[0.0, 0.02], [0.05, 2e-4]])
+    gap = np.array([[0.0, 0.0], [0.0, -1e-5]])  # step 2, point 2 backs out of a penetration
+    m = relaxation_artefact(forces, normal_velocity, gap, h)
     # only point 2 of step 1 pushes while separating: 4 N * 0.05 s; total (10 + 4 + 6) * h
     assert m["artefact_impulse"] == pytest.approx(0.2)
     assert m["artefact_impulse_fraction"] == pytest.approx(4.0 / 20.0)
     # the separating point without force (step 2, point 1) opens no relaxation gap
     assert m["max_relaxation_gap"] == pytest.approx(h * 0.02)
-    none = relaxation_artefact(np.zeros((2, 2, 2)), normal_velocity, h)
+    none = relaxation_artefact(np.zeros((2, 2, 2)), normal_velocity, gap, h)
     assert none == {"artefact_impulse": 0.0, "artefact_impulse_fraction": 0.0,
                     "max_relaxation_gap": 0.0}

@@ -4,7 +4,6 @@ default study generated from the schema; small CLI items; a fuzz test of config 
 
 from __future__ import annotations
 
-import dataclasses
 import math
 import subprocess
 import sys
@@ -92,11 +91,10 @@ def _numeric_cases() -> list[tuple[str, str, str]]:
                     cases.append((f"{table}.{key}", f"[{value}]", f"{table}.{key}.0"))
                 else:
                     cases.append((f"{table}.{key}", value, f"{table}.{key}"))
-    for option in dataclasses.fields(ILQROptions):  # the optimizer's own options
-        if option.name.startswith("control_"):
-            continue  # +-inf are allowed control bounds
-        cases += [(f"optimizer.{option.name}", v, f"optimizer.{option.name}")
-                  for v in ("inf", "nan", "-1")]
+    for name, option in ILQROptions.model_fields.items():  # the optimizer's own options
+        if name.startswith("control_") or option.annotation not in (int, float):
+            continue  # +-inf are allowed control bounds; strings and flags are not numbers
+        cases += [(f"optimizer.{name}", v, f"optimizer.{name}") for v in ("inf", "nan", "-1")]
     return cases
 
 
@@ -308,7 +306,7 @@ def test_list_into_a_closed_pipe_ends_quietly():
 
 SCHEMA_KEYS = {table: list(field.annotation.model_fields) for table, field in
                Config.model_fields.items()}
-SCHEMA_KEYS["optimizer"] += [f.name for f in dataclasses.fields(ILQROptions)]
+SCHEMA_KEYS["optimizer"] += list(ILQROptions.model_fields)
 DEFAULTS = resolve({}).to_dict()
 
 toml_text = st.text(st.characters(blacklist_categories=("Cs",)), max_size=12)

@@ -33,7 +33,7 @@ from bilevel.optimizers.base import OptimizerResult
 
 #: iLQR settings under which an LQ problem is solved to rounding (two Newton steps)
 EXACT = dict(control_lower=-np.inf, control_upper=np.inf, gradient_tolerance=1e-12,
-             cost_tolerance=1e-14, regularization_init=1e-9)
+             cost_tolerance=1e-14, regularization_init=1e-14, regularization_min=1e-14)
 
 
 # --------------------------------------------------------------------------------------

@@ -219,3 +219,15 @@ def test_embedded_default_study_is_the_schema_defaults_and_the_annotated_file():
     assert load(None) == {}
     annotated = resolve(load(Path(__file__).parent.parent / "experiments/box_rotation.toml"))
     assert annotated.to_dict() == resolve({}).to_dict()
+
+
+def test_resolved_configs_pickle():
+    """A resolved config (its class is built per task) survives pickling, as process pools
+    and Dask need."""
+    import pickle
+
+    from bilevel.config import resolve
+
+    cfg = resolve({"contact_model": {"name": "fdlc"}, "task": {"horizon": 5}})
+    back = pickle.loads(pickle.dumps(cfg))
+    assert type(back) is type(cfg) and back.to_dict() == cfg.to_dict()

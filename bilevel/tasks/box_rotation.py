@@ -410,7 +410,8 @@ class BoxRotation(Task):
         return run_metrics(states, controls, readouts["contact_forces"], goal=math.radians(goal),
                            layout=layout, mu_pusher=self.table.mu_pusher,
                            control_weight=cost.control_weight,
-                           normal_velocity=readouts["normal_velocity"], time_step=self.h)
+                           normal_velocity=readouts["normal_velocity"], gap=readouts["gap"],
+                           time_step=self.h)
 
     def meta(self) -> dict[str, Any]:
         return {**super().meta(), "time_step": self.h, "box_side": self.params.box_side,

@@ -488,7 +488,8 @@ class PlanarPush(Task):
                                control_weight=cost.control_weight,
                                position_tolerance=self.position_tolerance_mm * 1e-3,
                                yaw_tolerance=math.radians(self.yaw_tolerance_deg)),
-                **relaxation_artefact(forces, readouts["normal_velocity"], self.h)}
+                **relaxation_artefact(forces, readouts["normal_velocity"], readouts["gap"],
+                                      self.h)}
 
     def meta(self) -> dict[str, Any]:
         return {**super().meta(), "time_step": self.h, "box_side": self.table.box_side,
