@@ -98,6 +98,9 @@ class ConeLayout:
         is the half line and is listed with ``nonneg``.
     identity : ndarray
         The cone identity ``e`` (1 on orthant rows and SOC heads, 0 elsewhere).
+    blocks : ndarray of int64, (n_blocks, 3)
+        ``[kind, first row, dim]`` per cone in row order, kind 0 zero, 1 orthant (also
+        SOC(1)), 2 SOC: the layout as the compiled kernels (:mod:`bilevel.kernels`) take it.
     """
 
     m: int
@@ -108,6 +111,7 @@ class ConeLayout:
     arrow_rows: np.ndarray
     arrow_cols: np.ndarray
     arrow_src: np.ndarray
+    blocks: np.ndarray
 
 
 @lru_cache(maxsize=256)
@@ -116,15 +120,19 @@ def cone_layout(cones: tuple[Cone, ...]) -> ConeLayout:
     zero: list[int] = []
     nonneg: list[int] = []
     soc: dict[int, list[list[int]]] = {}
+    kernel_blocks: list[tuple[int, int, int]] = []
     row = 0
     for cone in cones:
         idx = list(range(row, row + cone.dim))
         if cone.kind == "zero":
             zero += idx
+            kernel_blocks.append((0, row, cone.dim))
         elif cone.kind == "nonneg" or cone.dim == 1:
             nonneg += idx
+            kernel_blocks.append((1, row, cone.dim))
         else:
             soc.setdefault(cone.dim, []).append(idx)
+            kernel_blocks.append((2, row, cone.dim))
         row += cone.dim
     m = row
     identity = np.zeros(m)
@@ -156,6 +164,7 @@ def cone_layout(cones: tuple[Cone, ...]) -> ConeLayout:
         arrow_rows=as_int(rows),
         arrow_cols=as_int(cols),
         arrow_src=as_int(src),
+        blocks=np.asarray(kernel_blocks, dtype=np.int64).reshape(-1, 3),
     )
 
 

@@ -40,13 +40,25 @@ projection form of the KKT conditions (robust at degenerate points) to a relativ
 residual of about 1e-13, and :func:`central_point` reaches ``s o z = kappa e`` exactly by
 damped Newton steps with the matrix ``K`` above, started from the solution split onto the
 central path.
+
+Three implementations sit behind these functions, chosen per program by
+:func:`linear_algebra_path`: compiled kernels (:mod:`bilevel.kernels`, numba) for dense
+programs up to :data:`DENSE_MAX` rows of ``K``, sparse LU factorizations (SuperLU,
+:mod:`bilevel.sparse_kkt`) above that, and the plain numpy code here, the reference that the
+others are tested against. ``BILEVEL_COMPILED=0`` in the environment, or
+:func:`use_compiled` (``False``), selects the plain code instead of the compiled kernels.
 """
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+import os
+from collections.abc import Iterator
+from contextlib import contextmanager
+from dataclasses import dataclass, field
+from typing import Any, NamedTuple
 
 import numpy as np
+import scipy.sparse as sp
 from scipy.linalg.lapack import dgetrf as _getrf
 from scipy.linalg.lapack import dgetrs as _getrs
 
@@ -63,25 +75,270 @@ from bilevel.errors import InvalidInputError, SolverError
 from bilevel.solution import Solution
 
 __all__ = [
+    "DegenerateBlock",
     "KKTSystem",
     "SparseDirections",
     "SolutionAdjoint",
     "SolutionDerivative",
     "central_point",
+    "compiled_enabled",
     "kkt_residual",
+    "linear_algebra_path",
     "refine",
     "solution_adjoint",
     "solution_derivative",
+    "use_compiled",
 ]
 
 #: Pivot ratio of the LU factor below which the KKT matrix is treated as singular.
 SINGULAR_PIVOT_RATIO = 1e-12
 
+#: A row's residual is measured against its own scale, but never against less than this
+#: fraction of the largest row scale of the same kind (see :func:`kkt_residual`).
+RESIDUAL_FLOOR = 1e-8
+
+#: Programs whose reduced KKT matrix has more rows than this (n + m) take the sparse path.
+DENSE_MAX = 300
+
+#: A cone block is degenerate (not strictly complementary) when the smallest eigenvalue of
+#: ``s + z`` is at most this fraction of ``max(||s||_inf, ||z||_inf)``.
+DEGENERACY_TOLERANCE = 1e-9
+
+_settings: dict[str, Any] = {
+    "compiled": os.environ.get("BILEVEL_COMPILED", "1").strip() not in ("0", "false", "no"),
+    "path": "auto",
+}
+_kernels_module: Any = None
+
+
+def compiled_enabled() -> bool:
+    """Whether dense programs go to the compiled kernels (else the plain numpy code)."""
+    return bool(_settings["compiled"]) and _kernels() is not None
+
+
+@contextmanager
+def use_compiled(enabled: bool = True) -> Iterator[None]:
+    """Context manager: compiled kernels on (default) or off (the plain numpy reference).
+
+    The default comes from the environment: ``BILEVEL_COMPILED=0`` turns them off.
+    """
+    previous = _settings["compiled"]
+    _settings["compiled"] = bool(enabled)
+    try:
+        yield
+    finally:
+        _settings["compiled"] = previous
+
+
+@contextmanager
+def linear_algebra_path(path: str) -> Iterator[None]:
+    """Context manager forcing ``"dense"`` or ``"sparse"`` linear algebra (``"auto"``: by size).
+
+    ``"auto"`` takes the dense path (compiled or plain, see :func:`use_compiled`) when
+    ``n + m <= DENSE_MAX``, else the sparse path.
+    """
+    if path not in ("auto", "dense", "sparse"):
+        raise InvalidInputError("path", f"must be 'auto', 'dense' or 'sparse', got {path!r}")
+    previous = _settings["path"]
+    _settings["path"] = path
+    try:
+        yield
+    finally:
+        _settings["path"] = previous
+
+
+def _kernels() -> Any:
+    """The compiled kernels module (imports numba on first use), or None without numba."""
+    global _kernels_module
+    if _kernels_module is None:
+        try:
+            from bilevel import kernels
+        except ImportError:  # pragma: no cover - numba is a dependency
+            _kernels_module = False
+        else:
+            _kernels_module = kernels
+    return _kernels_module or None
+
+
+def _path(program: ConeProgram) -> str:
+    """``"compiled"``, ``"plain"`` or ``"sparse"`` for this program."""
+    path = _settings["path"]
+    if path == "sparse" or (path == "auto" and program.n + program.m > DENSE_MAX):
+        return "sparse"
+    return "compiled" if compiled_enabled() else "plain"
+
 
 def _dense(program: ConeProgram) -> tuple[np.ndarray, np.ndarray]:
-    return program.dense()
+    """``(P, A)`` as C-contiguous float arrays (converted copies are kept on the program)."""
+    P, A = program.P, program.A
+    if (type(P) is np.ndarray and type(A) is np.ndarray and P.dtype == np.float64
+            and A.dtype == np.float64 and P.flags.c_contiguous and A.flags.c_contiguous):
+        return P, A
+    cached = program.__dict__.get("_dense_c")
+    if cached is None or cached[0] is not P or cached[1] is not A:
+        Pd, Ad = program.dense()
+        cached = (P, A, np.ascontiguousarray(Pd, dtype=float),
+                  np.ascontiguousarray(Ad, dtype=float))
+        program.__dict__["_dense_c"] = cached
+    return cached[2], cached[3]
 
 
+def _vectors(program: ConeProgram) -> tuple[np.ndarray, np.ndarray]:
+    q, b = program.q, program.b
+    if type(q) is not np.ndarray or q.dtype != np.float64:
+        q = np.asarray(q, dtype=float)
+    if type(b) is not np.ndarray or b.dtype != np.float64:
+        b = np.asarray(b, dtype=float)
+    return q, b
+
+
+def _f(v: np.ndarray) -> np.ndarray:
+    """A float64 contiguous 1-D copy-free view where possible."""
+    return np.ascontiguousarray(v, dtype=float)
+
+
+# --------------------------------------------------------------------------- residual
+def _scaled_max(r: np.ndarray, scale: np.ndarray, floor: float) -> float:
+    if scale.size == 0:
+        return 0.0
+    smax = float(scale.max())
+    if smax == 0.0:
+        return 0.0
+    return float((np.abs(r) / np.maximum(scale, floor * smax)).max())
+
+
+def _rows(P, q, A, b, x, s, z):
+    """Dual/primal rows and their scales (sparse or dense ``P, A``)."""
+    Px = P @ x
+    rd = Px + q + A.T @ z
+    ax = np.abs(x)
+    absA = abs(A)
+    dd = abs(P) @ ax + np.abs(q) + absA.T @ np.abs(z)
+    rp = A @ x + s - b
+    pd = absA @ ax + np.abs(b) + np.abs(s)
+    if pd.size:
+        arow = absA.max(axis=1)
+        pd = np.maximum(pd, RESIDUAL_FLOOR * (arow.toarray().ravel() if sp.issparse(arow)
+                                              else arow))
+    return rd, dd, rp, pd, Px
+
+
+def _plain_residual(P, q, A, b, layout: ConeLayout, x, s, z, kappa: float) -> float:
+    rd, dd, rp, pd, Px = _rows(P, q, A, b, x, s, z)
+    zero = layout.zero
+    rp[zero] = np.abs(rp[zero]) + np.abs(s[zero])
+    dual = _scaled_max(rd, dd, RESIDUAL_FLOOR)
+    primal = _scaled_max(rp, pd, RESIDUAL_FLOOR)
+    comp_vec = jordan_product(layout, s, z) - kappa * layout.identity
+    comp_vec[zero] = 0.0
+    nn = layout.nonneg
+    gap = (abs(float(x @ Px)) + abs(float(q @ x)) + abs(float(b @ z)) + kappa
+           + float(np.abs(s[nn]) @ np.abs(z[nn])))
+    for idx in layout.soc.values():
+        gap += float(np.linalg.norm(s[idx], axis=1) @ np.linalg.norm(z[idx], axis=1))
+    cnum = float(np.abs(comp_vec).max()) if comp_vec.size else 0.0
+    comp = cnum / gap if cnum > 0 else 0.0
+    cone = 0.0
+    if min(min_eigenvalue(layout, s, scalar=True), min_eigenvalue(layout, z, scalar=True)) < 0:
+        ps = project_with_jacobian(layout, s)[0]
+        pz = project_with_jacobian(layout, z)[0]
+        ds, dz = ps - s, pz - z
+        ds[zero] = 0.0
+        dz[zero] = 0.0
+        cone = max(_scaled_max(ds, pd, RESIDUAL_FLOOR),
+                   _scaled_max(A.T @ dz, dd, RESIDUAL_FLOOR))
+    return float(max(dual, primal, comp, cone))
+
+
+def kkt_residual(
+    program: ConeProgram,
+    x: np.ndarray,
+    s: np.ndarray,
+    z: np.ndarray,
+    kappa: float = 0.0,
+) -> float:
+    r"""Scaled KKT residual of ``(x, s, z)`` at complementarity ``kappa``.
+
+    Every part is measured against the magnitudes of the terms it is made of, row by row,
+    so that the number means the same on a program and on any diagonally rescaled copy of
+    it (rows of ``A, b`` scaled, variables scaled, the objective scaled: what a solver's
+    equilibration does), up to the floor below. The maximum of
+
+    - dual: :math:`\max_j |Px + q + A^\top z|_j / d_j`,
+      :math:`d = |P||x| + |q| + |A|^\top |z|`
+    - primal: :math:`\max_i |Ax + s - b|_i / p_i`, :math:`p = |A||x| + |b| + |s|`; on
+      zero-cone rows :math:`|s_i|` is added to the numerator (their slack must vanish)
+    - complementarity: :math:`\|s \circ z - \kappa e\|_\infty / g` over cone rows, with
+      the duality-gap scale
+      :math:`g = |x^\top P x| + |q^\top x| + |b^\top z| + \sum_k \|s_k\| \|z_k\| + \kappa`
+      (:math:`k` over cone blocks, orthant rows one by one)
+    - cone membership: what projecting onto the cones would change, in the same row
+      scales: :math:`\Pi_{\mathcal K}(s) - s` against ``p`` and
+      :math:`A^\top (\Pi_{\mathcal K}(z) - z)` against ``d`` (cone rows only).
+
+    Here ``|.|`` is elementwise. Two floors keep rows whose terms all (nearly) vanish from
+    being measured against their own rounding noise: ``p_i`` is at least
+    ``RESIDUAL_FLOOR * max_k |A_ik|`` (``RESIDUAL_FLOOR`` = 1e-8: one unit of ``x`` seen
+    through the row's largest coefficient, which matters only where the solution itself is
+    below 1e-8 units, such as a body at rest), and each of ``d_j``, ``p_i`` is at least
+    ``RESIDUAL_FLOOR`` times the largest of its kind. Both floors scale with the rows, so
+    the residual is invariant under scaling rows of ``(A, b)`` (blockwise for SOC) and the
+    objective, and under scaling variables as long as no floor is active. Dual and primal
+    parts lie in [0, 1]. A point with residual 1e-10 (the solve tolerance) is the exact
+    KKT point of a program whose data differ from the given ones by about 1e-10 relative
+    to the terms they meet.
+    """
+    q, b = _vectors(program)
+    path = _path(program)
+    kappa = float(kappa)
+    if path == "compiled":
+        P, A = _dense(program)
+        return float(_kernels().kkt_residual(P, q, A, b, program.layout.blocks, _f(x), _f(s),
+                                             _f(z), kappa, RESIDUAL_FLOOR))
+    if path == "sparse":
+        from bilevel import sparse_kkt
+
+        P, A = sparse_kkt.csc(program)
+    else:
+        P, A = _dense(program)
+    return _plain_residual(P, q, A, b, program.layout, x, s, z, kappa)
+
+
+# --------------------------------------------------------------------------- degeneracy
+class DegenerateBlock(NamedTuple):
+    """A cone block where ``s + z`` is not in the cone's interior (``s = z = 0`` in an
+    orthant row, or a not strictly complementary SOC pair): ``block`` is its index in
+    ``program.cones``, ``rows`` the rows of ``A`` concerned."""
+
+    block: int
+    kind: str
+    rows: tuple[int, ...]
+
+
+def degenerate_blocks(
+    program: ConeProgram, s: np.ndarray, z: np.ndarray
+) -> tuple[DegenerateBlock, ...]:
+    """The cone blocks of ``program`` at which ``(s, z)`` is not strictly complementary."""
+    layout = program.layout
+    if layout.m == 0:
+        return ()
+    scale = max(float(np.abs(s).max()), float(np.abs(z).max()), 1e-300)
+    tol = DEGENERACY_TOLERANCE * scale
+    w = s + z
+    out = []
+    for k, (kind, start, dim) in enumerate(layout.blocks.tolist()):
+        if kind == 1:
+            rows = tuple(int(i) for i in range(start, start + dim) if w[i] <= tol)
+            if rows:
+                out.append(DegenerateBlock(k, "nonneg", rows))
+        elif kind == 2:
+            wb = w[start : start + dim]
+            if wb[0] - np.linalg.norm(wb[1:]) <= tol:
+                out.append(DegenerateBlock(k, "soc", tuple(range(start, start + dim))))
+    return tuple(out)
+
+
+# --------------------------------------------------------------------------- KKT system
 def _lu_solve(lu: tuple[np.ndarray, np.ndarray], rhs: np.ndarray, trans: bool) -> np.ndarray:
     """LU solve; several right-hand sides go column by column.
 
@@ -98,43 +355,6 @@ def _lu_solve(lu: tuple[np.ndarray, np.ndarray], rhs: np.ndarray, trans: bool) -
     return out
 
 
-def kkt_residual(
-    program: ConeProgram,
-    x: np.ndarray,
-    s: np.ndarray,
-    z: np.ndarray,
-    kappa: float = 0.0,
-) -> float:
-    r"""Relative KKT residual of ``(x, s, z)`` at complementarity ``kappa``.
-
-    The maximum of
-
-    - dual: :math:`\|Px + q + A^\top z\|_\infty` over
-      :math:`\max(1, \|Px\|_\infty, \|q\|_\infty, \|A^\top z\|_\infty)`
-    - primal: :math:`\|Ax + s - b\|_\infty / \max(1, \|Ax\|_\infty, \|b\|_\infty, \|s\|_\infty)`
-    - complementarity: :math:`\|s \circ z - \kappa e\|_\infty / \max(1, \|s\|_\infty \|z\|_\infty)`
-      (on zero-cone rows: ``|s|``)
-    - cone membership: the most negative eigenvalue of ``s`` or ``z`` over cone blocks,
-      divided by ``max(1, ||s||, ||z||)``.
-    """
-    P, A = _dense(program)
-    layout = program.layout
-    Px, Atz, Ax = P @ x, A.T @ z, A @ x
-    # infinity norms, one reduction per block of vectors
-    rd, px, qn, atz = np.abs(np.stack([Px + program.q + Atz, Px, program.q, Atz])).max(axis=1)
-    comp_vec = jordan_product(layout, s, z) - kappa * layout.identity
-    comp_vec[layout.zero] = s[layout.zero]
-    rp, ax, bn, sn, zn, cv = np.abs(
-        np.stack([Ax + s - program.b, Ax, program.b, s, z, comp_vec])
-    ).max(axis=1)
-    dual = rd / max(1.0, px, qn, atz)
-    primal = rp / max(1.0, ax, bn, sn)
-    comp = cv / max(1.0, sn * zn)
-    eig = min(min_eigenvalue(layout, s, scalar=True), min_eigenvalue(layout, z, scalar=True))
-    cone = max(0.0, -eig) / max(1.0, sn, zn)
-    return float(max(dual, primal, comp, cone))
-
-
 class KKTSystem:
     """The factored reduced KKT matrix ``K`` at a point ``(x, s, z)``.
 
@@ -147,40 +367,86 @@ class KKTSystem:
     Attributes
     ----------
     degenerate : bool
-        ``K`` is (numerically) singular; solves are least-squares (minimum norm).
+        ``K`` is (numerically) singular: its LU factor has a pivot below 1e-12 times the
+        largest. Solves then return the minimum-norm least-squares solution.
+    degenerate_blocks : tuple of DegenerateBlock
+        When ``degenerate``: the cone blocks that are not strictly complementary (see
+        :func:`degenerate_blocks`); empty if ``K`` is singular for another reason (linearly
+        dependent active constraints, e.g. redundant equality rows).
+    path : str
+        ``"compiled"``, ``"plain"`` or ``"sparse"``: the implementation that factored ``K``.
+
+    Notes
+    -----
+    At a degenerate orthant row (``s_i = z_i = 0``) the row of ``K`` that carries its
+    complementarity vanishes, so the derivative is not unique: both one-sided derivatives
+    (the row held active, ``ds_i = 0``, or inactive, ``dz_i = 0``) solve the remaining
+    equations, and so does every point of the line through them. The least-squares
+    fallback returns the point of that solution set with the smallest ``||(dx, dz)||``: a
+    point on that line (for ``min x^2/2, x >= 0`` at ``q = 0`` it is the mean of the two
+    one-sided derivatives; in general not necessarily between them).
     """
 
     def __init__(self, program: ConeProgram, x: np.ndarray, s: np.ndarray, z: np.ndarray):
         self.program = program
         self.x, self.s, self.z = x, s, z
-        P, A = _dense(program)
-        self._A = A
+        self.path = path = _path(program)
         layout = program.layout
         n, m = program.n, program.m
-        Zt = arrow(layout, z)
-        Zt[layout.zero, layout.zero] = 1.0
-        St = arrow(layout, s)
-        self._Zt = Zt
-        K = np.empty((n + m, n + m))
-        K[:n, :n] = P
-        K[:n, n:] = A.T
-        K[n:, :n] = -Zt @ A
-        K[n:, n:] = St
-        self.K = K
-        self._lu = None
-        lu, piv, info = _getrf(K)
-        pivots = np.abs(np.diag(lu))
-        self.degenerate = bool(
-            info != 0 or pivots.min() <= SINGULAR_PIVOT_RATIO * max(pivots.max(), 1e-300)
-        )
-        if not self.degenerate:
-            self._lu = (lu, piv)
+        self._factors: Any = None
+        if path == "compiled":
+            P, A = _dense(program)
+            self._A = A
+            self._zc = _f(z)
+            K, factors, piv, singular = _kernels().kkt_factor(P, A, layout.blocks, _f(s),
+                                                              self._zc)
+            self.K = K
+            self._factors = (K, factors, piv, singular)
+            self.degenerate = bool(singular)
+        elif path == "sparse":
+            from bilevel import sparse_kkt
+
+            self._sparse = sparse_kkt.KKTFactor(program, x, s, z)
+            self._A = self._sparse.A
+            self._Zt = self._sparse.Zt
+            self.K = self._sparse.K
+            self.degenerate = self._sparse.singular
+        else:
+            P, A = _dense(program)
+            self._A = A
+            Zt = arrow(layout, z)
+            Zt[layout.zero, layout.zero] = 1.0
+            St = arrow(layout, s)
+            self._Zt = Zt
+            K = np.empty((n + m, n + m))
+            K[:n, :n] = P
+            K[:n, n:] = A.T
+            K[n:, :n] = -Zt @ A
+            K[n:, n:] = St
+            self.K = K
+            self._lu = None
+            lu, piv, info = _getrf(K)
+            pivots = np.abs(np.diag(lu))
+            self.degenerate = bool(
+                info != 0 or pivots.min() <= SINGULAR_PIVOT_RATIO * max(pivots.max(), 1e-300)
+            )
+            if not self.degenerate:
+                self._lu = (lu, piv)
+        self.degenerate_blocks: tuple[DegenerateBlock, ...] = (
+            degenerate_blocks(program, s, z) if self.degenerate else ())
 
     @property
     def n(self) -> int:
         return self.program.n
 
     def _solve(self, rhs: np.ndarray, trans: bool = False) -> np.ndarray:
+        if self.path == "compiled":
+            vector = rhs.ndim == 1
+            r = np.ascontiguousarray(rhs.reshape(-1, 1) if vector else rhs, dtype=float)
+            out = _kernels().kkt_solve(*self._factors, r, trans)
+            return out[:, 0] if vector else out
+        if self.path == "sparse":
+            return self._sparse.solve(rhs, trans)
         if self._lu is not None:
             return _lu_solve(self._lu, rhs, trans)
         K = self.K.T if trans else self.K
@@ -193,13 +459,28 @@ class KKTSystem:
 
         Both may be (n,)/(m,) vectors or (n, p)/(m, p) matrices of p directions.
         """
-        rhs = np.concatenate([rhs_x, -self._Zt @ rhs_b], axis=0)
+        if self.path == "compiled":
+            vector = rhs_x.ndim == 1
+            rx = np.ascontiguousarray(rhs_x.reshape(-1, 1) if vector else rhs_x, dtype=float)
+            rb = np.ascontiguousarray(rhs_b.reshape(-1, 1) if vector else rhs_b, dtype=float)
+            dx, dz, ds = _kernels().solve_reduced(*self._factors, self._A,
+                                                  self.program.layout.blocks, self._zc, rx, rb)
+            if vector:
+                return dx[:, 0], dz[:, 0], ds[:, 0]
+            return dx, dz, ds
+        rhs = np.concatenate([rhs_x, -(self._Zt @ rhs_b)], axis=0)
         sol = self._solve(rhs)
         n = self.n
         dx, dz = sol[:n], sol[n:]
         ds = rhs_b - self._A @ dx
         ds[self.program.layout.zero] = 0.0
         return dx, dz, ds
+
+    def _zt_times(self, v: np.ndarray) -> np.ndarray:
+        if self.path == "compiled":
+            return _kernels().arrow_times(self.program.layout.blocks, self._zc,
+                                          np.ascontiguousarray(v.reshape(-1, 1)), True)[:, 0]
+        return self._Zt @ v
 
     def jacobian(
         self,
@@ -243,6 +524,10 @@ class KKTSystem:
         ``u = g_s - \tilde Z^\top w_2``: ``dL/dq = -w_1``, ``dL/db = u``,
         ``dL/dA = -(z w_1^\top + u x^\top)``, ``dL/dP = -(w_1 x^\top + x w_1^\top)/2``
         (the symmetric gradient: equal to ``-w_1 x^\top`` on symmetric perturbations).
+        ``Z~`` is symmetric (arrow matrices are), so ``Z~' w_2 = Z~ w_2``. On the sparse
+        path ``dP`` and ``dA`` are returned as sparse matrices with the patterns of the
+        program's ``P`` and ``A`` (a gradient outside them is rarely wanted and would be
+        dense); elsewhere they are dense.
         """
         n, m = self.program.n, self.program.m
         gx = np.zeros(n) if gx is None else _check(np.asarray(gx, float), (n,), "gx")
@@ -252,10 +537,14 @@ class KKTSystem:
         gs[self.program.layout.zero] = 0.0  # ds = 0 on zero rows
         w = self._solve(np.concatenate([gx - self._A.T @ gs, gz]), trans=True)
         w1, w2 = w[:n], w[n:]
-        u = gs - self._Zt.T @ w2
-        dP = -0.5 * (np.outer(w1, self.x) + np.outer(self.x, w1))
-        dA = -(np.outer(self.z, w1) + np.outer(u, self.x))
-        return SolutionAdjoint(dP=dP, dq=-w1, dA=dA, db=u, degenerate=self.degenerate)
+        u = gs - self._zt_times(w2)
+        if self.path == "sparse":
+            dP, dA = self._sparse.outer_gradients(w1, u, self.x, self.z)
+        else:
+            dP = -0.5 * (np.outer(w1, self.x) + np.outer(self.x, w1))
+            dA = -(np.outer(self.z, w1) + np.outer(u, self.x))
+        return SolutionAdjoint(dP=dP, dq=-w1, dA=dA, db=u, degenerate=self.degenerate,
+                               degenerate_blocks=self.degenerate_blocks)
 
 
 def _num_directions(*arrays: np.ndarray | None) -> int:
@@ -276,6 +565,11 @@ def _check(arr: np.ndarray, shape: tuple[int, ...], name: str) -> np.ndarray:
     if not np.all(np.isfinite(arr)):
         raise InvalidInputError(name, "contains non-finite entries")
     return arr
+
+
+_NO_INT = np.zeros(0, dtype=np.int64)
+_NO_FLOAT = np.zeros(0)
+_NO_MATRIX = np.zeros((0, 0))
 
 
 class SparseDirections:
@@ -332,6 +626,17 @@ class SparseDirections:
     ) -> tuple[np.ndarray, np.ndarray]:
         """``(rhs_x, rhs_b)`` at the point ``(x, z)`` (see the class docstring)."""
         p = self.p
+        if compiled_enabled():
+            def ints(a):
+                return np.ascontiguousarray(a, dtype=np.int64)
+
+            dP = self.dP or (_NO_INT, _NO_INT, _NO_INT, _NO_FLOAT)
+            dA = self.dA or (_NO_INT, _NO_INT, _NO_INT, _NO_FLOAT)
+            dq = _NO_MATRIX if self.dq is None else np.ascontiguousarray(self.dq, dtype=float)
+            db = _NO_MATRIX if self.db is None else np.ascontiguousarray(self.db, dtype=float)
+            return _kernels().contract(
+                p, n, m, _f(x), _f(z), ints(dP[0]), ints(dP[1]), ints(dP[2]), _f(dP[3]), dq,
+                ints(dA[0]), ints(dA[1]), ints(dA[2]), _f(dA[3]), db)
         rhs_x = np.zeros((n, p)) if self.dq is None else -np.asarray(self.dq, dtype=float)
         rhs_b = np.zeros((m, p)) if self.db is None else np.array(self.db, dtype=float)
         if self.dP is not None:
@@ -349,8 +654,9 @@ class SolutionDerivative:
     """Directional derivatives of the solution: ``dx`` (n, p), ``dz`` (m, p), ``ds`` (m, p).
 
     ``x, s, z`` is the point that was differentiated (the central-path point when
-    ``kappa > 0``); ``degenerate`` says the KKT matrix was singular there and a
-    least-squares solve was used.
+    ``kappa > 0``); ``degenerate`` says the KKT matrix was singular there and the
+    minimum-norm least-squares solution is returned (see :class:`KKTSystem`);
+    ``degenerate_blocks`` names the cone blocks responsible.
     """
 
     dx: np.ndarray
@@ -361,19 +667,22 @@ class SolutionDerivative:
     x: np.ndarray
     s: np.ndarray
     z: np.ndarray
+    degenerate_blocks: tuple[DegenerateBlock, ...] = field(default_factory=tuple)
 
 
 @dataclass
 class SolutionAdjoint:
     """Gradients of a scalar of the solution with respect to the data ``P, q, A, b``."""
 
-    dP: np.ndarray
+    dP: Any
     dq: np.ndarray
-    dA: np.ndarray
+    dA: Any
     db: np.ndarray
     degenerate: bool
+    degenerate_blocks: tuple[DegenerateBlock, ...] = field(default_factory=tuple)
 
 
+# --------------------------------------------------------------------------- refinement
 def _newton(
     program: ConeProgram,
     x: np.ndarray,
@@ -381,7 +690,7 @@ def _newton(
     z: np.ndarray,
     kappa: float,
 ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """One Newton direction on the KKT residual at complementarity ``kappa``."""
+    """One Newton direction on the KKT residual at complementarity ``kappa`` (plain path)."""
     layout = program.layout
     P, A = _dense(program)
     r1 = P @ x + program.q + A.T @ z
@@ -427,15 +736,28 @@ def refine(
     product, this converges fast also at degenerate points (``s = z = 0`` in a block, or a
     non-strictly complementary pair), which optimized contact trajectories visit often.
     Returned ``s, z`` lie in their cones and are exactly complementary; a step is kept only
-    if it lowers :func:`kkt_residual` (halving up to 4 times).
+    if it lowers the dual and primal parts of :func:`kkt_residual` (halving up to 4 times).
 
     Returns
     -------
     x, s, z, residual, steps
+        ``residual`` is :func:`kkt_residual` of the returned point (complementarity and
+        cone membership are exact after the projection, so it is the dual and primal part).
     """
+    path = _path(program)
+    q, b = _vectors(program)
+    if path == "compiled":
+        P, A = _dense(program)
+        x, s, z, best, steps = _kernels().refine(P, q, A, b, program.layout.blocks, _f(x),
+                                                  _f(s), _f(z), int(max_steps),
+                                                  float(tolerance), RESIDUAL_FLOOR)
+        return x, s, z, float(best), int(steps)
+    if path == "sparse":
+        from bilevel import sparse_kkt
+
+        return sparse_kkt.refine(program, x, s, z, max_steps=max_steps, tolerance=tolerance)
     layout = program.layout
     P, A = _dense(program)
-    q, b = program.q, program.b
     n, m = program.n, program.m
     w = s - z
     w[layout.zero] = -z[layout.zero]
@@ -444,11 +766,8 @@ def refine(
         # s = Pi(w), z = Pi(w) - w are exactly complementary and in their cones, so only
         # the dual and primal rows of the KKT residual can be nonzero
         proj, D = project_with_jacobian(layout, w_)
-        Px, Atz, Ax = P @ x_, A.T @ (proj - w_), A @ x_
-        rd, rp = Px + q + Atz, Ax + proj - b
-        nd = np.abs(np.stack([rd, Px, q, Atz])).max(axis=1)
-        npr = np.abs(np.stack([rp, Ax, b, proj])).max(axis=1)
-        res = max(nd[0] / max(1.0, nd[1], nd[2], nd[3]), npr[0] / max(1.0, npr[1], npr[2], npr[3]))
+        rd, dd, rp, pd, _ = _rows(P, q, A, b, x_, proj, proj - w_)
+        res = max(_scaled_max(rd, dd, RESIDUAL_FLOOR), _scaled_max(rp, pd, RESIDUAL_FLOOR))
         return res, rd, rp, proj, D
 
     best, rd, rp, proj, D = residual(x, w)
@@ -474,9 +793,6 @@ def refine(
         x, w = x_new, w_new
         best, rd, rp, proj, D = trial
         steps += 1
-    # complementarity and cone membership are exact after the projection, so the dual and
-    # primal rows are the whole KKT residual (kkt_residual would return the same up to
-    # rounding in SOC blocks)
     return x, proj, proj - w, best, steps
 
 
@@ -504,21 +820,41 @@ def central_point(
     """
     if not kappa > 0:
         raise InvalidInputError("kappa", f"must be > 0 for the central path, got {kappa}")
+    path = _path(program)
+    if path == "compiled":
+        q, b = _vectors(program)
+        P, A = _dense(program)
+        x, s, z, steps, res = _kernels().central_point(
+            P, q, A, b, program.layout.blocks, _f(x), _f(s), _f(z), float(kappa),
+            int(max_steps), float(tolerance), RESIDUAL_FLOOR)
+    elif path == "sparse":
+        from bilevel import sparse_kkt
+
+        x, s, z, steps, res = sparse_kkt.central_point(program, x, s, z, kappa,
+                                                        max_steps=max_steps,
+                                                        tolerance=tolerance)
+    else:
+        x, s, z, steps, res = _plain_central_point(program, x, s, z, kappa, max_steps,
+                                                   tolerance)
+    if res <= tolerance or (steps == max_steps and res <= 1e3 * tolerance):
+        return x, s, z, steps
+    raise SolverError("centering_failed", f"central path at kappa={kappa} not reached: {res:.2e}")
+
+
+def _plain_central_point(program, x, s, z, kappa, max_steps, tolerance):
     layout = program.layout
     s, z = _split(layout, s, z, kappa)
     s[layout.zero] = 0.0
     res = kkt_residual(program, x, s, z, kappa)
     for step in range(max_steps):
         if res <= tolerance:
-            return x, s, z, step
+            return x, s, z, step, res
         dx, ds, dz = _newton(program, x, s, z, kappa)
         alpha = min(1.0, 0.99 * max_step(layout, s, ds), 0.99 * max_step(layout, z, dz))
         x, s, z = x + alpha * dx, s + alpha * ds, z + alpha * dz
         s[layout.zero] = 0.0
         res = kkt_residual(program, x, s, z, kappa)
-    if res <= 1e3 * tolerance:
-        return x, s, z, max_steps
-    raise SolverError("centering_failed", f"central path at kappa={kappa} not reached: {res:.2e}")
+    return x, s, z, max_steps, res
 
 
 def _point(solution: Solution) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
@@ -542,7 +878,7 @@ def kkt_system(program: ConeProgram, solution: Solution, kappa: float = 0.0) -> 
 def solution_derivative(
     program: ConeProgram,
     solution: Solution,
-    dP: np.ndarray | None = None,
+    dP: np.ndarray | SparseDirections | None = None,
     dq: np.ndarray | None = None,
     dA: np.ndarray | None = None,
     db: np.ndarray | None = None,
@@ -555,7 +891,7 @@ def solution_derivative(
     program, solution
         A program and its solved :class:`~bilevel.Solution`.
     dP : (n, n, p), dq : (n, p), dA : (m, n, p), db : (m, p), optional
-        Data directions; omitted ones are zero.
+        Data directions; omitted ones are zero. Or one :class:`SparseDirections` as ``dP``.
     kappa : float
         0 for the exact derivative; > 0 differentiates at the central-path point
         ``s o z = kappa e`` (smoothed through contact/stiction).
@@ -563,13 +899,14 @@ def solution_derivative(
     Returns
     -------
     SolutionDerivative
-        ``dx`` (n, p), ``dz`` (m, p), ``ds`` (m, p), and whether the point was degenerate.
+        ``dx`` (n, p), ``dz`` (m, p), ``ds`` (m, p), whether the point was degenerate and
+        which cone blocks made it so.
     """
     system = kkt_system(program, solution, kappa)
     dx, dz, ds = system.jacobian(dP, dq, dA, db)
     return SolutionDerivative(
         dx=dx, dz=dz, ds=ds, kappa=kappa, degenerate=system.degenerate,
-        x=system.x, s=system.s, z=system.z,
+        x=system.x, s=system.s, z=system.z, degenerate_blocks=system.degenerate_blocks,
     )
 
 
