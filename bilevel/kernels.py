@@ -4,9 +4,10 @@ The same algorithms as the plain numpy code in :mod:`bilevel.sensitivity` and
 :mod:`bilevel.cone_algebra`, written as loops over a cone layout given as a small int array
 ``blocks`` (n_blocks, 3) of rows ``[kind, first row, dim]`` (kind 0 zero, 1 orthant, 2 SOC;
 :attr:`bilevel.ConeLayout.blocks`). They allocate little, call no BLAS (so no thread pool is
-ever woken for these small solves) and exploit zeros: the LU factorization skips zero
-multipliers and zero pivot-row entries, and its triangular solves run over the nonzeros only,
-so the block-diagonal cone parts and the banded task programs cost what their nonzeros cost.
+ever woken for these small solves) and exploit zeros: the LU factorization (left-looking,
+partial pivoting, in a fill-reducing column order computed once per structure) and its
+triangular solves run over the nonzeros only, so the block-diagonal cone parts and the
+banded task programs cost what their nonzeros cost.
 
 Nothing here is public API: :mod:`bilevel.sensitivity` dispatches to these functions for
 dense programs (see :func:`bilevel.sensitivity.compiled`). The first call of each kernel
@@ -334,162 +335,300 @@ def kkt_residual(P, q, A, b, blocks, x, s, z, kappa, floor):
 
 # --------------------------------------------------------------------------- LU
 @njit(cache=True)
-def lu_factor(M):
-    """LU with partial pivoting of a copy of ``M`` (LAPACK ``getrf`` conventions).
+def _grow(idx, val, need):
+    """``(idx, val)`` with room for ``need`` entries (doubling)."""
+    if need <= idx.shape[0]:
+        return idx, val
+    size = max(need, 2 * idx.shape[0])
+    idx2 = np.empty(size, np.int64)
+    val2 = np.empty(size)
+    idx2[: idx.shape[0]] = idx
+    val2[: val.shape[0]] = val
+    return idx2, val2
 
-    Returns ``(lu, piv, info, singular)``: unit-lower ``L`` and ``U`` in ``lu``, row ``k``
-    swapped with ``piv[k]`` at step ``k``, ``info = k + 1`` for the first exactly zero pivot
-    (0 if none), and ``singular``: ``info != 0`` or ``min |U_kk| <= 1e-12 max |U_kk|``.
-    Zero multipliers and zero pivot-row entries are skipped, so sparse matrices (in dense
-    storage) cost about their fill.
+
+@njit(cache=True)
+def _reach(ap, ai, col, lp, li, pinv, mark, stamp, xi, stack, pstack):
+    """Rows reachable from the nonzeros of column ``col`` in the graph of ``L`` (depth
+    first), in topological order in ``xi[top:]``; returns ``top``."""
+    N = pinv.shape[0]
+    top = N
+    for e in range(ap[col], ap[col + 1]):
+        start = ai[e]
+        if mark[start] == stamp:
+            continue
+        head = 0
+        stack[0] = start
+        while head >= 0:
+            j = stack[head]
+            jl = pinv[j]
+            if mark[j] != stamp:
+                mark[j] = stamp
+                pstack[head] = lp[jl] + 1 if jl >= 0 else 0
+            done = True
+            end = lp[jl + 1] if jl >= 0 else 0
+            for q in range(pstack[head], end):
+                i = li[q]
+                if mark[i] == stamp:
+                    continue
+                pstack[head] = q + 1
+                head += 1
+                stack[head] = i
+                done = False
+                break
+            if done:
+                head -= 1
+                top -= 1
+                xi[top] = j
+    return top
+
+
+@njit(cache=True)
+def lu_factor(M, col_order):
+    """Sparse LU with partial pivoting of dense-stored ``M``, columns taken in ``col_order``.
+
+    Left-looking (Gilbert-Peierls): column ``c_k = col_order[k]`` is solved against the
+    ``L`` computed so far, over the rows it reaches only, and the entry of largest
+    magnitude among rows not yet pivotal becomes the pivot (the diagonal ``M[c_k, c_k]`` on
+    ties, as the order is symmetric). The cost is that of the nonzeros and their fill; a
+    fill-reducing order keeps it low, and never changes the pivot rule.
+
+    Returns ``(factors, info, singular)``: ``factors = (pinv, col_order, lp, li, lx, up,
+    ui, ux)`` with ``pinv[i]`` the step at which row ``i`` was pivotal, ``L`` unit lower
+    (CSC in pivot order, diagonal first) and ``U`` upper (CSC, diagonal last) such that
+    ``M[pinv^-1][:, col_order] = L U``; ``info = k + 1`` if step ``k`` found no nonzero
+    pivot (the factorization stops there; 0 if none) and ``singular``: ``info != 0`` or
+    ``min |U_kk| <= 1e-12 max |U_kk|``.
     """
     N = M.shape[0]
-    lu = M.copy()
-    piv = np.empty(N, np.int64)
+    # CSC of M, by rows (M is row-major)
+    ap = np.zeros(N + 1, np.int64)
+    for i in range(N):
+        for j in range(N):
+            if M[i, j] != 0.0:
+                ap[j + 1] += 1
+    for j in range(N):
+        ap[j + 1] += ap[j]
+    ai = np.empty(ap[N], np.int64)
+    ax = np.empty(ap[N])
+    fill = ap[:N].copy()
+    for i in range(N):
+        for j in range(N):
+            v = M[i, j]
+            if v != 0.0:
+                e = fill[j]
+                ai[e] = i
+                ax[e] = v
+                fill[j] = e + 1
+    cap = 4 * ap[N] + N
+    lp = np.zeros(N + 1, np.int64)
+    up = np.zeros(N + 1, np.int64)
+    li = np.empty(cap, np.int64)
+    lx = np.empty(cap)
+    ui = np.empty(cap, np.int64)
+    ux = np.empty(cap)
+    pinv = np.full(N, -1, np.int64)
+    x = np.zeros(N)
+    xi = np.empty(N, np.int64)
+    stack = np.empty(N, np.int64)
+    pstack = np.empty(N, np.int64)
+    mark = np.full(N, -1, np.int64)
+    lnz = 0
+    unz = 0
     info = 0
-    cols = np.empty(N, np.int64)
-    for k in range(N):
-        p = k
-        big = abs(lu[k, k])
-        for i in range(k + 1, N):
-            v = abs(lu[i, k])
-            if v > big:
-                big = v
-                p = i
-        piv[k] = p
-        if big == 0.0:
-            if info == 0:
-                info = k + 1
-            continue
-        if p != k:
-            for j in range(N):
-                t = lu[k, j]
-                lu[k, j] = lu[p, j]
-                lu[p, j] = t
-        inv = 1.0 / lu[k, k]
-        nc = 0
-        for j in range(k + 1, N):
-            if lu[k, j] != 0.0:
-                cols[nc] = j
-                nc += 1
-        dense_row = 2 * nc > N - k - 1
-        for i in range(k + 1, N):
-            if lu[i, k] == 0.0:
-                continue
-            l = lu[i, k] * inv
-            lu[i, k] = l
-            if dense_row:
-                for j in range(k + 1, N):
-                    lu[i, j] -= l * lu[k, j]
-            else:
-                for c in range(nc):
-                    j = cols[c]
-                    lu[i, j] -= l * lu[k, j]
     big = 0.0
     small = np.inf
     for k in range(N):
-        v = abs(lu[k, k])
+        col = col_order[k]
+        lp[k] = lnz
+        up[k] = unz
+        li, lx = _grow(li, lx, lnz + N)
+        ui, ux = _grow(ui, ux, unz + N)
+        top = _reach(ap, ai, col, lp, li, pinv, mark, k, xi, stack, pstack)
+        for e in range(ap[col], ap[col + 1]):
+            x[ai[e]] = ax[e]
+        for q in range(top, N):
+            j = xi[q]
+            jl = pinv[j]
+            if jl < 0:
+                continue
+            xj = x[j]  # L has a unit diagonal
+            for e in range(lp[jl] + 1, lp[jl + 1]):
+                x[li[e]] -= lx[e] * xj
+        ipiv = -1
+        amax = -1.0
+        for q in range(top, N):
+            i = xi[q]
+            if pinv[i] < 0:
+                v = abs(x[i])
+                if v > amax:
+                    amax = v
+                    ipiv = i
+            else:
+                ui[unz] = pinv[i]
+                ux[unz] = x[i]
+                unz += 1
+        if ipiv < 0 or amax <= 0.0:
+            info = k + 1
+            break
+        if pinv[col] < 0 and abs(x[col]) >= amax:
+            ipiv = col
+        pivot = x[ipiv]
+        ui[unz] = k
+        ux[unz] = pivot
+        unz += 1
+        pinv[ipiv] = k
+        li[lnz] = ipiv
+        lx[lnz] = 1.0
+        lnz += 1
+        for q in range(top, N):
+            i = xi[q]
+            if pinv[i] < 0:
+                li[lnz] = i
+                lx[lnz] = x[i] / pivot
+                lnz += 1
+            x[i] = 0.0
+        v = abs(pivot)
         big = max(big, v)
         small = min(small, v)
+    lp[N] = lnz
+    up[N] = unz
+    if info == 0:
+        for e in range(lnz):
+            li[e] = pinv[li[e]]
     singular = info != 0 or (N > 0 and small <= SINGULAR_PIVOT_RATIO * max(big, 1e-300))
-    return lu, piv, info, singular
+    factors = (pinv, col_order, lp, li[:lnz].copy(), lx[:lnz].copy(), up, ui[:unz].copy(),
+               ux[:unz].copy())
+    return factors, info, singular
 
 
 @njit(cache=True)
-def lu_compress(lu):
-    """The nonzeros of ``L`` (strictly lower) and ``U`` (strictly upper) by rows, and diag U."""
-    N = lu.shape[0]
-    nl = 0
-    nu = 0
-    for i in range(N):
-        for j in range(N):
-            if lu[i, j] != 0.0:
-                if j < i:
-                    nl += 1
-                elif j > i:
-                    nu += 1
-    lptr = np.zeros(N + 1, np.int64)
-    lidx = np.empty(nl, np.int64)
-    lval = np.empty(nl)
-    uptr = np.zeros(N + 1, np.int64)
-    uidx = np.empty(nu, np.int64)
-    uval = np.empty(nu)
-    diag = np.empty(N)
-    a = 0
-    c = 0
-    for i in range(N):
-        for j in range(N):
-            v = lu[i, j]
-            if v != 0.0:
-                if j < i:
-                    lidx[a] = j
-                    lval[a] = v
-                    a += 1
-                elif j > i:
-                    uidx[c] = j
-                    uval[c] = v
-                    c += 1
-        diag[i] = lu[i, i]
-        lptr[i + 1] = a
-        uptr[i + 1] = c
-    return lptr, lidx, lval, uptr, uidx, uval, diag
-
-
-@njit(cache=True)
-def lu_solve(factors, piv, rhs, trans):
-    """Solve ``M X = rhs`` (``trans``: ``M' X = rhs``) for (N, p) ``rhs``, from
-    :func:`lu_factor` / :func:`lu_compress`; returns a new (N, p) array."""
-    lptr, lidx, lval, uptr, uidx, uval, diag = factors
+def lu_solve(factors, rhs, trans):
+    """Solve ``M X = rhs`` (``trans``: ``M' X = rhs``) for (N, p) ``rhs`` from
+    :func:`lu_factor` (nonsingular); returns a new (N, p) array."""
+    pinv, cols, lp, li, lx, up, ui, ux = factors
     N, p = rhs.shape
-    x = rhs.copy()
+    y = np.empty((N, p))
+    out = np.empty((N, p))
     if not trans:
+        for i in range(N):
+            k = pinv[i]
+            for c in range(p):
+                y[k, c] = rhs[i, c]
+        for j in range(N):  # L y = P b
+            for e in range(lp[j] + 1, lp[j + 1]):
+                r = li[e]
+                v = lx[e]
+                for c in range(p):
+                    y[r, c] -= v * y[j, c]
+        for j in range(N - 1, -1, -1):  # U w = y
+            inv = 1.0 / ux[up[j + 1] - 1]
+            for c in range(p):
+                y[j, c] *= inv
+            for e in range(up[j], up[j + 1] - 1):
+                r = ui[e]
+                v = ux[e]
+                for c in range(p):
+                    y[r, c] -= v * y[j, c]
         for k in range(N):
-            j = piv[k]
-            if j != k:
-                for c in range(p):
-                    t = x[k, c]
-                    x[k, c] = x[j, c]
-                    x[j, c] = t
-        for i in range(N):
-            for a in range(lptr[i], lptr[i + 1]):
-                j = lidx[a]
-                l = lval[a]
-                for c in range(p):
-                    x[i, c] -= l * x[j, c]
-        for i in range(N - 1, -1, -1):
-            for a in range(uptr[i], uptr[i + 1]):
-                j = uidx[a]
-                u = uval[a]
-                for c in range(p):
-                    x[i, c] -= u * x[j, c]
-            inv = 1.0 / diag[i]
+            col = cols[k]
             for c in range(p):
-                x[i, c] *= inv
-    else:
-        # M = Pi' L U, so M' = U' L' Pi: solve with U', then L', then undo the swaps
-        for i in range(N):
-            inv = 1.0 / diag[i]
+                out[col, c] = y[k, c]
+        return out
+    # M' y = r with M = P' L U Q': U' v = Q' r, L' t = v, y = P' t
+    for k in range(N):
+        col = cols[k]
+        for c in range(p):
+            y[k, c] = rhs[col, c]
+    for j in range(N):
+        for e in range(up[j], up[j + 1] - 1):
+            r = ui[e]
+            v = ux[e]
             for c in range(p):
-                x[i, c] *= inv
-            for a in range(uptr[i], uptr[i + 1]):
-                j = uidx[a]
-                u = uval[a]
-                for c in range(p):
-                    x[j, c] -= u * x[i, c]
-        for i in range(N - 1, -1, -1):
-            for a in range(lptr[i], lptr[i + 1]):
-                j = lidx[a]
-                l = lval[a]
-                for c in range(p):
-                    x[j, c] -= l * x[i, c]
-        for k in range(N - 1, -1, -1):
-            j = piv[k]
-            if j != k:
-                for c in range(p):
-                    t = x[k, c]
-                    x[k, c] = x[j, c]
-                    x[j, c] = t
-    return x
+                y[j, c] -= v * y[r, c]
+        inv = 1.0 / ux[up[j + 1] - 1]
+        for c in range(p):
+            y[j, c] *= inv
+    for j in range(N - 1, -1, -1):
+        for e in range(lp[j] + 1, lp[j + 1]):
+            r = li[e]
+            v = lx[e]
+            for c in range(p):
+                y[j, c] -= v * y[r, c]
+    for i in range(N):
+        k = pinv[i]
+        for c in range(p):
+            out[i, c] = y[k, c]
+    return out
+
+
+@njit(cache=True)
+def minimum_degree_order(pattern):
+    """A fill-reducing elimination order of the symmetric pattern ``pattern | pattern'``
+    (minimum degree on the elimination graph; ties by index)."""
+    N = pattern.shape[0]
+    adj = np.zeros((N, N), np.bool_)
+    for i in range(N):
+        for j in range(N):
+            if i != j and (pattern[i, j] or pattern[j, i]):
+                adj[i, j] = True
+    degree = np.zeros(N, np.int64)
+    for i in range(N):
+        for j in range(N):
+            if adj[i, j]:
+                degree[i] += 1
+    alive = np.ones(N, np.bool_)
+    order = np.empty(N, np.int64)
+    nbrs = np.empty(N, np.int64)
+    for k in range(N):
+        v = -1
+        best = N + 1
+        for i in range(N):
+            if alive[i] and degree[i] < best:
+                best = degree[i]
+                v = i
+        order[k] = v
+        alive[v] = False
+        nn = 0
+        for j in range(N):
+            if adj[v, j] and alive[j]:
+                nbrs[nn] = j
+                nn += 1
+        for a in range(nn):
+            i = nbrs[a]
+            adj[i, v] = False
+            for b in range(nn):
+                j = nbrs[b]
+                if i != j and not adj[i, j]:
+                    adj[i, j] = True
+            d = 0
+            for j in range(N):
+                if adj[i, j] and alive[j]:
+                    d += 1
+            degree[i] = d
+    return order
+
+
+@njit(cache=True)
+def kkt_pattern(P, A, blocks):
+    """Nonzero pattern of ``K`` (and of the refinement Jacobian) with whole cone blocks."""
+    n, m = P.shape[0], A.shape[0]
+    pat = np.zeros((n + m, n + m), np.bool_)
+    for i in range(n):
+        for j in range(n):
+            pat[i, j] = P[i, j] != 0.0
+    for b in range(blocks.shape[0]):
+        kind, st, d = blocks[b, 0], blocks[b, 1], blocks[b, 2]
+        for i in range(st, st + d):
+            # rows coupled by the arrow matrices: the whole block for SOC, else row i alone
+            lo, hi = (st, st + d) if kind == SOC else (i, i + 1)
+            for r in range(lo, hi):
+                pat[n + i, n + r] = True
+                for j in range(n):
+                    if A[r, j] != 0.0:
+                        pat[n + i, j] = True
+                        pat[j, n + i] = True
+    return pat
 
 
 @njit(cache=True)
@@ -559,30 +698,30 @@ def kkt_matrix(P, A, blocks, s, z):
 
 
 @njit(cache=True)
-def kkt_factor(P, A, blocks, s, z):
-    """``K`` and its LU factors: ``(K, factors, piv, singular)``."""
+def kkt_factor(P, A, blocks, s, z, order):
+    """``K`` and its LU factors (columns in ``order``): ``(K, factors, singular)``."""
     K = kkt_matrix(P, A, blocks, s, z)
-    lu, piv, _, singular = lu_factor(K)
-    return K, lu_compress(lu), piv, singular
+    factors, _, singular = lu_factor(K, order)
+    return K, factors, singular
 
 
 @njit(cache=True)
-def kkt_solve(K, factors, piv, singular, rhs, trans):
+def kkt_solve(K, factors, singular, rhs, trans):
     """``K X = rhs`` (``K' X = rhs``): LU, or least squares where ``K`` is singular."""
     if singular:
         return lstsq(K, rhs, trans)
-    return lu_solve(factors, piv, rhs, trans)
+    return lu_solve(factors, rhs, trans)
 
 
 @njit(cache=True)
-def solve_reduced(K, factors, piv, singular, A, blocks, z, rhs_x, rhs_b):
+def solve_reduced(K, factors, singular, A, blocks, z, rhs_x, rhs_b):
     """``(dx, dz, ds)`` for ``rhs_x = -dP x - dq - dA'z`` and ``rhs_b = db - dA x`` (2-D)."""
     n, m = A.shape[1], A.shape[0]
     p = rhs_x.shape[1]
     rhs = np.empty((n + m, p))
     rhs[:n] = rhs_x
     rhs[n:] = -arrow_times(blocks, z, rhs_b, True)
-    sol = kkt_solve(K, factors, piv, singular, rhs, False)
+    sol = kkt_solve(K, factors, singular, rhs, False)
     dx = np.ascontiguousarray(sol[:n])
     dz = np.ascontiguousarray(sol[n:])
     ds = rhs_b.copy()
@@ -639,7 +778,7 @@ def _refine_residual(P, q, A, b, blocks, x, w, proj, jac, floor):
 
 
 @njit(cache=True)
-def refine(P, q, A, b, blocks, x, s, z, max_steps, tolerance, floor):
+def refine(P, q, A, b, blocks, x, s, z, max_steps, tolerance, floor, order):
     """Semismooth Newton polish of :func:`bilevel.sensitivity.refine`: ``(x, s, z, res, steps)``."""
     n, m = P.shape[0], A.shape[0]
     x = x.copy()
@@ -671,22 +810,23 @@ def refine(P, q, A, b, blocks, x, s, z, max_steps, tolerance, floor):
             for j in range(m):
                 J[i, n + j] = 0.0
         for bl in range(blocks.shape[0]):
-            st, d = blocks[bl, 1], blocks[bl, 2]
+            kind, st, d = blocks[bl, 0], blocks[bl, 1], blocks[bl, 2]
             for k in range(st, st + d):
-                for r in range(st, st + d):
+                # D couples the rows of an SOC block; elsewhere it is diagonal
+                lo, hi = (st, st + d) if kind == SOC else (k, k + 1)
+                for r in range(lo, hi):
                     dk = jac[r, k] - (1.0 if r == k else 0.0)
                     if dk != 0.0:
                         for i in range(n):
                             J[i, n + k] += A[r, i] * dk
-                for r in range(st, st + d):
                     J[n + r, n + k] = jac[r, k]
         for i in range(n):
             F[i, 0] = -rd[i]
         for i in range(m):
             F[n + i, 0] = -rp[i]
-        lu, piv, info, _ = lu_factor(J)
+        factors, info, _ = lu_factor(J, order)
         if info == 0:
-            step = lu_solve(lu_compress(lu), piv, F, False)
+            step = lu_solve(factors, F, False)
         else:
             step = lstsq(J, F, False)
         accepted = False
@@ -718,7 +858,7 @@ def refine(P, q, A, b, blocks, x, s, z, max_steps, tolerance, floor):
 
 # --------------------------------------------------------------------------- central path
 @njit(cache=True)
-def _newton(P, q, A, b, blocks, x, s, z, kappa, identity):
+def _newton(P, q, A, b, blocks, x, s, z, kappa, identity, order):
     """One Newton direction on the KKT conditions at complementarity ``kappa``."""
     n, m = P.shape[0], A.shape[0]
     r1 = q.copy()
@@ -743,14 +883,14 @@ def _newton(P, q, A, b, blocks, x, s, z, kappa, identity):
         if blocks[bl, 0] == ZERO:
             for i in range(blocks[bl, 1], blocks[bl, 1] + blocks[bl, 2]):
                 r3[i] = s[i]
-    K, factors, piv, singular = kkt_factor(P, A, blocks, s, z)
+    K, factors, singular = kkt_factor(P, A, blocks, s, z, order)
     zr2 = arrow_times(blocks, z, r2.reshape(m, 1), True)
     rhs = np.empty((n + m, 1))
     for i in range(n):
         rhs[i, 0] = -r1[i]
     for i in range(m):
         rhs[n + i, 0] = -r3[i] + zr2[i, 0]
-    sol = kkt_solve(K, factors, piv, singular, rhs, False)
+    sol = kkt_solve(K, factors, singular, rhs, False)
     dx = sol[:n, 0].copy()
     dz = sol[n:, 0].copy()
     ds = -r2
@@ -763,7 +903,7 @@ def _newton(P, q, A, b, blocks, x, s, z, kappa, identity):
 
 
 @njit(cache=True)
-def central_point(P, q, A, b, blocks, x, s, z, kappa, max_steps, tolerance, floor):
+def central_point(P, q, A, b, blocks, x, s, z, kappa, max_steps, tolerance, floor, order):
     """Damped Newton to ``s o z = kappa e`` of :func:`bilevel.sensitivity.central_point`:
     ``(x, s, z, steps, residual)``."""
     m = A.shape[0]
@@ -782,7 +922,7 @@ def central_point(P, q, A, b, blocks, x, s, z, kappa, max_steps, tolerance, floo
     for step in range(max_steps):
         if res <= tolerance:
             return x, s, z, step, res
-        dx, ds, dz = _newton(P, q, A, b, blocks, x, s, z, kappa, identity)
+        dx, ds, dz = _newton(P, q, A, b, blocks, x, s, z, kappa, identity, order)
         alpha = min(1.0, min(0.99 * max_step(blocks, s, ds), 0.99 * max_step(blocks, z, dz)))
         x = x + alpha * dx
         s = s + alpha * ds

@@ -168,6 +168,40 @@ def _path(program: ConeProgram) -> str:
     return "compiled" if compiled_enabled() else "plain"
 
 
+#: Up to this many rows of ``K`` the compiled LU takes columns in their natural order.
+NATURAL_ORDER_MAX = 24
+_orders: dict[Any, tuple[Any, np.ndarray]] = {}
+
+
+def _order(program: ConeProgram, P: np.ndarray, A: np.ndarray) -> np.ndarray:
+    """Fill-reducing column order for the compiled LU of this program's KKT matrices.
+
+    Computed once per structure (minimum degree on the nonzeros of the first program seen
+    with it): programs rebuilt with the same ``structure`` masks share it, others with the
+    same nonzero pattern too. The order decides speed only, never the result's validity.
+    """
+    N = program.n + program.m
+    if N <= NATURAL_ORDER_MAX:
+        key: Any = N
+    elif program.structure is not None:
+        key = (id(program.structure), program.cones)
+    else:
+        key = (program.cones, np.packbits(P != 0).tobytes(), np.packbits(A != 0).tobytes())
+    hit = _orders.get(key)
+    if hit is not None and (N <= NATURAL_ORDER_MAX or program.structure is None
+                            or hit[0] is program.structure):
+        return hit[1]
+    if N <= NATURAL_ORDER_MAX:
+        order = np.arange(N, dtype=np.int64)
+    else:
+        kn = _kernels()
+        order = kn.minimum_degree_order(kn.kkt_pattern(P, A, program.layout.blocks))
+    if len(_orders) >= 256:
+        _orders.pop(next(iter(_orders)))
+    _orders[key] = (program.structure, order)
+    return order
+
+
 def _dense(program: ConeProgram) -> tuple[np.ndarray, np.ndarray]:
     """``(P, A)`` as C-contiguous float arrays (converted copies are kept on the program)."""
     P, A = program.P, program.A
@@ -398,10 +432,10 @@ class KKTSystem:
             P, A = _dense(program)
             self._A = A
             self._zc = _f(z)
-            K, factors, piv, singular = _kernels().kkt_factor(P, A, layout.blocks, _f(s),
-                                                              self._zc)
+            K, factors, singular = _kernels().kkt_factor(P, A, layout.blocks, _f(s), self._zc,
+                                                         _order(program, P, A))
             self.K = K
-            self._factors = (K, factors, piv, singular)
+            self._factors = (K, factors, singular)
             self.degenerate = bool(singular)
         elif path == "sparse":
             from bilevel import sparse_kkt
@@ -750,7 +784,8 @@ def refine(
         P, A = _dense(program)
         x, s, z, best, steps = _kernels().refine(P, q, A, b, program.layout.blocks, _f(x),
                                                   _f(s), _f(z), int(max_steps),
-                                                  float(tolerance), RESIDUAL_FLOOR)
+                                                  float(tolerance), RESIDUAL_FLOOR,
+                                                  _order(program, P, A))
         return x, s, z, float(best), int(steps)
     if path == "sparse":
         from bilevel import sparse_kkt
@@ -826,7 +861,7 @@ def central_point(
         P, A = _dense(program)
         x, s, z, steps, res = _kernels().central_point(
             P, q, A, b, program.layout.blocks, _f(x), _f(s), _f(z), float(kappa),
-            int(max_steps), float(tolerance), RESIDUAL_FLOOR)
+            int(max_steps), float(tolerance), RESIDUAL_FLOOR, _order(program, P, A))
     elif path == "sparse":
         from bilevel import sparse_kkt
 
