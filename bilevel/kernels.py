@@ -779,7 +779,8 @@ def _refine_residual(P, q, A, b, blocks, x, w, proj, jac, floor):
 
 @njit(cache=True)
 def refine(P, q, A, b, blocks, x, s, z, max_steps, tolerance, floor, order):
-    """Semismooth Newton polish of :func:`bilevel.sensitivity.refine`: ``(x, s, z, res, steps)``."""
+    """Semismooth Newton polish of :func:`bilevel.sensitivity.refine`:
+    ``(x, s, z, residual, steps, objective)``."""
     n, m = P.shape[0], A.shape[0]
     x = x.copy()
     w = s - z
@@ -853,7 +854,13 @@ def refine(P, q, A, b, blocks, x, s, z, max_steps, tolerance, floor, order):
         proj[:] = proj_t
         jac[:, :] = jac_t
         steps += 1
-    return x, proj.copy(), proj - w, best, steps
+    objective = 0.0
+    for i in range(n):
+        acc = 0.0
+        for j in range(n):
+            acc += P[i, j] * x[j]
+        objective += x[i] * (0.5 * acc + q[i])
+    return x, proj.copy(), proj - w, best, steps, objective
 
 
 # --------------------------------------------------------------------------- central path

@@ -778,19 +778,24 @@ def refine(
         ``residual`` is :func:`kkt_residual` of the returned point (complementarity and
         cone membership are exact after the projection, so it is the dual and primal part).
     """
+    return _refine(program, x, s, z, max_steps, tolerance)[:5]
+
+
+def _refine(program, x, s, z, max_steps=10, tolerance=1e-13):
+    """:func:`refine`, plus the objective where the compiled path has it (else None)."""
     path = _path(program)
     q, b = _vectors(program)
     if path == "compiled":
         P, A = _dense(program)
-        x, s, z, best, steps = _kernels().refine(P, q, A, b, program.layout.blocks, _f(x),
-                                                  _f(s), _f(z), int(max_steps),
-                                                  float(tolerance), RESIDUAL_FLOOR,
-                                                  _order(program, P, A))
-        return x, s, z, float(best), int(steps)
+        x, s, z, best, steps, objective = _kernels().refine(
+            P, q, A, b, program.layout.blocks, _f(x), _f(s), _f(z), int(max_steps),
+            float(tolerance), RESIDUAL_FLOOR, _order(program, P, A))
+        return x, s, z, float(best), int(steps), float(objective)
     if path == "sparse":
         from bilevel import sparse_kkt
 
-        return sparse_kkt.refine(program, x, s, z, max_steps=max_steps, tolerance=tolerance)
+        return (*sparse_kkt.refine(program, x, s, z, max_steps=max_steps, tolerance=tolerance),
+                None)
     layout = program.layout
     P, A = _dense(program)
     n, m = program.n, program.m
@@ -828,7 +833,7 @@ def refine(
         x, w = x_new, w_new
         best, rd, rp, proj, D = trial
         steps += 1
-    return x, proj, proj - w, best, steps
+    return x, proj, proj - w, best, steps, None
 
 
 def central_point(

@@ -12,6 +12,7 @@ a colon, e.g. ``"qpsolvers:osqp"`` or ``"cvxpy:CLARABEL"``.
 from __future__ import annotations
 
 import importlib
+import math
 import time
 from dataclasses import dataclass, field
 from typing import Any, Protocol
@@ -21,7 +22,7 @@ import numpy as np
 from bilevel.cone_program import ConeProgram
 from bilevel.errors import SolverNotFound
 from bilevel.registry import Registry
-from bilevel.sensitivity import kkt_residual, refine
+from bilevel.sensitivity import _refine, kkt_residual
 from bilevel.solution import Solution, Status
 
 __all__ = [
@@ -140,26 +141,27 @@ def finish(
 ) -> Solution:
     """Refine a backend's answer and decide its status (shared by every backend)."""
     t0 = time.perf_counter()
-    x, z, s = (v if np.isfinite(v).all() else np.nan_to_num(v, nan=0.0, posinf=0.0, neginf=0.0)
-               for v in (np.asarray(raw.x, float), np.asarray(raw.z, float),
-                         np.asarray(raw.s, float)))
+    x, z, s = _finite(raw.x), _finite(raw.z), _finite(raw.s)
     status = raw.status
     residual = float("inf")
     steps = 0
-    if status in (Status.SOLVED, Status.INACCURATE, Status.MAX_ITERATIONS):
+    objective = None
+    if status in _REFINED:
         if polish:
-            x, s, z, residual, steps = refine(program, x, s, z)
+            x, s, z, residual, steps, objective = _refine(program, x, s, z)
         else:
             residual = kkt_residual(program, x, s, z)
         if residual <= kkt_tolerance:
             status = Status.SOLVED
         elif status is Status.SOLVED:
             status = Status.INACCURATE
-    timings = dict(raw.timings)
-    timings["refine"] = time.perf_counter() - t0
-    timings["total"] = sum(timings.get(k, 0.0) for k in ("setup", "solve", "refine"))
+    t1 = time.perf_counter()
+    timings = raw.timings
+    timings["refine"] = t1 - t0
+    timings["total"] = timings.get("setup", 0.0) + timings.get("solve", 0.0) + (t1 - t0)
     if status is Status.SOLVED:
-        objective = program.objective(x)
+        if objective is None:
+            objective = program.objective(x)
     elif status is Status.DUAL_INFEASIBLE:
         objective = -np.inf
     else:
@@ -169,6 +171,17 @@ def finish(
         objective=objective, kkt_residual=residual, refine_steps=steps, timings=timings,
         backend_status=raw.backend_status,
     )
+
+
+_REFINED = (Status.SOLVED, Status.INACCURATE, Status.MAX_ITERATIONS)
+
+
+def _finite(v: Any) -> np.ndarray:
+    """``v`` as a float array with non-finite entries set to 0 (no copy when already fine)."""
+    v = np.asarray(v, dtype=float)
+    if math.isfinite(v @ v):  # one reduction; an overflow to inf only costs the check below
+        return v
+    return np.nan_to_num(v, nan=0.0, posinf=0.0, neginf=0.0)
 
 
 def solve_with(

@@ -2,8 +2,12 @@
 
 Clarabel wants the upper triangle of ``P`` and ``A`` as CSC matrices. The backend keeps the
 solver object and the CSC index pattern of the last program; when the next program has the
-same cones and the same structure (``ConeProgram.structure`` masks, or the nonzero pattern
-for programs without them) it only gathers the new values and calls ``solver.update``.
+same cones and the same structure it only gathers the new values and calls
+``solver.update``. With ``ConeProgram.structure`` masks the kept pattern is the union of the
+nonzeros seen so far within the masks (grown, with a new solver, when a new nonzero
+appears), so a mask that bounds the nonzeros loosely costs nothing in the factorization;
+without masks it is the nonzero pattern, compared per call. Sparse programs are passed as
+they are, with a fresh solver.
 """
 
 from __future__ import annotations
@@ -60,18 +64,33 @@ def _settings(overrides: dict[str, Any]) -> clarabel.DefaultSettings:
 
 
 class _Pattern:
-    """CSC index pattern of a dense matrix restricted to a boolean mask."""
+    """CSC index pattern of a dense matrix restricted to a boolean mask.
 
-    def __init__(self, mask: np.ndarray):
-        self.mask_t = np.ascontiguousarray(mask.T)
-        cols, rows = np.nonzero(self.mask_t)  # column-major order of the original
+    ``candidates`` (optional) is the set of entries that may ever be nonzero (a program's
+    ``structure`` mask); :meth:`fits` checks that a new matrix has no nonzero among the
+    candidates outside the pattern.
+    """
+
+    def __init__(self, mask: np.ndarray, candidates: np.ndarray | None = None):
+        self.mask = mask
+        mask_t = np.ascontiguousarray(mask.T)
+        cols, rows = np.nonzero(mask_t)  # column-major order of the original
         self.indices = rows.astype(np.int64)
-        self.indptr = np.concatenate([[0], np.cumsum(self.mask_t.sum(axis=1))]).astype(np.int64)
+        self.indptr = np.concatenate([[0], np.cumsum(mask_t.sum(axis=1))]).astype(np.int64)
+        self.flat = rows * mask.shape[1] + cols  # positions in the row-major dense matrix
         self.shape = mask.shape
-        self.key = (mask.shape, self.mask_t.tobytes())
+        self.candidates = candidates
+        self.outside = (None if candidates is None
+                        else np.flatnonzero(candidates & ~mask))
 
     def values(self, dense: np.ndarray) -> np.ndarray:
-        return dense.T[self.mask_t]
+        return dense.ravel()[self.flat]
+
+    def fits(self, dense: np.ndarray) -> bool:
+        return not dense.ravel()[self.outside].any()
+
+    def grown(self, dense: np.ndarray) -> _Pattern:
+        return _Pattern(self.mask | ((dense != 0) & self.candidates), self.candidates)
 
     def matrix(self, dense: np.ndarray) -> sp.csc_matrix:
         return sp.csc_matrix((self.values(dense), self.indices, self.indptr), shape=self.shape)
@@ -108,46 +127,70 @@ class ClarabelBackend:
         self._structure: Any = None
         self._cones_seen: Any = None
 
-    def _key(self, program: ConeProgram, P: np.ndarray, A: np.ndarray):
-        if program.structure is not None:
-            P_mask, A_mask = program.structure
-        else:
-            P_mask, A_mask = P != 0, A != 0
-        P_mask = np.triu(P_mask)  # the pattern gathers the upper triangle only
-        return (program.cones, P_mask.shape, P_mask.tobytes(), A_mask.shape,
-                A_mask.tobytes()), P_mask, A_mask
-
     def tightened(self) -> ClarabelBackend:
         """A (cached) copy with tight stopping tolerances, for the refinement fallback."""
         if self._tight is None:
             self._tight = ClarabelBackend(**{**self._user_settings, **self.TIGHT})
         return self._tight
 
-    def solve_raw(self, program: ConeProgram) -> RawSolution:
-        t0 = time.perf_counter()
+    def _build(self, program: ConeProgram, pp: _Pattern, pa: _Pattern,
+               P: np.ndarray, A: np.ndarray) -> None:
+        self._solver = clarabel.DefaultSolver(
+            pp.matrix(P), np.asarray(program.q, float), pa.matrix(A),
+            np.asarray(program.b, float), _cones(program), self._settings,
+        )
+        self._patterns = (pp, pa)
+
+    def _prepare(self, program: ConeProgram) -> None:
+        """Update the kept solver, or build one (new structure, or new nonzeros)."""
+        if program.is_sparse:  # sparse data: build from it directly, no dense detour
+            P = sp.triu(sp.csc_matrix(program.P, dtype=float), format="csc")
+            A = sp.csc_matrix(program.A, dtype=float)
+            self._solver = clarabel.DefaultSolver(
+                P, np.asarray(program.q, float), A, np.asarray(program.b, float),
+                _cones(program), self._settings)
+            self._patterns = self._structure = self._key_seen = None
+            return
         P, A = program.dense()
-        same = (program.structure is not None and program.structure is self._structure
-                and program.cones == self._cones_seen)
-        if not same:
-            key, P_mask, A_mask = self._key(program, P, A)
-        if self._solver is not None and (same or key == self._key_seen):
+        structure = program.structure
+        if structure is not None:
+            # the structure masks bound the nonzeros; the kept pattern is the union of the
+            # nonzeros seen so far, so Clarabel factors what is there, not the whole mask
+            if (self._solver is not None and structure is self._structure
+                    and program.cones == self._cones_seen):
+                pp, pa = self._patterns
+                if pp.fits(P) and pa.fits(A):
+                    self._solver.update(P=pp.values(P), q=program.q, A=pa.values(A),
+                                        b=program.b)
+                    return
+                self._build(program, pp.grown(P), pa.grown(A), P, A)
+                return
+            P_cand = np.triu(np.asarray(structure[0], bool))
+            A_cand = np.asarray(structure[1], bool)
+            pp = _Pattern(np.triu(P != 0) & P_cand, P_cand)
+            pa = _Pattern((A != 0) & A_cand, A_cand)
+            self._build(program, pp, pa, P, A)
+            self._structure, self._cones_seen = structure, program.cones
+            self._key_seen = None
+            return
+        P_mask, A_mask = np.triu(P != 0), A != 0
+        key = (program.cones, P_mask.shape, P_mask.tobytes(), A_mask.shape, A_mask.tobytes())
+        if self._solver is not None and key == self._key_seen:
             pp, pa = self._patterns
             self._solver.update(P=pp.values(P), q=program.q, A=pa.values(A), b=program.b)
-        else:
-            pp, pa = _Pattern(P_mask), _Pattern(A_mask)
-            self._solver = clarabel.DefaultSolver(
-                pp.matrix(P), np.asarray(program.q, float), pa.matrix(A),
-                np.asarray(program.b, float), _cones(program), self._settings,
-            )
-            self._key_seen, self._patterns = key, (pp, pa)
-        self._structure, self._cones_seen = program.structure, program.cones
+            return
+        self._build(program, _Pattern(P_mask), _Pattern(A_mask), P, A)
+        self._key_seen, self._structure, self._cones_seen = key, None, program.cones
+
+    def solve_raw(self, program: ConeProgram) -> RawSolution:
+        t0 = time.perf_counter()
+        self._prepare(program)
         t1 = time.perf_counter()
         sol = self._solver.solve()
         t2 = time.perf_counter()
         name = str(sol.status).split(".")[-1]
-        status = _STATUS.get(name, Status.NUMERICAL_ERROR)
         return RawSolution(
             x=np.asarray(sol.x, float), z=np.asarray(sol.z, float), s=np.asarray(sol.s, float),
-            status=status, iterations=int(sol.iterations), backend_status=name,
-            timings={"setup": t1 - t0, "solve": t2 - t1},
+            status=_STATUS.get(name, Status.NUMERICAL_ERROR), iterations=int(sol.iterations),
+            backend_status=name, timings={"setup": t1 - t0, "solve": t2 - t1},
         )
