@@ -88,6 +88,7 @@ __all__ = [
     "solution_adjoint",
     "solution_derivative",
     "use_compiled",
+    "uses_sparse_path",
 ]
 
 #: Pivot ratio of the LU factor below which the KKT matrix is treated as singular.
@@ -158,6 +159,12 @@ def _kernels() -> Any:
         else:
             _kernels_module = kernels
     return _kernels_module or None
+
+
+def uses_sparse_path(program: ConeProgram) -> bool:
+    """Whether this program's KKT algebra takes the sparse path (see
+    :func:`linear_algebra_path`)."""
+    return _path(program) == "sparse"
 
 
 def _path(program: ConeProgram) -> str:
@@ -434,7 +441,7 @@ class KKTSystem:
             self._zc = _f(z)
             K, factors, singular = _kernels().kkt_factor(P, A, layout.blocks, _f(s), self._zc,
                                                          _order(program, P, A))
-            self.K = K
+            self._K = K
             self._factors = (K, factors, singular)
             self.degenerate = bool(singular)
         elif path == "sparse":
@@ -442,8 +449,6 @@ class KKTSystem:
 
             self._sparse = sparse_kkt.KKTFactor(program, x, s, z)
             self._A = self._sparse.A
-            self._Zt = self._sparse.Zt
-            self.K = self._sparse.K
             self.degenerate = self._sparse.singular
         else:
             P, A = _dense(program)
@@ -457,7 +462,7 @@ class KKTSystem:
             K[:n, n:] = A.T
             K[n:, :n] = -Zt @ A
             K[n:, n:] = St
-            self.K = K
+            self._K = K
             self._lu = None
             lu, piv, info = _getrf(K)
             pivots = np.abs(np.diag(lu))
@@ -473,17 +478,20 @@ class KKTSystem:
     def n(self) -> int:
         return self.program.n
 
+    @property
+    def K(self) -> Any:
+        """The reduced KKT matrix (dense array; a sparse array on the sparse path)."""
+        return self._sparse.K if self.path == "sparse" else self._K
+
     def _solve(self, rhs: np.ndarray, trans: bool = False) -> np.ndarray:
         if self.path == "compiled":
             vector = rhs.ndim == 1
             r = np.ascontiguousarray(rhs.reshape(-1, 1) if vector else rhs, dtype=float)
             out = _kernels().kkt_solve(*self._factors, r, trans)
             return out[:, 0] if vector else out
-        if self.path == "sparse":
-            return self._sparse.solve(rhs, trans)
         if self._lu is not None:
             return _lu_solve(self._lu, rhs, trans)
-        K = self.K.T if trans else self.K
+        K = self._K.T if trans else self._K
         return np.linalg.lstsq(K, rhs, rcond=None)[0]
 
     def solve_reduced(
@@ -502,6 +510,8 @@ class KKTSystem:
             if vector:
                 return dx[:, 0], dz[:, 0], ds[:, 0]
             return dx, dz, ds
+        if self.path == "sparse":
+            return self._sparse.solve_reduced(rhs_x, rhs_b)
         rhs = np.concatenate([rhs_x, -(self._Zt @ rhs_b)], axis=0)
         sol = self._solve(rhs)
         n = self.n
@@ -569,9 +579,12 @@ class KKTSystem:
         gs = np.zeros(m) if gs is None else _check(np.asarray(gs, float), (m,), "gs")
         gs = gs.copy()
         gs[self.program.layout.zero] = 0.0  # ds = 0 on zero rows
-        w = self._solve(np.concatenate([gx - self._A.T @ gs, gz]), trans=True)
-        w1, w2 = w[:n], w[n:]
-        u = gs - self._zt_times(w2)
+        if self.path == "sparse":
+            w1, u = self._sparse.adjoint_vectors(gx, gz, gs)
+        else:
+            w = self._solve(np.concatenate([gx - self._A.T @ gs, gz]), trans=True)
+            w1, w2 = w[:n], w[n:]
+            u = gs - self._zt_times(w2)
         if self.path == "sparse":
             dP, dA = self._sparse.outer_gradients(w1, u, self.x, self.z)
         else:

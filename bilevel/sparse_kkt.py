@@ -1,17 +1,37 @@
-r"""Sparse refinement, central point and KKT factorization for large cone programs.
+r"""Sparse refinement, central point and KKT derivatives for large cone programs.
 
-The same algorithms as the dense code of :mod:`bilevel.sensitivity`, on scipy sparse
-matrices: the reduced KKT matrix ``K = [[P, A'], [-Z~ A, S~]]`` and the refinement Jacobian
-``J = [[P, A'(D - I)], [A, D]]`` are assembled in CSC form (arrow matrices and projection
-Jacobians are block diagonal) and factored by SuperLU (``scipy.sparse.linalg.splu``, COLAMD
-column order, partial pivoting). One factorization serves every right-hand side: all
-derivative directions at once and the adjoint (a transposed solve). A factor whose smallest
-``|U_kk|`` is at most 1e-12 times the largest (or an exactly singular one) marks the matrix
-singular; solves then return the minimum-norm least-squares solution (LAPACK ``gelsd`` up to
-:data:`DENSE_LSTSQ_MAX` rows, else LSMR column by column).
+The same conditions as the dense code of :mod:`bilevel.sensitivity`, in the variables
+``(x, w)``, ``w = s - z``: with ``D`` the Jacobian of ``s(w)`` (the cone projection at an
+optimum, its smoothing ``s o z = kappa e`` at a central point; ``dz = (D - I) dw``), every
+linear system here is
+
+.. math::
+
+    J \begin{bmatrix} dx \\ dw \end{bmatrix} = \begin{bmatrix} r_1 \\ r_2 \end{bmatrix},
+    \qquad J = \begin{bmatrix} P & A^\top E \\ A & D \end{bmatrix},\quad E = D - I,
+
+refinement's semismooth Newton step, the central-point Newton step and the KKT derivative
+alike. ``D`` is block diagonal, symmetric, with eigenvalues in [0, 1] and commutes with
+``E``; scaling the second block row by ``E`` gives the symmetric quasi-definite matrix
+
+.. math::
+
+    M = \begin{bmatrix} P & A^\top E \\ E A & E D \end{bmatrix}, \qquad E D \preceq 0,
+
+which is factored by QDLDL (``qdldl``: approximate minimum degree order, LDL', no pivoting)
+after a static regularization ``+-delta`` of its diagonal blocks, removed again by iterative
+refinement against ``M``. Directions in which ``D = I`` (inactive rows: ``dz = 0``) drop
+out of the scaled row and are restored from the unscaled one. One factorization serves all
+right-hand sides and the adjoint (``J'`` through the same ``M``).
+
+Degenerate points (a cone block where ``s + z`` is not interior) have no unique ``D``; there
+the reduced KKT matrix ``K = [[P, A'], [-Z~ A, S~]]`` of :mod:`bilevel.sensitivity` is
+factored by SuperLU (``scipy.sparse.linalg.splu``) and a singular one is solved in the
+least-squares sense (minimum norm; LAPACK ``gelsd`` up to :data:`DENSE_LSTSQ_MAX` rows,
+else LSMR), as on the dense paths.
 
 :mod:`bilevel.sensitivity` sends programs here by size (``n + m > DENSE_MAX``) or on request
-(:func:`bilevel.sensitivity.linear_algebra_path`); the functions keep its conventions.
+(:func:`bilevel.sensitivity.linear_algebra_path`).
 """
 
 from __future__ import annotations
@@ -19,10 +39,11 @@ from __future__ import annotations
 from typing import Any
 
 import numpy as np
+import qdldl
 import scipy.sparse as sp
 import scipy.sparse.linalg as spla
 
-from bilevel.cone_algebra import jordan_product, max_step, split_complementary
+from bilevel.cone_algebra import split_complementary
 from bilevel.cone_program import ConeLayout, ConeProgram
 
 #: Singular systems up to this size get a dense least-squares solve, larger ones LSMR.
@@ -92,6 +113,157 @@ def project_with_jacobian(layout: ConeLayout, w: np.ndarray) -> tuple[np.ndarray
     return proj, jac
 
 
+#: Static regularization of M, relative to the largest entry of P and A.
+REGULARIZATION = 1e-10
+#: Iterative-refinement sweeps against the unregularized M (stops earlier when converged).
+REFINEMENT_SWEEPS = 6
+
+
+def _spectral_parts(layout: ConeLayout, s: np.ndarray, z: np.ndarray):
+    """Per SOC block: unit direction u of the common Jordan frame and the eigenvalues of s, z."""
+    out = {}
+    for d, idx in layout.soc.items():
+        sb, zb = s[idx], z[idx]
+        tail = sb[:, 1:] - zb[:, 1:]
+        nrm = np.linalg.norm(tail, axis=1)
+        alt = sb[:, 1:] + zb[:, 1:]
+        use_alt = nrm <= 1e-300
+        tail = np.where(use_alt[:, None], alt, tail)
+        nrm = np.linalg.norm(tail, axis=1)
+        u = np.zeros_like(tail)
+        ok = nrm > 0
+        u[ok] = tail[ok] / nrm[ok, None]
+        u[~ok, 0] = 1.0
+        ss = np.einsum("ij,ij->i", sb[:, 1:], u)
+        zs = np.einsum("ij,ij->i", zb[:, 1:], u)
+        out[d] = (idx, u, sb[:, 0] - ss, sb[:, 0] + ss, zb[:, 0] - zs, zb[:, 0] + zs)
+    return out
+
+
+def jordan_jacobian(layout: ConeLayout, s: np.ndarray,
+                    z: np.ndarray) -> tuple[sp.csc_array, sp.csc_array]:
+    r"""``D = ds/dw`` at a complementary pair or a central-path point, and the projector
+    onto its eigenvalue-1 directions (where ``dz = 0``).
+
+    ``s`` and ``z`` share a Jordan frame (``s o z = kappa e``, ``kappa >= 0``); with
+    eigenvalues :math:`\sigma_k, \zeta_k` of ``s, z`` the frame directions get
+    :math:`\sigma_k / (\sigma_k + \zeta_k)` and the rest of an SOC block
+    :math:`(\sigma_2 - \sigma_1) / (\lambda_2 - \lambda_1)`, :math:`\lambda = \sigma - \zeta`
+    (for ``kappa = 0`` the B-Jacobian of the projection at ``s - z``; for ``kappa > 0`` the
+    derivative of the smoothed split). Zero-cone rows get 0. Requires ``s + z`` interior
+    (non-degenerate blocks).
+    """
+    m = layout.m
+    nn = layout.nonneg
+    dn = s[nn] / (s[nn] + z[nn])
+    rows, cols, vals = [nn], [nn], [dn]
+    one = nn[dn == 1.0]
+    prow, pcol, pval = [one], [one], [np.ones(one.size)]
+    for d, (idx, u, s1, s2, z1, z2) in _spectral_parts(layout, s, z).items():
+        f1, f2 = s1 / (s1 + z1), s2 / (s2 + z2)
+        lam = (s2 - z2) - (s1 - z1)
+        close = np.abs(lam) <= 1e-14 * np.maximum(np.abs(s2) + np.abs(z2), 1e-300)
+        a = np.where(close, 0.5 * (f1 + f2), (s2 - s1) / np.where(close, 1.0, lam))
+        # D = f1 c1 c1' + f2 c2 c2' (frame, c = (1, -+u)/sqrt2) + a (I - frame projector)
+        b, c = 0.5 * (f1 + f2), 0.5 * (f2 - f1)
+        blocks = np.empty((idx.shape[0], d, d))
+        blocks[:, 0, 0] = b
+        blocks[:, 0, 1:] = c[:, None] * u
+        blocks[:, 1:, 0] = c[:, None] * u
+        uu = np.einsum("bi,bj->bij", u, u)
+        blocks[:, 1:, 1:] = a[:, None, None] * (np.eye(d - 1) - uu) + b[:, None, None] * uu
+        rows.append(np.broadcast_to(idx[:, :, None], blocks.shape).ravel())
+        cols.append(np.broadcast_to(idx[:, None, :], blocks.shape).ravel())
+        vals.append(blocks.ravel())
+        # eigenvalue-1 directions: a frame vector with f = 1, the rest of the block if a = 1
+        ones = np.ones((idx.shape[0], 1))
+        v1 = np.concatenate([ones, -u], axis=1) / np.sqrt(2)
+        v2 = np.concatenate([ones, u], axis=1) / np.sqrt(2)
+        outer1 = np.einsum("bi,bj->bij", v1, v1)
+        outer2 = np.einsum("bi,bj->bij", v2, v2)
+        proj = ((f1 == 1.0)[:, None, None] * outer1 + (f2 == 1.0)[:, None, None] * outer2
+                + (a == 1.0)[:, None, None] * (np.eye(d)[None] - outer1 - outer2))
+        prow.append(np.broadcast_to(idx[:, :, None], proj.shape).ravel())
+        pcol.append(np.broadcast_to(idx[:, None, :], proj.shape).ravel())
+        pval.append(proj.ravel())
+    D = sp.csc_array((np.concatenate(vals), (np.concatenate(rows), np.concatenate(cols))),
+                     shape=(m, m))
+    P1 = sp.csc_array((np.concatenate(pval), (np.concatenate(prow), np.concatenate(pcol))),
+                      shape=(m, m))
+    P1.eliminate_zeros()
+    return D, P1
+
+
+class SymmetricSystem:
+    """``J = [[P, A'E], [A, D]]`` solved through the quasi-definite ``M`` (module docstring).
+
+    ``P1`` (optional) projects onto the eigenvalue-1 directions of ``D``; only the
+    transposed solve needs it. ``reuse`` is a previous system whose factorization is updated
+    in place when ``M`` has the same pattern.
+    """
+
+    def __init__(self, P: sp.csc_array, A: sp.csc_array, D: sp.csc_array,
+                 P1: sp.csc_array | None = None, reuse: SymmetricSystem | None = None):
+        n, m = P.shape[0], A.shape[0]
+        self.n, self.m = n, m
+        self.A, self.D, self.P1 = A, D, P1
+        self.E = (D - sp.identity(m, format="csc")).tocsc()
+        M = sp.block_array([[P, A.T @ self.E], [self.E @ A, self.E @ D]], format="csc")
+        M.sum_duplicates()
+        self.M = M
+        scale = max(1.0, float(abs(P).max()) if P.nnz else 0.0,
+                    float(abs(A).max()) if A.nnz else 0.0)
+        delta = REGULARIZATION * scale
+        reg = sp.diags(np.concatenate([np.full(n, delta), np.full(m, -delta)]), format="csc")
+        upper = sp.triu(M + reg, format="csc")
+        upper.sort_indices()
+        self._pattern = (upper.indptr, upper.indices)
+        if (reuse is not None and reuse._pattern[0].shape == upper.indptr.shape
+                and reuse._pattern[1].shape == upper.indices.shape
+                and np.array_equal(reuse._pattern[0], upper.indptr)
+                and np.array_equal(reuse._pattern[1], upper.indices)):
+            self._factor = reuse._factor
+            self._factor.update(upper)
+        else:
+            self._factor = qdldl.Solver(upper)
+
+    def _solve_M(self, rhs: np.ndarray) -> np.ndarray:
+        """``M y = rhs`` (consistent), by the regularized factor and iterative refinement."""
+        y = self._factor.solve(rhs)
+        scale = max(float(np.abs(rhs).max()), 1e-300)
+        best = np.inf
+        for _ in range(REFINEMENT_SWEEPS):
+            r = rhs - self.M @ y
+            err = float(np.abs(r).max())
+            if err <= 1e-15 * scale or err >= best:
+                break
+            best = err
+            y = y + self._factor.solve(r)
+        return y
+
+    def _columns(self, fn, a: np.ndarray, b: np.ndarray):
+        if a.ndim == 1:
+            return fn(a, b)
+        out = [fn(a[:, k], b[:, k]) for k in range(a.shape[1])]
+        return tuple(np.column_stack([o[i] for o in out]) for i in range(len(out[0])))
+
+    def solve(self, r1: np.ndarray, r2: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """``(dx, dw)`` with ``J [dx; dw] = [r1; r2]`` (vectors or (., p) matrices)."""
+        def one(a, b):
+            v = self._solve_M(np.concatenate([a, self.E @ b]))
+            dx, dw = v[: self.n], v[self.n :]
+            # the rows scaled away by E (D = I there) hold exactly: restore them
+            return dx, dw + (b - self.A @ dx - self.D @ dw)
+
+        return self._columns(one, np.asarray(r1, float), np.asarray(r2, float))
+
+    def solve_transposed(self, g1: np.ndarray, g2: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """``(w1, w2)`` with ``J' [w1; w2] = [g1; g2]``."""
+        c = self.P1 @ g2 if self.P1 is not None else np.zeros_like(g2)
+        v = self._solve_M(np.concatenate([g1 - self.A.T @ c, g2 - c]))
+        return v[: self.n], self.E @ v[self.n :] + c
+
+
 class _Factor:
     """SuperLU factor of a square sparse matrix, or least squares where it is singular."""
 
@@ -99,7 +271,10 @@ class _Factor:
         self.M = M
         self.lu: Any = None
         try:
-            lu = spla.splu(M, permc_spec="COLAMD")
+            # KKT matrices are structurally symmetric: minimum degree on A + A' and a
+            # threshold (0.1) that keeps the diagonal pivots where they are large enough
+            lu = spla.splu(M, permc_spec="MMD_AT_PLUS_A", diag_pivot_thresh=0.1,
+                           options={"SymmetricMode": True})
         except RuntimeError:  # exactly singular
             lu = None
         if lu is not None:
@@ -125,21 +300,79 @@ class _Factor:
 
 
 class KKTFactor:
-    """``K = [[P, A'], [-Z~ A, S~]]`` at ``(x, s, z)``, factored once for every solve."""
+    """The KKT derivative system at ``(x, s, z)``, factored once for every solve.
+
+    Non-degenerate points: :class:`SymmetricSystem` with ``D`` from
+    :func:`jordan_jacobian`. Degenerate points, or a singular ``J`` (dependent active rows,
+    e.g. redundant equality rows: seen as a probe right-hand side that iterative refinement
+    cannot meet to 1e-9): ``K = [[P, A'], [-Z~ A, S~]]`` by SuperLU, least squares where
+    singular.
+    """
 
     def __init__(self, program: ConeProgram, x: np.ndarray, s: np.ndarray, z: np.ndarray):
-        layout = program.layout
-        P, A = csc(program)
-        self.A = A
-        self.Zt = arrow(layout, z, 1.0)
-        St = arrow(layout, s, 0.0)
-        self.K = sp.block_array([[P, A.T], [-(self.Zt @ A), St]], format="csc")
-        self._factor = _Factor(self.K)
-        self.singular = self._factor.singular
-        self._P = P
+        from bilevel.sensitivity import degenerate_blocks
 
-    def solve(self, rhs: np.ndarray, trans: bool = False) -> np.ndarray:
-        return self._factor.solve(rhs, trans)
+        self.layout = layout = program.layout
+        P, A = csc(program)
+        self.A, self._P = A, P
+        self.s, self.z = s, z
+        self.sym: SymmetricSystem | None = None
+        self._factor: _Factor | None = None
+        if not degenerate_blocks(program, s, z):
+            D, P1 = jordan_jacobian(layout, s, z)
+            sym = SymmetricSystem(P, A, D, P1)
+            # a singular J (dependent active rows) leaves a random right-hand side
+            # inconsistent: iterative refinement then stalls far from it
+            rng = np.random.default_rng(0)
+            r1, r2 = rng.normal(size=A.shape[1]), rng.normal(size=A.shape[0])
+            dx, dw = sym.solve(r1, r2)
+            err = max(float(np.abs(P @ dx + A.T @ (sym.E @ dw) - r1).max()),
+                      float(np.abs(A @ dx + sym.D @ dw - r2).max()))
+            scale = 1.0 + max(float(np.abs(dx).max()), float(np.abs(dw).max()))
+            if err <= 1e-9 * scale:
+                self.sym = sym
+        if self.sym is None:
+            self.Zt = arrow(layout, z, 1.0)
+            St = arrow(layout, s, 0.0)
+            K = sp.block_array([[P, A.T], [-(self.Zt @ A), St]], format="csc")
+            self._factor = _Factor(K)
+        self.singular = self._factor is not None and self._factor.singular
+
+    @property
+    def K(self) -> sp.csc_array:
+        """The reduced KKT matrix ``[[P, A'], [-Z~ A, S~]]`` (assembled on demand)."""
+        if self._factor is not None:
+            return self._factor.M
+        Zt = arrow(self.layout, self.z, 1.0)
+        return sp.block_array([[self._P, self.A.T], [-(Zt @ self.A),
+                                                     arrow(self.layout, self.s, 0.0)]],
+                              format="csc")
+
+    def solve_reduced(self, rhs_x: np.ndarray,
+                      rhs_b: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """``(dx, dz, ds)`` for ``rhs_x = -dP x - dq - dA'z``, ``rhs_b = db - dA x``."""
+        zero = self.layout.zero
+        if self.sym is not None:
+            dx, dw = self.sym.solve(rhs_x, rhs_b)
+            dz, ds = self.sym.E @ dw, self.sym.D @ dw
+            ds[zero] = 0.0
+            return dx, dz, ds
+        n = self.A.shape[1]
+        sol = self._factor.solve(np.concatenate([rhs_x, -(self.Zt @ rhs_b)], axis=0))
+        dx, dz = sol[:n], sol[n:]
+        ds = rhs_b - self.A @ dx
+        ds[zero] = 0.0
+        return dx, dz, ds
+
+    def adjoint_vectors(self, gx: np.ndarray, gz: np.ndarray,
+                        gs: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """Gradients of ``gx'dx + gz'dz + gs'ds`` with respect to ``rhs_x`` and ``rhs_b``
+        (``gs`` already 0 on zero-cone rows)."""
+        if self.sym is not None:
+            return self.sym.solve_transposed(gx, self.sym.E @ gz + self.sym.D @ gs)
+        n = self.A.shape[1]
+        w = self._factor.solve(np.concatenate([gx - self.A.T @ gs, gz]), trans=True)
+        return w[:n], gs - self.Zt @ w[n:]
 
     def outer_gradients(self, w1: np.ndarray, u: np.ndarray, x: np.ndarray,
                         z: np.ndarray) -> tuple[sp.csc_array, sp.csc_array]:
@@ -161,14 +394,12 @@ def refine(
     max_steps: int = 10,
     tolerance: float = 1e-13,
 ) -> tuple[np.ndarray, np.ndarray, np.ndarray, float, int]:
-    """:func:`bilevel.sensitivity.refine` with sparse Jacobians and SuperLU."""
+    """:func:`bilevel.sensitivity.refine` with the symmetric sparse Newton system."""
     from bilevel.sensitivity import RESIDUAL_FLOOR, _rows, _scaled_max
 
     layout = program.layout
     P, A = csc(program)
     q, b = np.asarray(program.q, float), np.asarray(program.b, float)
-    m = program.m
-    eye = sp.identity(m, format="csc")
     w = np.asarray(s, float) - np.asarray(z, float)
     w[layout.zero] = -np.asarray(z, float)[layout.zero]
     x = np.asarray(x, float)
@@ -181,14 +412,14 @@ def refine(
 
     best, rd, rp, proj, D = residual(x, w)
     steps = 0
-    n = program.n
+    system = None
     for _ in range(max_steps):
         if best <= tolerance:
             break
-        J = sp.block_array([[P, A.T @ (D - eye)], [A, D]], format="csc")
-        step = _Factor(J).solve(-np.concatenate([rd, rp]))
+        system = SymmetricSystem(P, A, D, reuse=system)
+        dx, dw = system.solve(-rd, -rp)
         for alpha in (1.0, 0.5, 0.25, 0.125, 0.0625):
-            x_new, w_new = x + alpha * step[:n], w + alpha * step[n:]
+            x_new, w_new = x + alpha * dx, w + alpha * dw
             trial = residual(x_new, w_new)
             if trial[0] < best:
                 break
@@ -210,32 +441,46 @@ def central_point(
     max_steps: int = 50,
     tolerance: float = 1e-13,
 ) -> tuple[np.ndarray, np.ndarray, np.ndarray, int, float]:
-    """Damped Newton steps of :func:`bilevel.sensitivity.central_point`; also returns the
-    final residual (the caller decides whether it is reached)."""
-    from bilevel.sensitivity import kkt_residual
+    """The central-path point ``s o z = kappa e`` by Newton steps in ``(x, w)``.
+
+    ``(s, z)`` is the smoothed split of ``w`` (:func:`bilevel.cone_algebra.
+    split_complementary`), so complementarity and interiority hold exactly; Newton steps
+    with ``J`` (``D`` its Jacobian) and step halving drive the dual and primal rows to
+    ``tolerance``. The same point as the damped Newton of the dense paths, reached
+    differently. Returns ``(x, s, z, steps, residual)``.
+    """
+    from bilevel.sensitivity import RESIDUAL_FLOOR, _rows, _scaled_max, kkt_residual
 
     layout = program.layout
     P, A = csc(program)
     q, b = np.asarray(program.q, float), np.asarray(program.b, float)
-    n = program.n
-    s2, z2 = split_complementary(layout, np.asarray(s, float) - np.asarray(z, float), kappa)
-    z2[layout.zero] = np.asarray(z, float)[layout.zero]
-    s2[layout.zero] = 0.0
-    x, s, z = np.asarray(x, float), s2, z2
-    res = kkt_residual(program, x, s, z, kappa)
-    for step in range(max_steps):
-        if res <= tolerance:
-            return x, s, z, step, res
-        r1 = P @ x + q + A.T @ z
-        r2 = A @ x + s - b
-        r3 = jordan_product(layout, s, z) - kappa * layout.identity
-        r3[layout.zero] = s[layout.zero]
-        system = KKTFactor(program, x, s, z)
-        sol = system.solve(np.concatenate([-r1, -r3 + system.Zt @ r2]))
-        dx, dz = sol[:n], sol[n:]
-        ds = -r2 - A @ dx
-        alpha = min(1.0, 0.99 * max_step(layout, s, ds), 0.99 * max_step(layout, z, dz))
-        x, s, z = x + alpha * dx, s + alpha * ds, z + alpha * dz
-        s[layout.zero] = 0.0
-        res = kkt_residual(program, x, s, z, kappa)
-    return x, s, z, max_steps, res
+    w = np.asarray(s, float) - np.asarray(z, float)
+    w[layout.zero] = -np.asarray(z, float)[layout.zero]
+    x = np.asarray(x, float)
+
+    def state(x_: np.ndarray, w_: np.ndarray):
+        s_, z_ = split_complementary(layout, w_, kappa)
+        rd, dd, rp, pd, _ = _rows(P, q, A, b, x_, s_, z_)
+        res = max(_scaled_max(rd, dd, RESIDUAL_FLOOR), _scaled_max(rp, pd, RESIDUAL_FLOOR))
+        return res, rd, rp, s_, z_
+
+    best, rd, rp, s, z = state(x, w)
+    system = None
+    steps = 0
+    for steps in range(max_steps):  # noqa: B007 - the count is returned
+        if best <= tolerance:
+            break
+        D, _ = jordan_jacobian(layout, s, z)
+        system = SymmetricSystem(P, A, D, reuse=system)
+        dx, dw = system.solve(-rd, -rp)
+        for alpha in (1.0, 0.5, 0.25, 0.125, 0.0625):
+            trial = state(x + alpha * dx, w + alpha * dw)
+            if trial[0] < best:
+                break
+        else:
+            break
+        x, w = x + alpha * dx, w + alpha * dw
+        best, rd, rp, s, z = trial
+    else:
+        steps = max_steps
+    return x, s, z, steps, kkt_residual(program, x, s, z, kappa)

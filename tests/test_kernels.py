@@ -1,8 +1,10 @@
 """Compiled, plain and sparse implementations of the lower-level numerics agree.
 
 The plain numpy code in ``bilevel.sensitivity`` is the reference; the compiled kernels
-(numba) and the sparse path (SuperLU) must reproduce it to 1e-12 on random programs with
-every cone placement, SOC blocks, degenerate points and the box task's step programs.
+(numba, the same algorithms) must reproduce it to 1e-12 on random programs with every cone
+placement, SOC blocks, degenerate points and the box task's step programs. The sparse path
+solves an equivalent symmetric system (QDLDL) and reaches the central point by other Newton
+steps, so it agrees to the conditioning of the KKT systems: 1e-9 here.
 """
 
 import os
@@ -18,7 +20,7 @@ import bilevel
 from bilevel import sensitivity as S
 from bilevel.solvers import make_backend
 
-TOL = 1e-12
+TOL = {"compiled": 1e-12, "sparse": 1e-9}
 PATHS = ("compiled", "sparse")
 
 
@@ -34,7 +36,7 @@ def _run(path, fn):
         return fn()
 
 
-def _close(got, want, tol=TOL):
+def _close(got, want, tol):
     got, want = np.asarray(got, float), np.asarray(want, float)
     scale = max(1.0, float(np.abs(want).max()) if want.size else 1.0)
     np.testing.assert_allclose(got, want, rtol=0, atol=tol * scale)
@@ -71,22 +73,23 @@ def _everything(program, x, s, z, p=3, seed=0):
     return out
 
 
-def _compare(got, want):
+def _compare(got, want, path):
+    tol = TOL[path]
     for key in ("residual", "residual_kappa"):
         # residuals of ~1e-16 agree to rounding; larger ones to 1e-12 relative
         assert got[key] == pytest.approx(want[key], rel=1e-9, abs=1e-14), key
     assert got["refine_residual"] <= 1e-13 and want["refine_residual"] <= 1e-13
     for a, b in zip(got["refined"], want["refined"]):
-        _close(a, b)
+        _close(a, b, tol)
     assert got["degenerate"] == want["degenerate"]
     assert got["degenerate_blocks"] == want["degenerate_blocks"]
     for a, b in zip(got["exact"], want["exact"]):
-        _close(a, b)
+        _close(a, b, tol)
     assert (got["central"] is None) == (want["central"] is None)
     if want["central"] is not None:
         for key in ("central", "smooth", "adjoint"):
             for a, b in zip(got[key], want[key]):
-                _close(a, b)
+                _close(a, b, tol)
 
 
 @pytest.mark.parametrize("path", PATHS)
@@ -97,7 +100,7 @@ def test_random_programs_agree_with_plain(path, seed):
     raw = bilevel.solve(program, polish=False)
     want = _run("plain", lambda: _everything(program, raw.x, raw.s, raw.z, seed=seed))
     got = _run(path, lambda: _everything(program, raw.x, raw.s, raw.z, seed=seed))
-    _compare(got, want)
+    _compare(got, want, path)
 
 
 def _degenerate(seed):
@@ -121,7 +124,7 @@ def test_degenerate_points_agree_with_plain(path, seed):
     got = _run(path, lambda: _everything(program, x, s, z, seed=seed))
     assert want["degenerate"]
     assert [b.rows for b in want["degenerate_blocks"]] == [(row,)]
-    _compare(got, want)
+    _compare(got, want, path)
 
 
 def _box_points():
@@ -148,7 +151,7 @@ def test_box_task_programs_agree_with_plain(path, dyn, x, u):
     want = _run("plain", lambda: _everything(program, raw.x, raw.s, raw.z, p=dyn.nx))
     got = _run(path, lambda: _everything(program, raw.x, raw.s, raw.z, p=dyn.nx))
     assert want["refine_residual"] <= 1e-13
-    _compare(got, want)
+    _compare(got, want, path)
 
 
 def test_box_step_and_jacobians_agree_with_plain():
@@ -161,7 +164,7 @@ def test_box_step_and_jacobians_agree_with_plain():
             dyn.clear_cache()
             results.append((dyn.step(x, u), *dyn.jacobians(x, u, kappa=1e-5)))
     for a, b in zip(*results):
-        _close(a, b)
+        _close(a, b, TOL["compiled"])
 
 
 def test_environment_variable_selects_the_plain_path():

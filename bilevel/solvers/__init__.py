@@ -22,7 +22,7 @@ import numpy as np
 from bilevel.cone_program import ConeProgram
 from bilevel.errors import SolverNotFound
 from bilevel.registry import Registry
-from bilevel.sensitivity import _refine, kkt_residual
+from bilevel.sensitivity import _refine, kkt_residual, uses_sparse_path
 from bilevel.solution import Solution, Status
 
 __all__ = [
@@ -147,10 +147,13 @@ def finish(
     steps = 0
     objective = None
     if status in _REFINED:
-        if polish:
+        if polish and not uses_sparse_path(program):
             x, s, z, residual, steps, objective = _refine(program, x, s, z)
         else:
+            # large programs: polish (a sparse LU per Newton step) only where needed
             residual = kkt_residual(program, x, s, z)
+            if polish and residual > kkt_tolerance:
+                x, s, z, residual, steps, objective = _refine(program, x, s, z)
         if residual <= kkt_tolerance:
             status = Status.SOLVED
         elif status is Status.SOLVED:
@@ -199,13 +202,22 @@ def solve_with(
     the backend's stopping point projects onto the wrong active set) and the backend offers
     ``tightened()`` (a copy with tight stopping tolerances), the program is solved again
     with it and the better refined answer is kept; ``timings["retry"]`` records that.
+    Programs large enough for the sparse path (``n + m > DENSE_MAX``) go to the tightened
+    copy first (Newton steps are then taken only if its point misses the tolerance) and to
+    ``backend`` on a retry.
     ``key`` is passed to backends whose ``solve_raw`` takes one (per-step warm starts).
     """
-    raw = backend.solve_raw(program, key=key) if key is not None else backend.solve_raw(program)
-    sol = finish(program, raw, solver, polish=polish, kkt_tolerance=kkt_tolerance)
     tightened = getattr(backend, "tightened", None)
-    if polish and sol.status is Status.INACCURATE and tightened is not None:
-        retry = finish(program, tightened().solve_raw(program), solver, polish=polish,
+    if polish and tightened is not None and uses_sparse_path(program):
+        # a large program: the backend's own tight tolerances cost a few more interior-point
+        # iterations, less than a Newton polish (a sparse LU of n + m rows per step)
+        first, second, key = tightened(), backend, None
+    else:
+        first, second = backend, (tightened() if tightened is not None else None)
+    raw = first.solve_raw(program, key=key) if key is not None else first.solve_raw(program)
+    sol = finish(program, raw, solver, polish=polish, kkt_tolerance=kkt_tolerance)
+    if polish and sol.status is Status.INACCURATE and second is not None:
+        retry = finish(program, second.solve_raw(program), solver, polish=polish,
                        kkt_tolerance=kkt_tolerance)
         if retry.kkt_residual < sol.kkt_residual:
             retry.timings["retry"] = 1.0

@@ -1,0 +1,169 @@
+r"""``bilevel bench --core``: the cone-program core on random sparse programs.
+
+Random feasible programs with a known primal-dual solution (the construction of
+``tests/programs.py``, sparse): ``n`` variables, ``n // 10`` zero rows, ``n`` orthant rows
+(30% active), ``n // 3`` SOC(3) blocks (a third each strictly inside, at the apex, on the
+boundary), a sparse positive definite ``P`` and a sparse ``A`` (about 3 entries per row,
+plus one entry per active row on distinct columns so that the active rows have full rank).
+Per size, medians in ms of: Clarabel called directly on the CSC data (``clarabel_ms``),
+:func:`bilevel.solve` (Clarabel, then refinement; ``solve_ms``), one derivative direction
+and one adjoint on the factorization (``derivative_ms``, ``adjoint_ms``: the factorization
+is counted once in ``factor_ms``, then each direction costs a solve), the refined residual,
+the error against the known solution, and which linear-algebra path was taken. The scaling
+exponents are least-squares slopes of log time against log n.
+"""
+
+from __future__ import annotations
+
+import statistics
+import time
+from dataclasses import dataclass
+from typing import Any
+
+import numpy as np
+import scipy.sparse as sp
+
+from bilevel.cone_program import ConeProgram
+
+DEFAULT_SIZES = (10, 30, 100, 300, 1000, 3000, 5000)
+
+
+@dataclass
+class SparseKnownProgram:
+    program: ConeProgram
+    x: np.ndarray
+    s: np.ndarray
+    z: np.ndarray
+
+
+def random_sparse_program(n: int, seed: int = 0) -> SparseKnownProgram:
+    """A sparse random program with known solution (see the module docstring)."""
+    rng = np.random.default_rng(seed)
+    n_zero, n_nonneg, n_soc = max(1, n // 10), n, max(1, n // 3)
+    s_parts, z_parts, cones, active = [], [], [], []
+    row = 0
+    s_parts.append(np.zeros(n_zero))
+    z_parts.append(rng.normal(size=n_zero))
+    cones.append(("zero", n_zero))
+    active += list(range(n_zero))
+    row = n_zero
+    on = rng.random(n_nonneg) < 0.3
+    s = np.where(on, 0.0, rng.uniform(0.5, 2.0, n_nonneg))
+    z = np.where(on, rng.uniform(0.5, 2.0, n_nonneg), 0.0)
+    s_parts.append(s)
+    z_parts.append(z)
+    cones.append(("nonneg", n_nonneg))
+    active += list(row + np.flatnonzero(on))
+    row += n_nonneg
+    for k in range(n_soc):
+        u = rng.normal(size=2)
+        u /= np.linalg.norm(u)
+        kind = k % 3
+        if kind == 0:  # s interior, z = 0
+            sb, zb = np.concatenate([[2.0], 0.5 * u]), np.zeros(3)
+        elif kind == 1:  # apex: s = 0, z interior
+            sb, zb = np.zeros(3), np.concatenate([[2.0], 0.5 * u])
+            active += [row, row + 1, row + 2]
+        else:  # both on the boundary
+            a, b = rng.uniform(0.5, 2.0, 2)
+            sb, zb = a * np.concatenate([[1.0], u]), b * np.concatenate([[1.0], -u])
+            active.append(row)
+        s_parts.append(sb)
+        z_parts.append(zb)
+        cones.append(("soc", 3))
+        row += 3
+    m = row
+    s, z = np.concatenate(s_parts), np.concatenate(z_parts)
+    B = sp.random(n, n, density=min(1.0, 2.0 / n), random_state=rng, format="csc")
+    P = (B @ B.T + 0.1 * sp.identity(n)).tocsc()
+    A = sp.random(m, n, density=min(1.0, 3.0 / n), random_state=rng, format="lil")
+    cols = rng.permutation(n)[: len(active)]
+    for r, c in zip(active, cols):
+        A[r, c] = 1.0 + abs(rng.normal())
+    A = A.tocsc()
+    x = rng.normal(size=n)
+    b = A @ x + s
+    q = -(P @ x) - A.T @ z
+    return SparseKnownProgram(ConeProgram(P, q, A, b, cones), x, s, z)
+
+
+def _median_ms(fn, repeats: int) -> float:
+    samples = []
+    for _ in range(repeats):
+        t0 = time.perf_counter()
+        fn()
+        samples.append(time.perf_counter() - t0)
+    return 1e3 * statistics.median(samples)
+
+
+def _clarabel_direct(program: ConeProgram):
+    import clarabel
+
+    P = sp.triu(sp.csc_matrix(program.P), format="csc")
+    A = sp.csc_matrix(program.A)
+    cones = [clarabel.ZeroConeT(c.dim) if c.kind == "zero"
+             else clarabel.NonnegativeConeT(c.dim) if c.kind == "nonneg"
+             else clarabel.SecondOrderConeT(c.dim) for c in program.cones]
+    settings = clarabel.DefaultSettings()
+    settings.verbose = False
+
+    def run():
+        return clarabel.DefaultSolver(P, program.q, A, program.b, cones, settings).solve()
+
+    return run
+
+
+def measure(n: int, seed: int = 0, repeats: int = 3) -> dict[str, Any]:
+    """One row of the core bench: timings and accuracy at size ``n``."""
+    import bilevel
+    from bilevel import sensitivity
+
+    kp = random_sparse_program(n, seed)
+    program = kp.program
+    clarabel_ms = _median_ms(_clarabel_direct(program), repeats)
+    sol = bilevel.solve(program)
+    solve_ms = _median_ms(lambda: bilevel.solve(program), repeats)
+    rng = np.random.default_rng(seed)
+    dq, db = rng.normal(size=(program.n, 1)), rng.normal(size=(program.m, 1))
+    gx = rng.normal(size=program.n)
+    system = sensitivity.KKTSystem(program, sol.x, sol.s, sol.z)
+    factor_ms = _median_ms(lambda: sensitivity.KKTSystem(program, sol.x, sol.s, sol.z),
+                           repeats)
+    derivative_ms = _median_ms(lambda: system.jacobian(dq=dq, db=db), repeats)
+    adjoint_ms = _median_ms(lambda: system.adjoint(gx=gx), repeats)
+    return {
+        "n": n, "m": program.m, "nnz_P": int(sp.csc_matrix(program.P).nnz),
+        "nnz_A": int(sp.csc_matrix(program.A).nnz), "path": system.path,
+        "status": sol.status.value, "kkt_residual": sol.kkt_residual,
+        "error_vs_known": float(np.abs(sol.x - kp.x).max()),
+        "refine_steps": sol.refine_steps, "degenerate": system.degenerate,
+        "clarabel_ms": clarabel_ms, "solve_ms": solve_ms, "factor_ms": factor_ms,
+        "derivative_ms": derivative_ms, "adjoint_ms": adjoint_ms,
+        "solve_over_clarabel": solve_ms / clarabel_ms,
+        "derivative_over_clarabel": (factor_ms + derivative_ms) / clarabel_ms,
+    }
+
+
+def run_core(sizes: tuple[int, ...] = DEFAULT_SIZES, repeats: int = 3,
+             seed: int = 0) -> dict[str, Any]:
+    """Time the core per size (see the module docstring)."""
+    rows = [measure(n, seed, repeats if n <= 1000 else max(1, repeats // 3)) for n in sizes]
+    exponents = {}
+    ns = np.log([r["n"] for r in rows])
+    for key in ("clarabel_ms", "solve_ms", "factor_ms", "derivative_ms", "adjoint_ms"):
+        if len(rows) >= 2:
+            exponents[key] = float(np.polyfit(ns, np.log([r[key] for r in rows]), 1)[0])
+    return {"rows": rows, "scaling_exponents": exponents, "repeats": repeats, "seed": seed}
+
+
+def format_core(result: dict[str, Any]) -> str:
+    lines = [f"{'n':>6} {'m':>6} {'path':>8} {'Clarabel':>9} {'solve':>9} {'x':>5} "
+             f"{'factor':>8} {'1 dir':>8} {'adjoint':>8} {'residual':>9} {'err':>8}  (ms)"]
+    for r in result["rows"]:
+        lines.append(
+            f"{r['n']:6d} {r['m']:6d} {r['path']:>8} {r['clarabel_ms']:9.2f} {r['solve_ms']:9.2f}"
+            f" {r['solve_over_clarabel']:5.2f} {r['factor_ms']:8.2f} {r['derivative_ms']:8.3f}"
+            f" {r['adjoint_ms']:8.3f} {r['kkt_residual']:9.1e} {r['error_vs_known']:8.1e}")
+    exps = ", ".join(f"{k} {v:.2f}" for k, v in result["scaling_exponents"].items())
+    lines.append(f"scaling exponents (log t / log n): {exps}")
+    return "\n".join(lines)
