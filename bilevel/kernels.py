@@ -384,6 +384,34 @@ def _reach(ap, ai, col, lp, li, pinv, mark, stamp, xi, stack, pstack):
 
 
 @njit(cache=True)
+def _power_of_two(v):
+    """The power of two nearest to ``v > 0`` (1 for 0)."""
+    if v <= 0.0:
+        return 1.0
+    return 2.0 ** np.round(np.log2(v))
+
+
+@njit(cache=True)
+def equilibration(ap, ai, ax, N):
+    """Row scales ``r`` (to largest magnitude about 1), then column scales ``c`` of the
+    row-scaled CSC matrix, as powers of two: ``R M C`` is ``M`` equilibrated exactly."""
+    rmax = np.zeros(N)
+    for j in range(N):
+        for e in range(ap[j], ap[j + 1]):
+            rmax[ai[e]] = max(rmax[ai[e]], abs(ax[e]))
+    rs = np.empty(N)
+    for i in range(N):
+        rs[i] = 1.0 / _power_of_two(rmax[i])
+    cs = np.empty(N)
+    for j in range(N):
+        cmax = 0.0
+        for e in range(ap[j], ap[j + 1]):
+            cmax = max(cmax, abs(ax[e]) * rs[ai[e]])
+        cs[j] = 1.0 / _power_of_two(cmax)
+    return rs, cs
+
+
+@njit(cache=True)
 def lu_factor(M, col_order):
     """Sparse LU with partial pivoting of dense-stored ``M``, columns taken in ``col_order``.
 
@@ -393,12 +421,14 @@ def lu_factor(M, col_order):
     ties, as the order is symmetric). The cost is that of the nonzeros and their fill; a
     fill-reducing order keeps it low, and never changes the pivot rule.
 
-    Returns ``(factors, info, singular)``: ``factors = (pinv, col_order, lp, li, lx, up,
-    ui, ux)`` with ``pinv[i]`` the step at which row ``i`` was pivotal, ``L`` unit lower
-    (CSC in pivot order, diagonal first) and ``U`` upper (CSC, diagonal last) such that
-    ``M[pinv^-1][:, col_order] = L U``; ``info = k + 1`` if step ``k`` found no nonzero
-    pivot (the factorization stops there; 0 if none) and ``singular``: ``info != 0`` or
-    ``min |U_kk| <= 1e-12 max |U_kk|``.
+    The matrix is equilibrated first (:func:`equilibration`: ``R M C``, exact powers of
+    two), so that pivots are chosen and the singularity test is made independently of how
+    rows and variables are scaled. Returns ``(factors, info, singular)``: ``factors =
+    (pinv, col_order, lp, li, lx, up, ui, ux, r, c)`` with ``pinv[i]`` the step at which row
+    ``i`` was pivotal, ``L`` unit lower (CSC in pivot order, diagonal first) and ``U`` upper
+    (CSC, diagonal last) such that ``(R M C)[pinv^-1][:, col_order] = L U``; ``info = k + 1``
+    if step ``k`` found no nonzero pivot (the factorization stops there; 0 if none) and
+    ``singular``: ``info != 0`` or ``min |U_kk| <= 1e-12 max |U_kk|``.
     """
     N = M.shape[0]
     # CSC of M, by rows (M is row-major)
@@ -420,6 +450,11 @@ def lu_factor(M, col_order):
                 ai[e] = i
                 ax[e] = v
                 fill[j] = e + 1
+    # equilibrate: rows, then columns, to largest magnitude 1 (powers of two, so exact)
+    rs, cs = equilibration(ap, ai, ax, N)
+    for j in range(N):
+        for e in range(ap[j], ap[j + 1]):
+            ax[e] *= rs[ai[e]] * cs[j]
     cap = 4 * ap[N] + N
     lp = np.zeros(N + 1, np.int64)
     up = np.zeros(N + 1, np.int64)
@@ -498,7 +533,7 @@ def lu_factor(M, col_order):
             li[e] = pinv[li[e]]
     singular = info != 0 or (N > 0 and small <= SINGULAR_PIVOT_RATIO * max(big, 1e-300))
     factors = (pinv, col_order, lp, li[:lnz].copy(), lx[:lnz].copy(), up, ui[:unz].copy(),
-               ux[:unz].copy())
+               ux[:unz].copy(), rs, cs)
     return factors, info, singular
 
 
@@ -506,15 +541,16 @@ def lu_factor(M, col_order):
 def lu_solve(factors, rhs, trans):
     """Solve ``M X = rhs`` (``trans``: ``M' X = rhs``) for (N, p) ``rhs`` from
     :func:`lu_factor` (nonsingular); returns a new (N, p) array."""
-    pinv, cols, lp, li, lx, up, ui, ux = factors
+    pinv, cols, lp, li, lx, up, ui, ux, rs, cs = factors
     N, p = rhs.shape
     y = np.empty((N, p))
     out = np.empty((N, p))
     if not trans:
+        # M x = b  <=>  (R M C) (C^-1 x) = R b
         for i in range(N):
             k = pinv[i]
             for c in range(p):
-                y[k, c] = rhs[i, c]
+                y[k, c] = rs[i] * rhs[i, c]
         for j in range(N):  # L y = P b
             for e in range(lp[j] + 1, lp[j + 1]):
                 r = li[e]
@@ -533,13 +569,14 @@ def lu_solve(factors, rhs, trans):
         for k in range(N):
             col = cols[k]
             for c in range(p):
-                out[col, c] = y[k, c]
+                out[col, c] = cs[col] * y[k, c]
         return out
-    # M' y = r with M = P' L U Q': U' v = Q' r, L' t = v, y = P' t
+    # M' x = b  <=>  (R M C)' (R^-1 x) = C b, and R M C = P' L U Q': U' v = Q' C b,
+    # L' t = v, x = R P' t
     for k in range(N):
         col = cols[k]
         for c in range(p):
-            y[k, c] = rhs[col, c]
+            y[k, c] = cs[col] * rhs[col, c]
     for j in range(N):
         for e in range(up[j], up[j + 1] - 1):
             r = ui[e]
@@ -558,7 +595,7 @@ def lu_solve(factors, rhs, trans):
     for i in range(N):
         k = pinv[i]
         for c in range(p):
-            out[i, c] = y[k, c]
+            out[i, c] = rs[i] * y[k, c]
     return out
 
 

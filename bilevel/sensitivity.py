@@ -356,6 +356,14 @@ class DegenerateBlock(NamedTuple):
     rows: tuple[int, ...]
 
 
+def _not_strictly_complementary(layout: ConeLayout, s: np.ndarray, z: np.ndarray) -> bool:
+    """Some cone block has ``s + z`` within DEGENERACY_TOLERANCE of the boundary."""
+    if layout.m == 0 or layout.m == layout.zero.size:
+        return False
+    scale = max(float(np.abs(s).max()), float(np.abs(z).max()), 1e-300)
+    return min_eigenvalue(layout, s + z, scalar=True) <= DEGENERACY_TOLERANCE * scale
+
+
 def degenerate_blocks(
     program: ConeProgram, s: np.ndarray, z: np.ndarray
 ) -> tuple[DegenerateBlock, ...]:
@@ -380,19 +388,45 @@ def degenerate_blocks(
 
 
 # --------------------------------------------------------------------------- KKT system
-def _lu_solve(lu: tuple[np.ndarray, np.ndarray], rhs: np.ndarray, trans: bool) -> np.ndarray:
-    """LU solve; several right-hand sides go column by column.
+def _power_of_two(v: np.ndarray) -> np.ndarray:
+    positive = v > 0
+    return np.where(positive, 2.0 ** np.round(np.log2(np.where(positive, v, 1.0))), 1.0)
+
+
+def _equilibration(M: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Row scales to largest magnitude about 1, then column scales of the row-scaled
+    matrix, as powers of two (exact), the same as the compiled LU's."""
+    absM = np.abs(M)
+    r = 1.0 / _power_of_two(absM.max(axis=1)) if M.size else np.ones(M.shape[0])
+    c = 1.0 / _power_of_two((absM * r[:, None]).max(axis=0)) if M.size else np.ones(M.shape[1])
+    return r, c
+
+
+def _lu_factor(M: np.ndarray):
+    """LU of the equilibrated ``R M C`` (LAPACK): ``((lu, piv, r, c), info, singular)``,
+    singular by the pivot test of :data:`SINGULAR_PIVOT_RATIO`."""
+    r, c = _equilibration(M)
+    lu, piv, info = _getrf(r[:, None] * M * c[None, :])
+    pivots = np.abs(np.diag(lu))
+    singular = bool(info != 0 or pivots.min() <= SINGULAR_PIVOT_RATIO * max(pivots.max(), 1e-300))
+    return (lu, piv, r, c), info, singular
+
+
+def _lu_solve(lu: tuple, rhs: np.ndarray, trans: bool) -> np.ndarray:
+    """Solve with :func:`_lu_factor`'s factors; several right-hand sides go column by column.
 
     On these small systems a multi-RHS ``getrs`` goes through threaded level-3 BLAS and
     was measured here at ~8 ms for a 12x12 system with 9 columns, against ~2 us per
     single-column (level-2) solve.
     """
+    lu_, piv, r, c = lu
     t = 1 if trans else 0
+    inner, outer = (c, r) if trans else (r, c)  # M x = b <=> (R M C)(C^-1 x) = R b
     if rhs.ndim == 1:
-        return _getrs(lu[0], lu[1], rhs, trans=t)[0]
+        return outer * _getrs(lu_, piv, inner * rhs, trans=t)[0]
     out = np.empty_like(rhs, dtype=float)
     for j in range(rhs.shape[1]):
-        out[:, j] = _getrs(lu[0], lu[1], rhs[:, j], trans=t)[0]
+        out[:, j] = outer * _getrs(lu_, piv, inner * rhs[:, j], trans=t)[0]
     return out
 
 
@@ -408,8 +442,11 @@ class KKTSystem:
     Attributes
     ----------
     degenerate : bool
-        ``K`` is (numerically) singular: its LU factor has a pivot below 1e-12 times the
-        largest. Solves then return the minimum-norm least-squares solution.
+        A cone block is not strictly complementary (``s + z`` within
+        ``DEGENERACY_TOLERANCE`` of the boundary, see :func:`degenerate_blocks`), or ``K``
+        is (numerically) singular: the LU factor of ``K`` equilibrated (rows, then columns,
+        to largest magnitude 1) has a pivot below 1e-12 times the largest. Solves then
+        return the minimum-norm least-squares solution of the unscaled system.
     degenerate_blocks : tuple of DegenerateBlock
         When ``degenerate``: the cone blocks that are not strictly complementary (see
         :func:`degenerate_blocks`); empty if ``K`` is singular for another reason (linearly
@@ -441,9 +478,10 @@ class KKTSystem:
             self._zc = _f(z)
             K, factors, singular = _kernels().kkt_factor(P, A, layout.blocks, _f(s), self._zc,
                                                          _order(program, P, A))
+            singular = bool(singular) or _not_strictly_complementary(layout, s, z)
             self._K = K
             self._factors = (K, factors, singular)
-            self.degenerate = bool(singular)
+            self.degenerate = singular
         elif path == "sparse":
             from bilevel import sparse_kkt
 
@@ -464,13 +502,10 @@ class KKTSystem:
             K[n:, n:] = St
             self._K = K
             self._lu = None
-            lu, piv, info = _getrf(K)
-            pivots = np.abs(np.diag(lu))
-            self.degenerate = bool(
-                info != 0 or pivots.min() <= SINGULAR_PIVOT_RATIO * max(pivots.max(), 1e-300)
-            )
+            lu, _, singular = _lu_factor(K)
+            self.degenerate = singular or _not_strictly_complementary(layout, s, z)
             if not self.degenerate:
-                self._lu = (lu, piv)
+                self._lu = lu
         self.degenerate_blocks: tuple[DegenerateBlock, ...] = (
             degenerate_blocks(program, s, z) if self.degenerate else ())
 
@@ -794,6 +829,61 @@ def refine(
     return _refine(program, x, s, z, max_steps, tolerance)[:5]
 
 
+def _equilibration_of(program: ConeProgram, sweeps: int = 12):
+    """Ruiz scalings ``(e, d, c)`` of a program: variables ``x = e x~``, rows ``d`` (uniform
+    within SOC blocks) and the objective ``c``, so that ``[[c E P E, E A' D], [D A E, 0]]``
+    has rows and columns of infinity norm about 1 and ``c E q`` is of order 1."""
+    P = sp.csc_array(program.P) if sp.issparse(program.P) else np.asarray(program.P, float)
+    A = sp.csc_array(program.A) if sp.issparse(program.A) else np.asarray(program.A, float)
+    n, m = program.n, program.m
+    e, d = np.ones(n), np.ones(m)
+    socs = list(program.layout.soc.values())
+
+    def colmax(M):  # max over rows, per column
+        if sp.issparse(M):
+            return abs(M).max(axis=0).toarray().ravel() if M.shape[0] else np.zeros(M.shape[1])
+        return np.abs(M).max(axis=0) if M.shape[0] else np.zeros(M.shape[1])
+
+    for _ in range(sweeps):
+        Ps = (P * e[None, :] * e[:, None]) if not sp.issparse(P) else (
+            sp.diags(e) @ P @ sp.diags(e))
+        As = (A * d[:, None] * e[None, :]) if not sp.issparse(A) else (
+            sp.diags(d) @ A @ sp.diags(e))
+        cn = np.maximum(colmax(Ps), colmax(As))
+        rn = colmax(As.T) if m else np.zeros(0)
+        for idx in socs:
+            rn[idx] = rn[idx].max(axis=1, keepdims=True)
+        e = e / np.sqrt(np.where(cn > 0, cn, 1.0))
+        d = d / np.sqrt(np.where(rn > 0, rn, 1.0))
+    Ps = (P * e[None, :] * e[:, None]) if not sp.issparse(P) else sp.diags(e) @ P @ sp.diags(e)
+    pmax = float(abs(Ps).max()) if Ps.shape[0] else 0.0
+    qmax = float(np.abs(e * program.q).max())
+    c = 1.0 / max(pmax, qmax, 1e-300) if max(pmax, qmax) > 0 else 1.0
+    return e, d, c
+
+
+def _equilibrated_refine(program, x, s, z):
+    """:func:`refine` on the Ruiz-equilibrated program, mapped back.
+
+    The projection that refinement snaps ``(s, z)`` with compares ``s`` and ``z`` row by row
+    in absolute terms; on a badly scaled program (rows over many decades, a large
+    objective) Clarabel's interior point can sit on the wrong side of that comparison in a
+    row of small scale. Equilibrated, the comparison is made at the rows' own scales.
+    """
+    e, d, c = _equilibration_of(program)
+    if sp.issparse(program.P) or sp.issparse(program.A):
+        P = sp.diags(c * e) @ sp.csc_array(program.P) @ sp.diags(e)
+        A = sp.diags(d) @ sp.csc_array(program.A) @ sp.diags(e)
+    else:
+        P = (c * e[:, None]) * program.P * e[None, :]
+        A = d[:, None] * program.A * e[None, :]
+    scaled = ConeProgram(P, c * e * program.q, A, d * program.b, program.cones,
+                         validate=False)
+    xs, ss, zs, _, steps, _ = _refine(scaled, x / e, d * s, c * z / d)
+    x2, s2, z2 = e * xs, ss / d, zs * d / c
+    return x2, s2, z2, kkt_residual(program, x2, s2, z2), steps, None
+
+
 def _refine(program, x, s, z, max_steps=10, tolerance=1e-13):
     """:func:`refine`, plus the objective where the compiled path has it (else None)."""
     path = _path(program)
@@ -834,8 +924,8 @@ def _refine(program, x, s, z, max_steps=10, tolerance=1e-13):
         J[:n, n:] = A.T @ (D - np.eye(m))
         J[n:, n:] = D
         F = -np.concatenate([rd, rp])
-        lu, piv, info = _getrf(J)
-        step = _getrs(lu, piv, F)[0] if info == 0 else np.linalg.lstsq(J, F, rcond=None)[0]
+        lu, info, _ = _lu_factor(J)
+        step = _lu_solve(lu, F, False) if info == 0 else np.linalg.lstsq(J, F, rcond=None)[0]
         for alpha in (1.0, 0.5, 0.25, 0.125, 0.0625):
             x_new, w_new = x + alpha * step[:n], w + alpha * step[n:]
             trial = residual(x_new, w_new)

@@ -18,11 +18,12 @@ alike. ``D`` is block diagonal, symmetric, with eigenvalues in [0, 1] and commut
 
     M = \begin{bmatrix} P & A^\top E \\ E A & E D \end{bmatrix}, \qquad E D \preceq 0,
 
-which is factored by QDLDL (``qdldl``: approximate minimum degree order, LDL', no pivoting)
-after a static regularization ``+-delta`` of its diagonal blocks, removed again by iterative
-refinement against ``M``. Directions in which ``D = I`` (inactive rows: ``dz = 0``) drop
-out of the scaled row and are restored from the unscaled one. One factorization serves all
-right-hand sides and the adjoint (``J'`` through the same ``M``).
+which is equilibrated symmetrically (powers of two) and factored by QDLDL (``qdldl``:
+approximate minimum degree order, LDL', no pivoting) after a static regularization
+``+-delta`` of its diagonal blocks, removed again by iterative refinement against ``M``.
+Directions in which ``D = I`` (inactive rows: ``dz = 0``) drop out of the scaled row and
+are restored from the unscaled one. One factorization serves all right-hand sides and the
+adjoint (``J'`` through the same ``M``).
 
 Degenerate points (a cone block where ``s + z`` is not interior) have no unique ``D``; there
 the reduced KKT matrix ``K = [[P, A'], [-Z~ A, S~]]`` of :mod:`bilevel.sensitivity` is
@@ -113,7 +114,7 @@ def project_with_jacobian(layout: ConeLayout, w: np.ndarray) -> tuple[np.ndarray
     return proj, jac
 
 
-#: Static regularization of M, relative to the largest entry of P and A.
+#: Static regularization of the equilibrated M (entries of magnitude about 1).
 REGULARIZATION = 1e-10
 #: Iterative-refinement sweeps against the unregularized M (stops earlier when converged).
 REFINEMENT_SWEEPS = 6
@@ -211,11 +212,14 @@ class SymmetricSystem:
         M = sp.block_array([[P, A.T @ self.E], [self.E @ A, self.E @ D]], format="csc")
         M.sum_duplicates()
         self.M = M
-        scale = max(1.0, float(abs(P).max()) if P.nnz else 0.0,
-                    float(abs(A).max()) if A.nnz else 0.0)
-        delta = REGULARIZATION * scale
+        # symmetric equilibration (powers of two): rows and columns of M to magnitude ~1
+        rmax = abs(M).max(axis=1).toarray().ravel()
+        pos = rmax > 0
+        self._d = np.where(pos, 2.0 ** -np.round(0.5 * np.log2(np.where(pos, rmax, 1.0))), 1.0)
+        dmat = sp.diags(self._d, format="csc")
+        delta = REGULARIZATION
         reg = sp.diags(np.concatenate([np.full(n, delta), np.full(m, -delta)]), format="csc")
-        upper = sp.triu(M + reg, format="csc")
+        upper = sp.triu(dmat @ M @ dmat + reg, format="csc")
         upper.sort_indices()
         self._pattern = (upper.indptr, upper.indices)
         if (reuse is not None and reuse._pattern[0].shape == upper.indptr.shape
@@ -229,7 +233,8 @@ class SymmetricSystem:
 
     def _solve_M(self, rhs: np.ndarray) -> np.ndarray:
         """``M y = rhs`` (consistent), by the regularized factor and iterative refinement."""
-        y = self._factor.solve(rhs)
+        d = self._d
+        y = d * self._factor.solve(d * rhs)
         scale = max(float(np.abs(rhs).max()), 1e-300)
         best = np.inf
         for _ in range(REFINEMENT_SWEEPS):
@@ -238,7 +243,7 @@ class SymmetricSystem:
             if err <= 1e-15 * scale or err >= best:
                 break
             best = err
-            y = y + self._factor.solve(r)
+            y = y + d * self._factor.solve(d * r)
         return y
 
     def _columns(self, fn, a: np.ndarray, b: np.ndarray):
@@ -304,9 +309,9 @@ class KKTFactor:
 
     Non-degenerate points: :class:`SymmetricSystem` with ``D`` from
     :func:`jordan_jacobian`. Degenerate points, or a singular ``J`` (dependent active rows,
-    e.g. redundant equality rows: seen as a probe right-hand side that iterative refinement
-    cannot meet to 1e-9): ``K = [[P, A'], [-Z~ A, S~]]`` by SuperLU, least squares where
-    singular.
+    e.g. redundant equality rows: seen as a random right-hand side that iterative
+    refinement cannot meet to 1e-8 of its size): ``K = [[P, A'], [-Z~ A, S~]]`` by SuperLU,
+    least squares where singular.
     """
 
     def __init__(self, program: ConeProgram, x: np.ndarray, s: np.ndarray, z: np.ndarray):
@@ -328,8 +333,9 @@ class KKTFactor:
             dx, dw = sym.solve(r1, r2)
             err = max(float(np.abs(P @ dx + A.T @ (sym.E @ dw) - r1).max()),
                       float(np.abs(A @ dx + sym.D @ dw - r2).max()))
-            scale = 1.0 + max(float(np.abs(dx).max()), float(np.abs(dw).max()))
-            if err <= 1e-9 * scale:
+            # (against the right-hand side: a regularized inconsistent solve is huge; an
+            # ill-conditioned but regular J that misses this only goes to SuperLU)
+            if err <= 1e-8 * max(float(np.abs(r1).max()), float(np.abs(r2).max())):
                 self.sym = sym
         if self.sym is None:
             self.Zt = arrow(layout, z, 1.0)

@@ -22,7 +22,12 @@ import numpy as np
 from bilevel.cone_program import ConeProgram
 from bilevel.errors import SolverNotFound
 from bilevel.registry import Registry
-from bilevel.sensitivity import _refine, kkt_residual, uses_sparse_path
+from bilevel.sensitivity import (
+    _equilibrated_refine,
+    _refine,
+    kkt_residual,
+    uses_sparse_path,
+)
 from bilevel.solution import Solution, Status
 
 __all__ = [
@@ -147,13 +152,19 @@ def finish(
     steps = 0
     objective = None
     if status in _REFINED:
+        x0, s0, z0 = x, s, z
         if polish and not uses_sparse_path(program):
             x, s, z, residual, steps, objective = _refine(program, x, s, z)
         else:
-            # large programs: polish (a sparse LU per Newton step) only where needed
+            # large programs: polish (a sparse factorization per Newton step) only if needed
             residual = kkt_residual(program, x, s, z)
             if polish and residual > kkt_tolerance:
                 x, s, z, residual, steps, objective = _refine(program, x, s, z)
+        if polish and residual > kkt_tolerance:
+            # badly scaled programs: the same polish at the rows' own scales
+            trial = _equilibrated_refine(program, x0, s0, z0)
+            if trial[3] < residual:
+                x, s, z, residual, steps, objective = trial
         if residual <= kkt_tolerance:
             status = Status.SOLVED
         elif status is Status.SOLVED:

@@ -1,0 +1,167 @@
+"""The cone-program core at scale: scaled residual, degenerate points, the sparse path."""
+
+import numpy as np
+import pytest
+import scipy.sparse as sp
+from programs import random_program
+
+import bilevel
+from bilevel import sensitivity as S
+from bilevel.core_bench import random_sparse_program
+
+
+def _block_scaling(program, rng, spread):
+    """Positive row scales, uniform within each cone block (what keeps SOC blocks SOC)."""
+    d = np.empty(program.m)
+    for kind, start, dim in program.layout.blocks.tolist():
+        if kind == 2:
+            d[start : start + dim] = 10.0 ** rng.uniform(-spread, spread)
+        else:
+            d[start : start + dim] = 10.0 ** rng.uniform(-spread, spread, dim)
+    return d
+
+
+def _scaled(program, d, e, c):
+    """Rows of (A, b) times d, variables divided by e, the objective times c."""
+    E = np.diag(e)
+    return bilevel.ConeProgram(c * E @ program.P @ E, c * e * program.q,
+                               d[:, None] * program.A @ E, d * program.b, program.cones)
+
+
+@pytest.mark.parametrize("seed", range(6))
+def test_kkt_residual_is_invariant_under_diagonal_scaling(seed):
+    """Row, variable and objective scalings leave the residual unchanged (no floor active),
+    at an inexact point (Clarabel's, before refinement) where every part is nonzero."""
+    rng = np.random.default_rng(seed)
+    program = random_program(seed).program
+    raw = bilevel.solve(program, polish=False)
+    x, s, z = raw.x, raw.s.copy(), raw.z.copy()
+    s[program.layout.nonneg[:1]] = -1e-6  # a cone violation, so that part counts too
+    d, e, c = _block_scaling(program, rng, 3), 10.0 ** rng.uniform(-2, 2, program.n), 1e7
+    scaled = _scaled(program, d, e, c)
+    for kappa in (0.0, 1e-3):
+        want = S.kkt_residual(program, x, s, z, kappa)
+        got = S.kkt_residual(scaled, x / e, d * s, c * z / d, kappa * c)
+        assert want > 1e-9
+        assert got == pytest.approx(want, rel=1e-9)
+
+
+@pytest.mark.parametrize("seed", range(4))
+def test_badly_scaled_programs_are_solved(seed):
+    """Rows spread over 10 decades, objective of order 1e7: solved, and the same solution."""
+    rng = np.random.default_rng(seed)
+    kp = random_program(seed, polyhedral_only=True)
+    d, e = _block_scaling(kp.program, rng, 5), 10.0 ** rng.uniform(-1, 1, kp.program.n)
+    scaled = _scaled(kp.program, d, e, 1e7)
+    sol = bilevel.solve(scaled)
+    assert sol.solved and sol.kkt_residual <= 1e-10
+    np.testing.assert_allclose(sol.x * e, kp.x, atol=1e-7 * max(1.0, np.abs(kp.x).max()))
+
+
+def test_scalar_degenerate_point_is_the_mean_of_the_one_sided_derivatives():
+    """min x^2/2 s.t. x >= 0 at q = 0: d x / d q is 0 (q up) and -1 (q down)."""
+    program = bilevel.ConeProgram(np.eye(1), np.zeros(1), -np.eye(1), np.zeros(1),
+                                  [("nonneg", 1)])
+    sol = bilevel.solve(program)
+    for path in ("dense", "sparse"):
+        with S.linear_algebra_path(path):
+            d = bilevel.solution_derivative(program, sol, dq=np.ones((1, 1)))
+        assert d.degenerate
+        assert d.degenerate_blocks == (S.DegenerateBlock(0, "nonneg", (0,)),)
+        t = 1e-6
+        right = (bilevel.solve(program.replace(q=np.array([t]))).x - sol.x) / t
+        left = (sol.x - bilevel.solve(program.replace(q=np.array([-t]))).x) / t
+        np.testing.assert_allclose([right[0], left[0]], [0.0, -1.0], atol=1e-8)
+        assert d.dx[0, 0] == pytest.approx(0.5 * (right[0] + left[0]), abs=1e-9)
+
+
+def _degenerate(seed):
+    """A polyhedral program with known solution whose first active orthant row is made
+    degenerate (s_i = z_i = 0)."""
+    kp = random_program(seed, polyhedral_only=True)
+    p = kp.program
+    row = next(int(i) for i in p.layout.nonneg if kp.z[i] > 0)
+    z = kp.z.copy()
+    z[row] = 0.0
+    return p.replace(q=-p.P @ kp.x - p.A.T @ z), row, kp.x
+
+
+@pytest.mark.parametrize("path", ["dense", "sparse"])
+@pytest.mark.parametrize("seed", range(4))
+def test_degenerate_derivative_lies_on_the_line_of_the_one_sided_ones(path, seed):
+    """Finite differences from both sides differ (a kink); the least-squares derivative
+    lies on the line through them, and the result names the degenerate row."""
+    program, row, x = _degenerate(seed)
+    sol = bilevel.solve(program)
+    assert sol.solved
+    np.testing.assert_allclose(sol.x, x, atol=1e-9)
+    dq = np.random.default_rng(seed).normal(size=program.n)
+    with S.linear_algebra_path(path):
+        d = bilevel.solution_derivative(program, sol, dq=dq[:, None])
+    assert d.degenerate
+    assert [(b.kind, b.rows) for b in d.degenerate_blocks] == [("nonneg", (row,))]
+    t = 1e-6
+    right = (bilevel.solve(program.replace(q=program.q + t * dq)).x - sol.x) / t
+    left = (sol.x - bilevel.solve(program.replace(q=program.q - t * dq)).x) / t
+    scale = max(1.0, np.abs(right).max(), np.abs(left).max())
+    assert np.abs(right - left).max() > 1e-3 * scale  # the two sides really differ
+    gap = right - left
+    a = float((d.dx[:, 0] - left) @ gap / (gap @ gap))
+    np.testing.assert_allclose(d.dx[:, 0], left + a * gap, atol=1e-6 * scale)
+
+
+@pytest.mark.parametrize("path", ["dense", "sparse"])
+def test_redundant_equality_rows_fall_back_to_least_squares(path):
+    """A duplicated equality row makes K singular without any degenerate cone block."""
+    kp = random_program(1)
+    p = kp.program
+    zero = p.layout.zero
+    A = np.vstack([p.A[zero[:1]], p.A])
+    b = np.concatenate([p.b[zero[:1]], p.b])
+    cones = [("zero", 1)] + [(c.kind, c.dim) for c in p.cones]
+    program = bilevel.ConeProgram(p.P, p.q, A, b, cones)
+    sol = bilevel.solve(program)
+    assert sol.solved
+    np.testing.assert_allclose(sol.x, kp.x, atol=1e-8)
+    dq = np.random.default_rng(0).normal(size=(program.n, 1))
+    with S.linear_algebra_path(path):
+        d = bilevel.solution_derivative(program, sol, dq=dq)
+    assert d.degenerate and d.degenerate_blocks == ()
+    t = 1e-6
+    fd = (bilevel.solve(program.replace(q=program.q + t * dq[:, 0])).x
+          - bilevel.solve(program.replace(q=program.q - t * dq[:, 0])).x) / (2 * t)
+    np.testing.assert_allclose(d.dx[:, 0], fd, atol=1e-5 * max(1.0, np.abs(fd).max()))
+
+
+@pytest.mark.parametrize("kappa", [0.0, 1e-4])
+def test_sparse_path_on_a_large_program(kappa):
+    """A sparse program above DENSE_MAX: solved to the known point, derivative against
+    finite differences, adjoint against the forward derivative."""
+    kp = random_sparse_program(150, seed=3)
+    program = kp.program
+    assert S.uses_sparse_path(program) and program.n + program.m > S.DENSE_MAX
+    sol = bilevel.solve(program)
+    assert sol.solved
+    np.testing.assert_allclose(sol.x, kp.x, atol=1e-8)
+    rng = np.random.default_rng(0)
+    dq, db = rng.normal(size=(program.n, 2)), rng.normal(size=(program.m, 2))
+    d = bilevel.solution_derivative(program, sol, dq=dq, db=db, kappa=kappa)
+    assert not d.degenerate
+    t = 1e-6
+    for k in range(2):
+        def at(sign, k=k):
+            return bilevel.solve(program.replace(q=program.q + sign * t * dq[:, k],
+                                                 b=program.b + sign * t * db[:, k]))
+        if kappa == 0:
+            fd = (at(1).x - at(-1).x) / (2 * t)
+            np.testing.assert_allclose(d.dx[:, k], fd, atol=1e-5 * max(1.0, np.abs(fd).max()))
+    gx, gz = rng.normal(size=program.n), rng.normal(size=program.m)
+    adj = bilevel.solution_adjoint(program, sol, gx=gx, gz=gz, kappa=kappa)
+    assert sp.issparse(adj.dA)
+    forward = gx @ d.dx + gz @ d.dz
+    backward = adj.dq @ dq + adj.db @ db
+    np.testing.assert_allclose(backward, forward, rtol=1e-8, atol=1e-8)
+    # the same derivative on the dense path
+    with S.linear_algebra_path("dense"):
+        dense = bilevel.solution_derivative(program, sol, dq=dq, db=db, kappa=kappa)
+    np.testing.assert_allclose(d.dx, dense.dx, atol=1e-8 * max(1.0, np.abs(dense.dx).max()))
