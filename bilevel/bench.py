@@ -251,13 +251,61 @@ def format_table(result: dict[str, Any]) -> str:
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--json", metavar="FILE", help="also write the results as JSON")
+    parser.add_argument("--core", action="store_true",
+                        help="the cone-program core on random sparse programs instead "
+                             "(bilevel.core_bench), with --sizes")
+    parser.add_argument("--sizes", default="10,30,100,300,1000,3000,5000",
+                        help="comma-separated n for --core (default: %(default)s)")
+    parser.add_argument("--kernels", action="store_true",
+                        help="per-call lower-level timings on box programs instead: "
+                             "compiled kernels, plain numpy, Clarabel alone")
+    parser.add_argument("--test-set", metavar="DIR",
+                        help="run the core on the Maros-Meszaros .mat files in DIR instead")
+    parser.add_argument("--max-nnz", type=int, default=200_000,
+                        help="--test-set: skip problems with more nonzeros (default: %(default)s)")
     parser.add_argument("--quick", action="store_true", help="few states and repetitions")
     parser.add_argument("--backends", default=",".join(DEFAULT_BACKENDS),
                         help="comma-separated solver names (default: %(default)s)")
     parser.add_argument("--no-ilqr", action="store_true", help="skip the iLQR solves")
 
 
+def _run_other(args: argparse.Namespace) -> dict[str, Any] | None:
+    """``--core``, ``--kernels`` or ``--test-set``: run it, print its table, return it."""
+    from bilevel import core_bench
+
+    if args.core:
+        try:
+            sizes = tuple(int(s) for s in args.sizes.split(",") if s.strip())
+        except ValueError:
+            from bilevel.errors import InvalidInputError
+
+            raise InvalidInputError("--sizes", f"must be comma-separated integers, "
+                                    f"got {args.sizes!r}") from None
+        result = core_bench.run_core(sizes, repeats=1 if args.quick else 3)
+        print(core_bench.format_core(result))
+        return result
+    if args.kernels:
+        result = core_bench.run_kernels(repeats=30 if args.quick else 300)
+        print(core_bench.format_kernels(result))
+        return result
+    if args.test_set:
+        from bilevel import testset
+
+        result = testset.run_test_set(args.test_set, max_nnz=args.max_nnz)
+        for key, value in result["summary"].items():
+            print(f"{key}: {value}")
+        return result
+    return None
+
+
 def run(args: argparse.Namespace) -> int:
+    other = _run_other(args)
+    if other is not None:
+        other.update({"date": date.today().isoformat(), "quick": args.quick})
+        if args.json:
+            bio.write_json(args.json, other)
+            print(f"wrote {args.json}")
+        return 0
     backends = [b.strip() for b in args.backends.split(",") if b.strip()]
     result = run_bench(backends, quick=args.quick, ilqr=not args.no_ilqr)
     print(format_table(result))

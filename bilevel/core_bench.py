@@ -11,6 +11,9 @@ and one adjoint on the factorization (``derivative_ms``, ``adjoint_ms``: the fac
 is counted once in ``factor_ms``, then each direction costs a solve), the refined residual,
 the error against the known solution, and which linear-algebra path was taken. The scaling
 exponents are least-squares slopes of log time against log n.
+
+``bilevel bench --kernels`` times the lower level of the box task per call, compiled
+kernels against the plain numpy reference and against Clarabel alone (:func:`run_kernels`).
 """
 
 from __future__ import annotations
@@ -88,6 +91,7 @@ def random_sparse_program(n: int, seed: int = 0) -> SparseKnownProgram:
 
 
 def _median_ms(fn, repeats: int) -> float:
+    fn()  # warm: the first call loads (or compiles) the kernels, reported separately
     samples = []
     for _ in range(repeats):
         t0 = time.perf_counter()
@@ -166,4 +170,109 @@ def format_core(result: dict[str, Any]) -> str:
             f" {r['adjoint_ms']:8.3f} {r['kkt_residual']:9.1e} {r['error_vs_known']:8.1e}")
     exps = ", ".join(f"{k} {v:.2f}" for k, v in result["scaling_exponents"].items())
     lines.append(f"scaling exponents (log t / log n): {exps}")
+    return "\n".join(lines)
+
+
+KERNEL_MODELS = (("point", None), ("fdlc", 2), ("fdlc", 8), ("fdlc", 32))
+
+
+def run_kernels(repeats: int = 300) -> dict[str, Any]:
+    """Per-call medians in us on box step programs (a state 3 steps into a push).
+
+    ``bare_clarabel_us``: a fresh ``clarabel.DefaultSolver`` from ready CSC matrices, solved;
+    ``clarabel_update_solve_us``: ``update`` + ``solve`` on a kept solver; then for the
+    compiled kernels and the plain numpy code: ``solve_with_us`` (the backend's solve,
+    refinement, the Solution), ``refine_us`` (from Clarabel's point), ``central_point_us``
+    (kappa = 1e-5), ``kkt_factor_us`` (KKTSystem at that point), ``kkt_solve_us`` (all
+    ``p = nx + nu`` directions), ``step_us`` and ``step_jacobians_us`` (``dyn.step``, then
+    ``dyn.jacobians`` at kappa = 1e-5; the task's assembly and data derivatives included).
+    """
+    import clarabel
+
+    import bilevel
+    from bilevel import sensitivity
+    from bilevel.solvers import make_backend, solve_with
+
+    def med(fn, reps=repeats):
+        fn()
+        samples = []
+        for _ in range(reps):
+            t0 = time.perf_counter()
+            fn()
+            samples.append(time.perf_counter() - t0)
+        return 1e6 * statistics.median(samples)
+
+    out: dict[str, Any] = {}
+    for model, n_points in KERNEL_MODELS:
+        cfg: dict[str, Any] = {"contact_model": {"name": model}}
+        if n_points:
+            cfg["contact_model"]["n_points"] = n_points
+        dyn = bilevel.make_dynamics(cfg)
+        u = np.tile([5.0, 1.0], dyn.n_points)
+        x = dyn.x0
+        for _ in range(3):
+            x = dyn.step(x, u)
+        prog = dyn.program(x, u)
+        P, A = prog.dense()
+        cones = [clarabel.NonnegativeConeT(c.dim) if c.kind == "nonneg"
+                 else clarabel.ZeroConeT(c.dim) if c.kind == "zero"
+                 else clarabel.SecondOrderConeT(c.dim) for c in prog.cones]
+        settings = clarabel.DefaultSettings()
+        settings.verbose = False
+        Pc, Ac = sp.csc_matrix(np.triu(P)), sp.csc_matrix(A)
+        row: dict[str, Any] = {"n": prog.n, "m": prog.m, "p": dyn.nx + dyn.nu}
+        row["bare_clarabel_us"] = med(lambda: clarabel.DefaultSolver(
+            Pc, prog.q, Ac, prog.b, cones, settings).solve())  # noqa: B023
+        settings.presolve_enable = False
+        kept = clarabel.DefaultSolver(Pc, prog.q, Ac, prog.b, cones, settings)
+
+        def update_solve(kept=kept, Pc=Pc, Ac=Ac, prog=prog):
+            kept.update(P=Pc.data, q=prog.q, A=Ac.data, b=prog.b)
+            kept.solve()
+
+        row["clarabel_update_solve_us"] = med(update_solve)
+        backend = make_backend("clarabel")
+        raw = backend.solve_raw(prog)
+        sol = solve_with(backend, prog, "clarabel")
+        rng = np.random.default_rng(0)
+        rx, rb = rng.normal(size=(prog.n, row["p"])), rng.normal(size=(prog.m, row["p"]))
+        for mode in ("compiled", "plain"):
+            with sensitivity.use_compiled(mode == "compiled"):
+                point = sensitivity.central_point(prog, sol.x, sol.s, sol.z, 1e-5)[:3]
+                system = sensitivity.KKTSystem(prog, *point)
+
+                def step(dyn=dyn, x=x, u=u):
+                    dyn.clear_cache()
+                    dyn.step(x, u)
+
+                def step_jacobians(dyn=dyn, x=x, u=u):
+                    dyn.clear_cache()
+                    dyn.step(x, u)
+                    dyn.jacobians(x, u, kappa=1e-5)
+
+                row[mode] = {
+                    "solve_with_us": med(lambda: solve_with(backend, prog, "clarabel")),  # noqa: B023
+                    "refine_us": med(lambda: sensitivity.refine(prog, raw.x, raw.s, raw.z)),  # noqa: B023
+                    "central_point_us": med(lambda: sensitivity.central_point(  # noqa: B023
+                        prog, sol.x, sol.s, sol.z, 1e-5)),  # noqa: B023
+                    "kkt_factor_us": med(lambda: sensitivity.KKTSystem(prog, *point)),  # noqa: B023
+                    "kkt_solve_us": med(lambda: system.solve_reduced(rx, rb)),  # noqa: B023
+                    "step_us": med(step),
+                    "step_jacobians_us": med(step_jacobians, max(20, repeats // 3)),
+                }
+        out[f"{model}{n_points or ''}"] = row
+    return out
+
+
+def format_kernels(result: dict[str, Any]) -> str:
+    keys = ("solve_with_us", "refine_us", "central_point_us", "kkt_factor_us",
+            "kkt_solve_us", "step_us", "step_jacobians_us")
+    lines = [f"{'program':<8} {'n,m,p':>10} {'bare':>6} {'upd+sol':>7} {'path':>8} "
+             + " ".join(f"{k[:-3]:>15}" for k in keys) + "  (us)"]
+    for name, row in result.items():
+        for mode in ("compiled", "plain"):
+            lines.append(
+                f"{name:<8} {row['n']:>3},{row['m']:>3},{row['p']:>3} "
+                f"{row['bare_clarabel_us']:6.0f} {row['clarabel_update_solve_us']:7.0f} "
+                f"{mode:>8} " + " ".join(f"{row[mode][k]:15.0f}" for k in keys))
     return "\n".join(lines)

@@ -17,15 +17,18 @@ compiles it (seconds, once: the machine code is cached next to this file, or und
 
 from __future__ import annotations
 
+import math
+
 import numpy as np
-from numba import njit
+from numba import njit, objmode
 
 ZERO, NONNEG, SOC = 0, 1, 2
 
 #: Pivot ratio of the LU factor below which a matrix is treated as singular (the same test
 #: as :data:`bilevel.sensitivity.SINGULAR_PIVOT_RATIO`).
 SINGULAR_PIVOT_RATIO = 1e-12
-EPS = np.finfo(float).eps
+EPS = float(np.finfo(float).eps)
+SQRT_HALF = math.sqrt(0.5)
 #: :data:`bilevel.sensitivity.RESIDUAL_FLOOR`
 FLOOR = 1e-8
 
@@ -385,10 +388,11 @@ def _reach(ap, ai, col, lp, li, pinv, mark, stamp, xi, stack, pstack):
 
 @njit(cache=True)
 def _power_of_two(v):
-    """The power of two nearest to ``v > 0`` (1 for 0)."""
+    """The power of two nearest to ``v > 0`` in the log sense (1 for 0)."""
     if v <= 0.0:
         return 1.0
-    return 2.0 ** np.round(np.log2(v))
+    mantissa, exponent = math.frexp(v)  # v = mantissa 2^exponent, mantissa in [0.5, 1)
+    return math.ldexp(1.0, exponent if mantissa >= SQRT_HALF else exponent - 1)
 
 
 @njit(cache=True)
@@ -670,10 +674,13 @@ def kkt_pattern(P, A, blocks):
 
 @njit(cache=True)
 def lstsq(M, rhs, trans):
-    """Minimum-norm least-squares solution (LAPACK ``gelsd``, numpy's default cutoff)."""
-    N = M.shape[0]
+    """Minimum-norm least-squares solution: numpy's ``lstsq`` (LAPACK ``gelsd``, default
+    cutoff), called back in object mode. It is only reached at singular matrices, and
+    numba's own ``np.linalg.lstsq`` would add tens of seconds to the first compilation."""
     Mt = np.ascontiguousarray(M.T) if trans else M
-    return np.linalg.lstsq(Mt, rhs, rcond=EPS * N)[0]
+    with objmode(out="float64[:, :]"):
+        out = np.ascontiguousarray(np.linalg.lstsq(Mt, rhs, rcond=None)[0])
+    return out
 
 
 # --------------------------------------------------------------------------- KKT system

@@ -389,8 +389,10 @@ def degenerate_blocks(
 
 # --------------------------------------------------------------------------- KKT system
 def _power_of_two(v: np.ndarray) -> np.ndarray:
-    positive = v > 0
-    return np.where(positive, 2.0 ** np.round(np.log2(np.where(positive, v, 1.0))), 1.0)
+    """Nearest power of two in the log sense, elementwise (1 for 0): the compiled rule."""
+    mantissa, exponent = np.frexp(np.where(v > 0, v, 1.0))
+    return np.where(v > 0, np.ldexp(1.0, np.where(mantissa >= np.sqrt(0.5), exponent,
+                                                  exponent - 1)), 1.0)
 
 
 def _equilibration(M: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
