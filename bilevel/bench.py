@@ -263,6 +263,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                         help="run the core on the Maros-Meszaros .mat files in DIR instead")
     parser.add_argument("--max-nnz", type=int, default=200_000,
                         help="--test-set: skip problems with more nonzeros (default: %(default)s)")
+    parser.add_argument("--time-limit", type=int, default=300,
+                        help="--test-set: seconds per problem (default: %(default)s)")
     parser.add_argument("--quick", action="store_true", help="few states and repetitions")
     parser.add_argument("--backends", default=",".join(DEFAULT_BACKENDS),
                         help="comma-separated solver names (default: %(default)s)")
@@ -291,7 +293,8 @@ def _run_other(args: argparse.Namespace) -> dict[str, Any] | None:
     if args.test_set:
         from bilevel import testset
 
-        result = testset.run_test_set(args.test_set, max_nnz=args.max_nnz)
+        result = testset.run_test_set(args.test_set, max_nnz=args.max_nnz,
+                                      time_limit=args.time_limit)
         for key, value in result["summary"].items():
             print(f"{key}: {value}")
         return result

@@ -170,10 +170,19 @@ def format_core(result: dict[str, Any]) -> str:
             f" {r['adjoint_ms']:8.3f} {r['kkt_residual']:9.1e} {r['error_vs_known']:8.1e}")
     exps = ", ".join(f"{k} {v:.2f}" for k, v in result["scaling_exponents"].items())
     lines.append(f"scaling exponents (log t / log n): {exps}")
+    for name, row in result.items():
+        for backend, entry in row.get("backends", {}).items():
+            if "error" in entry:
+                lines.append(f"{name:<8} {backend:<18} {entry['error']}")
+            else:
+                lines.append(f"{name:<8} {backend:<18} solve_with compiled "
+                             f"{entry['solve_with_compiled_us']:7.0f}  plain "
+                             f"{entry['solve_with_plain_us']:7.0f}")
     return "\n".join(lines)
 
 
 KERNEL_MODELS = (("point", None), ("fdlc", 2), ("fdlc", 8), ("fdlc", 32))
+KERNEL_BACKENDS = ("proxsuite", "qpsolvers:osqp", "qpsolvers:daqp", "qpsolvers:proxqp")
 
 
 def run_kernels(repeats: int = 300) -> dict[str, Any]:
@@ -185,7 +194,8 @@ def run_kernels(repeats: int = 300) -> dict[str, Any]:
     refinement, the Solution), ``refine_us`` (from Clarabel's point), ``central_point_us``
     (kappa = 1e-5), ``kkt_factor_us`` (KKTSystem at that point), ``kkt_solve_us`` (all
     ``p = nx + nu`` directions), ``step_us`` and ``step_jacobians_us`` (``dyn.step``, then
-    ``dyn.jacobians`` at kappa = 1e-5; the task's assembly and data derivatives included).
+    ``dyn.jacobians`` at kappa = 1e-5; the task's assembly and data derivatives included);
+    and ``solve_with`` for the other backends (compiled and plain refinement).
     """
     import clarabel
 
@@ -260,6 +270,19 @@ def run_kernels(repeats: int = 300) -> dict[str, Any]:
                     "step_us": med(step),
                     "step_jacobians_us": med(step_jacobians, max(20, repeats // 3)),
                 }
+        row["backends"] = {}
+        for name in KERNEL_BACKENDS:
+            try:
+                other = make_backend(name)
+            except Exception as exc:  # not installed: say so
+                row["backends"][name] = {"error": str(exc)}
+                continue
+            entry = {}
+            for mode in ("compiled", "plain"):
+                with sensitivity.use_compiled(mode == "compiled"):
+                    entry[f"solve_with_{mode}_us"] = med(
+                        lambda other=other, name=name, prog=prog: solve_with(other, prog, name))
+            row["backends"][name] = entry
         out[f"{model}{n_points or ''}"] = row
     return out
 
@@ -275,4 +298,12 @@ def format_kernels(result: dict[str, Any]) -> str:
                 f"{name:<8} {row['n']:>3},{row['m']:>3},{row['p']:>3} "
                 f"{row['bare_clarabel_us']:6.0f} {row['clarabel_update_solve_us']:7.0f} "
                 f"{mode:>8} " + " ".join(f"{row[mode][k]:15.0f}" for k in keys))
+    for name, row in result.items():
+        for backend, entry in row.get("backends", {}).items():
+            if "error" in entry:
+                lines.append(f"{name:<8} {backend:<18} {entry['error']}")
+            else:
+                lines.append(f"{name:<8} {backend:<18} solve_with compiled "
+                             f"{entry['solve_with_compiled_us']:7.0f}  plain "
+                             f"{entry['solve_with_plain_us']:7.0f}")
     return "\n".join(lines)

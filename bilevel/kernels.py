@@ -679,8 +679,15 @@ def lstsq(M, rhs, trans):
     numba's own ``np.linalg.lstsq`` would add tens of seconds to the first compilation."""
     Mt = np.ascontiguousarray(M.T) if trans else M
     with objmode(out="float64[:, :]"):
-        out = np.ascontiguousarray(np.linalg.lstsq(Mt, rhs, rcond=None)[0])
+        out = _numpy_lstsq(Mt, rhs)
     return out
+
+
+def _numpy_lstsq(M, rhs):
+    from bilevel.sensitivity import single_threaded_blas
+
+    with single_threaded_blas():
+        return np.ascontiguousarray(np.linalg.lstsq(M, rhs, rcond=None)[0])
 
 
 # --------------------------------------------------------------------------- KKT system

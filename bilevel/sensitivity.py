@@ -85,6 +85,7 @@ __all__ = [
     "kkt_residual",
     "linear_algebra_path",
     "refine",
+    "single_threaded_blas",
     "solution_adjoint",
     "solution_derivative",
     "use_compiled",
@@ -146,6 +147,24 @@ def linear_algebra_path(path: str) -> Iterator[None]:
         yield
     finally:
         _settings["path"] = previous
+
+
+_controller: Any = None
+
+
+@contextmanager
+def single_threaded_blas() -> Iterator[None]:
+    """Limit BLAS/LAPACK to one thread inside (threadpoolctl), whatever the environment
+    sets. Used around the LAPACK and SuperLU calls of the plain and sparse paths and the
+    least-squares fallbacks; the compiled kernels call no BLAS at all. (Entering costs
+    ~20 us, so it is kept off the per-step hot path.)"""
+    global _controller
+    if _controller is None:
+        from threadpoolctl import ThreadpoolController
+
+        _controller = ThreadpoolController()
+    with _controller.limit(limits=1, user_api="blas"):
+        yield
 
 
 def _kernels() -> Any:
@@ -529,7 +548,8 @@ class KKTSystem:
         if self._lu is not None:
             return _lu_solve(self._lu, rhs, trans)
         K = self._K.T if trans else self._K
-        return np.linalg.lstsq(K, rhs, rcond=None)[0]
+        with single_threaded_blas():
+            return np.linalg.lstsq(K, rhs, rcond=None)[0]
 
     def solve_reduced(
         self, rhs_x: np.ndarray, rhs_b: np.ndarray
@@ -927,7 +947,11 @@ def _refine(program, x, s, z, max_steps=10, tolerance=1e-13):
         J[n:, n:] = D
         F = -np.concatenate([rd, rp])
         lu, info, _ = _lu_factor(J)
-        step = _lu_solve(lu, F, False) if info == 0 else np.linalg.lstsq(J, F, rcond=None)[0]
+        if info == 0:
+            step = _lu_solve(lu, F, False)
+        else:
+            with single_threaded_blas():
+                step = np.linalg.lstsq(J, F, rcond=None)[0]
         for alpha in (1.0, 0.5, 0.25, 0.125, 0.0625):
             x_new, w_new = x + alpha * step[:n], w + alpha * step[n:]
             trial = residual(x_new, w_new)

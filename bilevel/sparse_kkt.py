@@ -275,11 +275,14 @@ class _Factor:
     def __init__(self, M: sp.csc_array):
         self.M = M
         self.lu: Any = None
+        from bilevel.sensitivity import single_threaded_blas
+
         try:
             # KKT matrices are structurally symmetric: minimum degree on A + A' and a
             # threshold (0.1) that keeps the diagonal pivots where they are large enough
-            lu = spla.splu(M, permc_spec="MMD_AT_PLUS_A", diag_pivot_thresh=0.1,
-                           options={"SymmetricMode": True})
+            with single_threaded_blas():
+                lu = spla.splu(M, permc_spec="MMD_AT_PLUS_A", diag_pivot_thresh=0.1,
+                               options={"SymmetricMode": True})
         except RuntimeError:  # exactly singular
             lu = None
         if lu is not None:
@@ -290,6 +293,12 @@ class _Factor:
         self._dense: np.ndarray | None = None
 
     def solve(self, rhs: np.ndarray, trans: bool = False) -> np.ndarray:
+        from bilevel.sensitivity import single_threaded_blas
+
+        with single_threaded_blas():
+            return self._solve(rhs, trans)
+
+    def _solve(self, rhs: np.ndarray, trans: bool) -> np.ndarray:
         if self.lu is not None:
             return self.lu.solve(np.asarray(rhs, dtype=float), trans="T" if trans else "N")
         M = self.M.T if trans else self.M

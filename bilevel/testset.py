@@ -113,9 +113,22 @@ def check_problem(path: Path, derivative: bool = True, seed: int = 0) -> dict[st
     return row
 
 
+class _Timeout(Exception):
+    pass
+
+
+def _alarm(signum, frame):  # pragma: no cover - signal handler
+    raise _Timeout
+
+
 def run_test_set(directory: str | Path, max_nnz: int = 200_000, max_rows: int = 60_000,
-                 derivative: bool = True, names: list[str] | None = None) -> dict[str, Any]:
-    """Run :func:`check_problem` on every file of ``directory`` within the size limits."""
+                 derivative: bool = True, names: list[str] | None = None,
+                 time_limit: int = 300) -> dict[str, Any]:
+    """Run :func:`check_problem` on every file of ``directory`` within the size limits;
+    a problem still running after ``time_limit`` seconds (checked between solver calls) is
+    recorded as ``timeout``."""
+    import signal
+
     import scipy.io as spio
 
     files = sorted(Path(directory).glob("*.mat"))
@@ -131,17 +144,26 @@ def run_test_set(directory: str | Path, max_nnz: int = 200_000, max_rows: int = 
         if nnz > max_nnz or n_rows > max_rows:
             skipped.append({"name": path.stem, "nnz": nnz, "rows": n_rows})
             continue
+        previous = signal.signal(signal.SIGALRM, _alarm)
+        signal.alarm(time_limit)
         try:
             rows.append(check_problem(path, derivative=derivative))
+        except _Timeout:
+            rows.append({"name": path.stem, "status": "timeout",
+                         "error": f"not finished in {time_limit} s"})
         except Exception as exc:  # a crash is a result too
             rows.append({"name": path.stem, "status": "error",
                          "error": f"{type(exc).__name__}: {exc}"})
+        finally:
+            signal.alarm(0)
+            signal.signal(signal.SIGALRM, previous)
         print(_line(rows[-1]), flush=True)
     clarabel_solved = [r for r in rows if r.get("clarabel_status") == "Solved"]
+    timeouts = [r["name"] for r in rows if r.get("status") == "timeout"]
     both = [r for r in clarabel_solved if r.get("status") == "solved"]
     fd = [r["derivative_vs_fd"] for r in rows if "derivative_vs_fd" in r]
     summary = {
-        "problems": len(rows), "skipped": len(skipped),
+        "problems": len(rows), "skipped": len(skipped), "timeouts": timeouts,
         "clarabel_solved": len(clarabel_solved),
         "solved": sum(r.get("status") == "solved" for r in rows),
         "solved_where_clarabel_solved": len(both),

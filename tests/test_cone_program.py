@@ -91,17 +91,29 @@ def test_unbounded_program_reports_status_without_nan():
 
 
 def test_backend_reuses_solver_through_update():
+    """Within the structure masks the kept pattern is the union of the nonzeros seen: new
+    values on it are an update of the kept solver, a new nonzero grows it (once)."""
     P, q, A, b, cones = small()
     mask = (np.ones((2, 2), bool), np.ones((3, 2), bool))
     backend = bilevel.make_backend("clarabel")
     first = backend.solve_raw(ConeProgram(P, q, A, b, cones, structure=mask))
     solver_obj = backend._solver
-    # a structurally-zero entry of the mask may change without rebuilding
+    # new values on the same nonzeros: the kept solver is updated
+    q1 = q + np.array([0.25, 0.0])
+    again = backend.solve_raw(ConeProgram(P, q1, A, b, cones, structure=mask))
+    assert backend._solver is solver_obj
+    fresh = bilevel.make_backend("clarabel").solve_raw(ConeProgram(P, q1, A, b, cones))
+    np.testing.assert_allclose(again.x, fresh.x, atol=1e-7)
+    # a structurally-zero entry of the mask becomes nonzero: the pattern grows
     A2 = A.copy()
     A2[1, 1] = -0.5
     q2 = q + np.array([0.5, -0.5])
     second = backend.solve_raw(ConeProgram(P, q2, A2, b, cones, structure=mask))
-    assert backend._solver is solver_obj
+    grown = backend._solver
     fresh = bilevel.make_backend("clarabel").solve_raw(ConeProgram(P, q2, A2, b, cones))
     np.testing.assert_allclose(second.x, fresh.x, atol=1e-7)
     assert not np.allclose(first.x, second.x)
+    # and is kept: back to the old nonzeros (a zero there now) is an update again
+    third = backend.solve_raw(ConeProgram(P, q, A, b, cones, structure=mask))
+    assert backend._solver is grown
+    np.testing.assert_allclose(third.x, first.x, atol=1e-7)

@@ -186,3 +186,16 @@ def test_use_compiled_restores_the_setting():
 def test_bad_path_is_rejected():
     with pytest.raises(ValueError, match="path"), S.linear_algebra_path("gpu"):
         pass
+
+
+def test_single_threaded_blas_limits_and_restores():
+    threadpoolctl = pytest.importorskip("threadpoolctl")
+
+    def blas_threads():
+        return [i["num_threads"] for i in threadpoolctl.threadpool_info()
+                if i["user_api"] == "blas"]
+
+    before = blas_threads()
+    with S.single_threaded_blas():
+        assert all(n == 1 for n in blas_threads())
+    assert blas_threads() == before

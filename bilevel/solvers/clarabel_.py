@@ -96,6 +96,15 @@ class _Pattern:
         return sp.csc_matrix((self.values(dense), self.indices, self.indptr), shape=self.shape)
 
 
+def _same_structure(new: Any, old: Any) -> bool:
+    """The same masks: the same object (programs built in a loop), or equal arrays."""
+    if new is old:
+        return True
+    if old is None:
+        return False
+    return all(a.shape == b.shape and np.array_equal(a, b) for a, b in zip(new, old))
+
+
 def _cones(program: ConeProgram) -> list[Any]:
     out = []
     for cone in program.cones:
@@ -156,9 +165,10 @@ class ClarabelBackend:
         if structure is not None:
             # the structure masks bound the nonzeros; the kept pattern is the union of the
             # nonzeros seen so far, so Clarabel factors what is there, not the whole mask
-            if (self._solver is not None and structure is self._structure
-                    and program.cones == self._cones_seen):
+            if (self._solver is not None and program.cones == self._cones_seen
+                    and _same_structure(structure, self._structure)):
                 pp, pa = self._patterns
+                self._structure = structure  # the next program is likely this object
                 if pp.fits(P) and pa.fits(A):
                     self._solver.update(P=pp.values(P), q=program.q, A=pa.values(A),
                                         b=program.b)
