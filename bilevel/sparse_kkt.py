@@ -217,19 +217,29 @@ class SymmetricSystem:
         pos = rmax > 0
         self._d = np.where(pos, 2.0 ** -np.round(0.5 * np.log2(np.where(pos, rmax, 1.0))), 1.0)
         dmat = sp.diags(self._d, format="csc")
-        delta = REGULARIZATION
-        reg = sp.diags(np.concatenate([np.full(n, delta), np.full(m, -delta)]), format="csc")
-        upper = sp.triu(dmat @ M @ dmat + reg, format="csc")
-        upper.sort_indices()
-        self._pattern = (upper.indptr, upper.indices)
-        if (reuse is not None and reuse._pattern[0].shape == upper.indptr.shape
-                and reuse._pattern[1].shape == upper.indices.shape
-                and np.array_equal(reuse._pattern[0], upper.indptr)
-                and np.array_equal(reuse._pattern[1], upper.indices)):
-            self._factor = reuse._factor
-            self._factor.update(upper)
-        else:
-            self._factor = qdldl.Solver(upper)
+        scaled = dmat @ M @ dmat
+        sign = np.concatenate([np.ones(n), -np.ones(m)])
+        # a zero pivot (rounding swamps the regularization) gets a 100x larger one, twice;
+        # iterative refinement removes whichever is used
+        for attempt in range(3):
+            delta = REGULARIZATION * 100.0 ** attempt
+            upper = sp.triu(scaled + sp.diags(delta * sign, format="csc"), format="csc")
+            upper.sort_indices()
+            self._pattern = (upper.indptr, upper.indices)
+            try:
+                if (attempt == 0 and reuse is not None
+                        and reuse._pattern[0].shape == upper.indptr.shape
+                        and reuse._pattern[1].shape == upper.indices.shape
+                        and np.array_equal(reuse._pattern[0], upper.indptr)
+                        and np.array_equal(reuse._pattern[1], upper.indices)):
+                    self._factor = reuse._factor
+                    self._factor.update(upper)
+                else:
+                    self._factor = qdldl.Solver(upper)
+                break
+            except RuntimeError:  # "not quasi-definite": a zero pivot
+                if attempt == 2:
+                    raise
 
     def _solve_M(self, rhs: np.ndarray) -> np.ndarray:
         """``M y = rhs`` (consistent), by the regularized factor and iterative refinement."""
@@ -332,9 +342,14 @@ class KKTFactor:
         self.s, self.z = s, z
         self.sym: SymmetricSystem | None = None
         self._factor: _Factor | None = None
+        sym = None
         if not degenerate_blocks(program, s, z):
             D, P1 = jordan_jacobian(layout, s, z)
-            sym = SymmetricSystem(P, A, D, P1)
+            try:
+                sym = SymmetricSystem(P, A, D, P1)
+            except RuntimeError:  # QDLDL met a zero pivot even regularized: SuperLU on K
+                sym = None
+        if sym is not None:
             # a singular J (dependent active rows) leaves a random right-hand side
             # inconsistent: iterative refinement then stalls far from it
             rng = np.random.default_rng(0)
@@ -400,6 +415,21 @@ class KKTFactor:
         return dP, dA
 
 
+def _newton_step(P, A, D, r1, r2, previous):
+    """``(dx, dw, system)`` from ``J [dx; dw] = [r1; r2]``: the symmetric system, or
+    SuperLU on ``J`` itself where QDLDL meets a zero pivot even regularized."""
+    try:
+        system = SymmetricSystem(P, A, D, reuse=previous)
+    except RuntimeError:
+        n = P.shape[0]
+        E = D - sp.identity(A.shape[0], format="csc")
+        J = sp.block_array([[P, A.T @ E], [A, D]], format="csc")
+        step = _Factor(J).solve(np.concatenate([r1, r2]))
+        return step[:n], step[n:], None
+    dx, dw = system.solve(r1, r2)
+    return dx, dw, system
+
+
 def refine(
     program: ConeProgram,
     x: np.ndarray,
@@ -431,8 +461,7 @@ def refine(
     for _ in range(max_steps):
         if best <= tolerance:
             break
-        system = SymmetricSystem(P, A, D, reuse=system)
-        dx, dw = system.solve(-rd, -rp)
+        dx, dw, system = _newton_step(P, A, D, -rd, -rp, system)
         for alpha in (1.0, 0.5, 0.25, 0.125, 0.0625):
             x_new, w_new = x + alpha * dx, w + alpha * dw
             trial = residual(x_new, w_new)
@@ -486,8 +515,7 @@ def central_point(
         if best <= tolerance:
             break
         D, _ = jordan_jacobian(layout, s, z)
-        system = SymmetricSystem(P, A, D, reuse=system)
-        dx, dw = system.solve(-rd, -rp)
+        dx, dw, system = _newton_step(P, A, D, -rd, -rp, system)
         for alpha in (1.0, 0.5, 0.25, 0.125, 0.0625):
             trial = state(x + alpha * dx, w + alpha * dw)
             if trial[0] < best:
