@@ -831,7 +831,8 @@ def _refine_residual(P, q, A, b, blocks, x, w, proj, jac, floor):
 @njit(cache=True)
 def refine(P, q, A, b, blocks, x, s, z, max_steps, tolerance, floor, order):
     """Semismooth Newton polish of :func:`bilevel.sensitivity.refine`:
-    ``(x, s, z, residual, steps, objective)``."""
+    ``(x, s, z, residual, steps, objective, fill)`` (``fill``: the largest LU factor, in
+    nonzeros, which tells the caller whether its column order still fits)."""
     n, m = P.shape[0], A.shape[0]
     x = x.copy()
     w = s - z
@@ -851,6 +852,7 @@ def refine(P, q, A, b, blocks, x, s, z, max_steps, tolerance, floor, order):
     proj_t = np.empty(m)
     jac_t = np.zeros((m, m))
     alphas = (1.0, 0.5, 0.25, 0.125, 0.0625)
+    fill = 0
     for _ in range(max_steps):
         if best <= tolerance:
             break
@@ -877,6 +879,7 @@ def refine(P, q, A, b, blocks, x, s, z, max_steps, tolerance, floor, order):
         for i in range(m):
             F[n + i, 0] = -rp[i]
         factors, info, _ = lu_factor(J, order)
+        fill = max(fill, factors[3].shape[0] + factors[6].shape[0])
         if info == 0:
             step = lu_solve(factors, F, False)
         else:
@@ -911,7 +914,7 @@ def refine(P, q, A, b, blocks, x, s, z, max_steps, tolerance, floor, order):
         for j in range(n):
             acc += P[i, j] * x[j]
         objective += x[i] * (0.5 * acc + q[i])
-    return x, proj.copy(), proj - w, best, steps, objective
+    return x, proj.copy(), proj - w, best, steps, objective, fill
 
 
 # --------------------------------------------------------------------------- central path
@@ -942,6 +945,7 @@ def _newton(P, q, A, b, blocks, x, s, z, kappa, identity, order):
             for i in range(blocks[bl, 1], blocks[bl, 1] + blocks[bl, 2]):
                 r3[i] = s[i]
     K, factors, singular = kkt_factor(P, A, blocks, s, z, order)
+    fill = factors[3].shape[0] + factors[6].shape[0]
     zr2 = arrow_times(blocks, z, r2.reshape(m, 1), True)
     rhs = np.empty((n + m, 1))
     for i in range(n):
@@ -957,13 +961,13 @@ def _newton(P, q, A, b, blocks, x, s, z, kappa, identity, order):
         for j in range(n):
             acc += A[i, j] * dx[j]
         ds[i] -= acc
-    return dx, ds, dz
+    return dx, ds, dz, fill
 
 
 @njit(cache=True)
 def central_point(P, q, A, b, blocks, x, s, z, kappa, max_steps, tolerance, floor, order):
     """Damped Newton to ``s o z = kappa e`` of :func:`bilevel.sensitivity.central_point`:
-    ``(x, s, z, steps, residual)``."""
+    ``(x, s, z, steps, residual, fill)``."""
     m = A.shape[0]
     identity = cone_identity(blocks, m)
     s2 = np.empty(m)
@@ -977,10 +981,12 @@ def central_point(P, q, A, b, blocks, x, s, z, kappa, max_steps, tolerance, floo
     x = x.copy()
     s, z = s2, z2
     res = kkt_residual(P, q, A, b, blocks, x, s, z, kappa, floor)
+    fill = 0
     for step in range(max_steps):
         if res <= tolerance:
-            return x, s, z, step, res
-        dx, ds, dz = _newton(P, q, A, b, blocks, x, s, z, kappa, identity, order)
+            return x, s, z, step, res, fill
+        dx, ds, dz, f = _newton(P, q, A, b, blocks, x, s, z, kappa, identity, order)
+        fill = max(fill, f)
         alpha = min(1.0, min(0.99 * max_step(blocks, s, ds), 0.99 * max_step(blocks, z, dz)))
         x = x + alpha * dx
         s = s + alpha * ds
@@ -990,4 +996,4 @@ def central_point(P, q, A, b, blocks, x, s, z, kappa, max_steps, tolerance, floo
                 for i in range(blocks[bl, 1], blocks[bl, 1] + blocks[bl, 2]):
                     s[i] = 0.0
         res = kkt_residual(P, q, A, b, blocks, x, s, z, kappa, floor)
-    return x, s, z, max_steps, res
+    return x, s, z, max_steps, res, fill

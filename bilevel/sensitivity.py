@@ -196,16 +196,23 @@ def _path(program: ConeProgram) -> str:
 
 #: Up to this many rows of ``K`` the compiled LU takes columns in their natural order.
 NATURAL_ORDER_MAX = 24
-_orders: dict[Any, tuple[Any, np.ndarray]] = {}
+#: A factorization with more nonzeros than this times the first one seen under the same
+#: column order (plus n + m) makes the order be recomputed from the union of the patterns.
+FILL_GROWTH = 2.0
 
 
-def _order(program: ConeProgram, P: np.ndarray, A: np.ndarray) -> np.ndarray:
-    """Fill-reducing column order for the compiled LU of this program's KKT matrices.
+@dataclass
+class _Order:
+    structure: Any
+    order: np.ndarray
+    pattern: np.ndarray | None = None  # union of the KKT patterns the order was made for
+    baseline: int | None = None  # factor size first seen with this order
 
-    Computed once per structure (minimum degree on the nonzeros of the first program seen
-    with it): programs rebuilt with the same ``structure`` masks share it, others with the
-    same nonzero pattern too. The order decides speed only, never the result's validity.
-    """
+
+_orders: dict[Any, _Order] = {}
+
+
+def _order_entry(program: ConeProgram, P: np.ndarray, A: np.ndarray) -> _Order:
     N = program.n + program.m
     if N <= NATURAL_ORDER_MAX:
         key: Any = N
@@ -215,17 +222,43 @@ def _order(program: ConeProgram, P: np.ndarray, A: np.ndarray) -> np.ndarray:
         key = (program.cones, np.packbits(P != 0).tobytes(), np.packbits(A != 0).tobytes())
     hit = _orders.get(key)
     if hit is not None and (N <= NATURAL_ORDER_MAX or program.structure is None
-                            or hit[0] is program.structure):
-        return hit[1]
+                            or hit.structure is program.structure):
+        return hit
     if N <= NATURAL_ORDER_MAX:
-        order = np.arange(N, dtype=np.int64)
+        entry = _Order(program.structure, np.arange(N, dtype=np.int64))
     else:
         kn = _kernels()
-        order = kn.minimum_degree_order(kn.kkt_pattern(P, A, program.layout.blocks))
+        pattern = kn.kkt_pattern(P, A, program.layout.blocks)
+        entry = _Order(program.structure, kn.minimum_degree_order(pattern), pattern)
     if len(_orders) >= 256:
         _orders.pop(next(iter(_orders)))
-    _orders[key] = (program.structure, order)
-    return order
+    _orders[key] = entry
+    return entry
+
+
+def _order(program: ConeProgram, P: np.ndarray, A: np.ndarray) -> np.ndarray:
+    """Fill-reducing column order for the compiled LU of this program's KKT matrices.
+
+    Minimum degree on the nonzeros of the first program seen with a structure (programs
+    rebuilt with the same ``structure`` masks share it, others with the same nonzero
+    pattern). When a later factorization fills in much more (:func:`_note_fill`: the
+    pattern has grown, e.g. more springs engaged), the order is recomputed from the union of
+    the patterns. The order decides speed only, never the result.
+    """
+    return _order_entry(program, P, A).order
+
+
+def _note_fill(program: ConeProgram, P: np.ndarray, A: np.ndarray, fill: int) -> None:
+    entry = _order_entry(program, P, A)
+    if entry.pattern is None or fill <= 0:
+        return
+    if entry.baseline is None:
+        entry.baseline = fill
+    elif fill > FILL_GROWTH * entry.baseline + program.n + program.m:
+        kn = _kernels()
+        entry.pattern = entry.pattern | kn.kkt_pattern(P, A, program.layout.blocks)
+        entry.order = kn.minimum_degree_order(entry.pattern)
+        entry.baseline = None
 
 
 def _dense(program: ConeProgram) -> tuple[np.ndarray, np.ndarray]:
@@ -499,6 +532,7 @@ class KKTSystem:
             self._zc = _f(z)
             K, factors, singular = _kernels().kkt_factor(P, A, layout.blocks, _f(s), self._zc,
                                                          _order(program, P, A))
+            _note_fill(program, P, A, factors[3].shape[0] + factors[6].shape[0])
             singular = bool(singular) or _not_strictly_complementary(layout, s, z)
             self._K = K
             self._factors = (K, factors, singular)
@@ -912,9 +946,10 @@ def _refine(program, x, s, z, max_steps=10, tolerance=1e-13):
     q, b = _vectors(program)
     if path == "compiled":
         P, A = _dense(program)
-        x, s, z, best, steps, objective = _kernels().refine(
+        x, s, z, best, steps, objective, fill = _kernels().refine(
             P, q, A, b, program.layout.blocks, _f(x), _f(s), _f(z), int(max_steps),
             float(tolerance), RESIDUAL_FLOOR, _order(program, P, A))
+        _note_fill(program, P, A, fill)
         return x, s, z, float(best), int(steps), float(objective)
     if path == "sparse":
         from bilevel import sparse_kkt
@@ -993,9 +1028,10 @@ def central_point(
     if path == "compiled":
         q, b = _vectors(program)
         P, A = _dense(program)
-        x, s, z, steps, res = _kernels().central_point(
+        x, s, z, steps, res, fill = _kernels().central_point(
             P, q, A, b, program.layout.blocks, _f(x), _f(s), _f(z), float(kappa),
             int(max_steps), float(tolerance), RESIDUAL_FLOOR, _order(program, P, A))
+        _note_fill(program, P, A, fill)
     elif path == "sparse":
         from bilevel import sparse_kkt
 
