@@ -170,14 +170,6 @@ def format_core(result: dict[str, Any]) -> str:
             f" {r['adjoint_ms']:8.3f} {r['kkt_residual']:9.1e} {r['error_vs_known']:8.1e}")
     exps = ", ".join(f"{k} {v:.2f}" for k, v in result["scaling_exponents"].items())
     lines.append(f"scaling exponents (log t / log n): {exps}")
-    for name, row in result.items():
-        for backend, entry in row.get("backends", {}).items():
-            if "error" in entry:
-                lines.append(f"{name:<8} {backend:<18} {entry['error']}")
-            else:
-                lines.append(f"{name:<8} {backend:<18} solve_with compiled "
-                             f"{entry['solve_with_compiled_us']:7.0f}  plain "
-                             f"{entry['solve_with_plain_us']:7.0f}")
     return "\n".join(lines)
 
 

@@ -165,3 +165,24 @@ def test_sparse_path_on_a_large_program(kappa):
     with S.linear_algebra_path("dense"):
         dense = bilevel.solution_derivative(program, sol, dq=dq, db=db, kappa=kappa)
     np.testing.assert_allclose(d.dx, dense.dx, atol=1e-8 * max(1.0, np.abs(dense.dx).max()))
+
+
+def test_bench_core_writes_its_table(tmp_path, capsys):
+    from bilevel.cli import main
+
+    out = tmp_path / "core.json"
+    assert main(["bench", "--core", "--sizes", "10,40", "--quick", "--json", str(out)]) == 0
+    import json
+
+    data = json.loads(out.read_text())
+    assert [r["n"] for r in data["rows"]] == [10, 40]
+    assert all(r["status"] == "solved" and r["error_vs_known"] < 1e-8 for r in data["rows"])
+    assert "clarabel_ms" in data["scaling_exponents"]
+    assert "scaling exponents" in capsys.readouterr().out
+
+
+def test_bench_core_rejects_bad_sizes(capsys):
+    from bilevel.cli import EXIT_INPUT, main
+
+    assert main(["bench", "--core", "--sizes", "ten"]) == EXIT_INPUT
+    assert "--sizes" in capsys.readouterr().err
