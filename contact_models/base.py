@@ -228,6 +228,11 @@ def anitescu_rows(geometry: PointGeometry, h: float, mu: float) -> ConeRows:
     return ConeRows(cols, G, g, dG, dg, cones, point)
 
 
+#: Below this tangential speed [m/s] a point sticks, for the Coulomb correction's derivative
+#: (sliding points move at 1e-5 m/s and more; a sticking one at rounding, ~1e-20).
+STICK_SPEED = 1e-12
+
+
 @dataclass
 class CoulombShift:
     """Per contact row: ``shift`` (r,) added to ``g``, in local coordinates ``cols`` (r, k)
@@ -249,7 +254,9 @@ def anitescu_coulomb_shift(geometry: PointGeometry, v: np.ndarray, mu: float,
     cols = np.repeat(geometry.cols, 2, axis=0)
     if not derivatives:
         return CoulombShift(shift, cols, None, None)
-    sign = np.sign(w_t)[:, None]  # 0 at stick: the subgradient 0
+    # at stick (J_t v = 0 to rounding) |.| has a kink: take the subgradient 0, the mean of
+    # the one-sided derivatives, so that the answer does not depend on the last bit of v
+    sign = np.where(np.abs(w_t) > STICK_SPEED, np.sign(w_t), 0.0)[:, None]
     d_velocity = np.repeat(mu * sign * geometry.Jt, 2, axis=0)
     d_config = np.repeat(mu * sign * np.einsum("iab,ia->ib", geometry.dJt, local_v), 2, axis=0)
     return CoulombShift(shift, cols, d_velocity, d_config)

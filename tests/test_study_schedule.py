@@ -30,6 +30,7 @@ def test_force_replay_reuses_the_replayed_solves():
     dyn = make_dynamics({"contact_model": {"name": "fdlc"}})
     T = 26
     us = dyn.task.initial_controls(T, 8.0)
+    us[:, 0] += 12.0  # the lower point pushes harder: the box turns every step
     us[:, 1::2] = 1.0
     xs = rollout(dyn, dyn.x0, us).xs
     before = dyn.solve_count
@@ -39,6 +40,7 @@ def test_force_replay_reuses_the_replayed_solves():
     fresh = make_dynamics({"contact_model": {"name": "fdlc"}})
     np.testing.assert_array_equal(forces, [fresh.contact_forces(x, u) for x, u in zip(xs, us)])
     assert fresh.solve_count >= T  # at least one program per step (Coulomb: the fixed point)
+    assert len({x.tobytes() for x in xs}) == T + 1  # every step a new state
     assert np.all(forces[:, :, 0] > 0)  # the pad pushes the box
 
 

@@ -12,6 +12,7 @@ a colon, e.g. ``"qpsolvers:osqp"`` or ``"cvxpy:CLARABEL"``.
 from __future__ import annotations
 
 import importlib
+import math
 import time
 from dataclasses import dataclass, field
 from typing import Any, Protocol
@@ -21,7 +22,12 @@ import numpy as np
 from bilevel.cone_program import ConeProgram
 from bilevel.errors import InvalidInputError, SolverError, SolverNotFound
 from bilevel.registry import Registry
-from bilevel.sensitivity import kkt_residual, refine
+from bilevel.sensitivity import (
+    _equilibrated_refine,
+    _refine,
+    kkt_residual,
+    uses_sparse_path,
+)
 from bilevel.solution import Solution, Status
 
 __all__ = [
@@ -172,26 +178,36 @@ def finish(
 ) -> Solution:
     """Refine a backend's answer and decide its status (shared by every backend)."""
     t0 = time.perf_counter()
-    x, z, s = (v if np.isfinite(v).all() else np.nan_to_num(v, nan=0.0, posinf=0.0, neginf=0.0)
-               for v in (np.asarray(raw.x, float), np.asarray(raw.z, float),
-                         np.asarray(raw.s, float)))
+    x, z, s = _finite(raw.x), _finite(raw.z), _finite(raw.s)
     status = raw.status
     residual = float("inf")
     steps = 0
-    if status in (Status.SOLVED, Status.INACCURATE, Status.MAX_ITERATIONS):
-        if polish:
-            x, s, z, residual, steps = refine(program, x, s, z)
+    objective = None
+    if status in _REFINED:
+        x0, s0, z0 = x, s, z
+        if polish and not uses_sparse_path(program):
+            x, s, z, residual, steps, objective = _refine(program, x, s, z)
         else:
+            # large programs: polish (a sparse factorization per Newton step) only if needed
             residual = kkt_residual(program, x, s, z)
+            if polish and residual > kkt_tolerance:
+                x, s, z, residual, steps, objective = _refine(program, x, s, z)
+        if polish and residual > kkt_tolerance:
+            # badly scaled programs: the same polish at the rows' own scales
+            trial = _equilibrated_refine(program, x0, s0, z0)
+            if trial[3] < residual:
+                x, s, z, residual, steps, objective = trial
         if residual <= kkt_tolerance:
             status = Status.SOLVED
         elif status is Status.SOLVED:
             status = Status.INACCURATE
-    timings = dict(raw.timings)
-    timings["refine"] = time.perf_counter() - t0
-    timings["total"] = sum(timings.get(k, 0.0) for k in ("setup", "solve", "refine"))
+    t1 = time.perf_counter()
+    timings = raw.timings
+    timings["refine"] = t1 - t0
+    timings["total"] = timings.get("setup", 0.0) + timings.get("solve", 0.0) + (t1 - t0)
     if status is Status.SOLVED:
-        objective = program.objective(x)
+        if objective is None:
+            objective = program.objective(x)
     elif status is Status.DUAL_INFEASIBLE:
         objective = -np.inf
     else:
@@ -201,6 +217,17 @@ def finish(
         objective=objective, kkt_residual=residual, refine_steps=steps, timings=timings,
         backend_status=raw.backend_status,
     )
+
+
+_REFINED = (Status.SOLVED, Status.INACCURATE, Status.MAX_ITERATIONS)
+
+
+def _finite(v: Any) -> np.ndarray:
+    """``v`` as a float array with non-finite entries set to 0 (no copy when already fine)."""
+    v = np.asarray(v, dtype=float)
+    if math.isfinite(v @ v):  # one reduction; an overflow to inf only costs the check below
+        return v
+    return np.nan_to_num(v, nan=0.0, posinf=0.0, neginf=0.0)
 
 
 def solve_with(
@@ -218,14 +245,23 @@ def solve_with(
     the backend's stopping point projects onto the wrong active set) and the backend offers
     ``tightened()`` (a copy with tight stopping tolerances), the program is solved again
     with it and the better refined answer is kept; ``timings["retry"]`` records that.
+    Programs large enough for the sparse path (``n + m > DENSE_MAX``) go to the tightened
+    copy first (Newton steps are then taken only if its point misses the tolerance) and to
+    ``backend`` on a retry.
     ``key`` is passed to backends whose ``solve_raw`` takes one (per-step warm starts).
     """
     _check_program(program)
-    raw = backend.solve_raw(program, key=key) if key is not None else backend.solve_raw(program)
-    sol = finish(program, raw, solver, polish=polish, kkt_tolerance=kkt_tolerance)
     tightened = getattr(backend, "tightened", None)
-    if polish and sol.status is Status.INACCURATE and tightened is not None:
-        retry = finish(program, tightened().solve_raw(program), solver, polish=polish,
+    if polish and tightened is not None and uses_sparse_path(program):
+        # a large program: the backend's own tight tolerances cost a few more interior-point
+        # iterations, less than a Newton polish (a sparse LU of n + m rows per step)
+        first, second, key = tightened(), backend, None
+    else:
+        first, second = backend, (tightened() if tightened is not None else None)
+    raw = first.solve_raw(program, key=key) if key is not None else first.solve_raw(program)
+    sol = finish(program, raw, solver, polish=polish, kkt_tolerance=kkt_tolerance)
+    if polish and sol.status is Status.INACCURATE and second is not None:
+        retry = finish(program, second.solve_raw(program), solver, polish=polish,
                        kkt_tolerance=kkt_tolerance)
         if retry.kkt_residual < sol.kkt_residual:
             retry.timings["retry"] = 1.0
