@@ -28,13 +28,14 @@ The pieces, for generalized coordinates ``q`` (velocity ``v`` has the same layou
 
 from __future__ import annotations
 
-from collections.abc import Mapping
+from collections.abc import Mapping, Sequence
 from dataclasses import dataclass
 from typing import Any, ClassVar
 
 import numpy as np
 
 from bilevel.errors import ConfigError
+from bilevel.parameters import Parameter, PieceDerivatives
 
 
 @dataclass
@@ -187,6 +188,76 @@ class ContactModel:
         """(N, 2) normal and tangential contact force [N] from the duals of the rows."""
         lam = z.reshape(self.n_points, 2)
         return np.column_stack([(lam[:, 0] + lam[:, 1]) / h, mu * (lam[:, 0] - lam[:, 1]) / h])
+
+    # -- differentiable parameters (identification, see bilevel.parameters) ---------------
+    #: the model's parameters the step depends on smoothly (keys of ``[contact_model]``);
+    #: a model declaring one supplies its derivative in :meth:`piece_derivatives`
+    differentiable: ClassVar[tuple[Parameter, ...]] = ()
+
+    def config(self) -> dict[str, Any]:
+        """The model's ``[contact_model]`` keys (``parameters``) and their values."""
+        return {key: getattr(self, key) for key in self.parameters}
+
+    def parameter_values(self) -> dict[str, float]:
+        """Current values of the ``differentiable`` parameters."""
+        return {p.name: float(getattr(self, p.name)) for p in self.differentiable}
+
+    def with_parameters(self, values: Mapping[str, float]) -> ContactModel:
+        """A copy with the given ``differentiable`` parameters changed (rebuilt from config)."""
+        self._check_differentiable(values)
+        return type(self).from_config({**self.config(),
+                                       **{k: float(v) for k, v in values.items()}})
+
+    def _check_differentiable(self, names: Any) -> None:
+        declared = {p.name for p in self.differentiable}
+        unknown = [n for n in names if n not in declared]
+        if unknown:
+            raise ConfigError(f"contact_model.{unknown[0]}", "not a differentiable parameter "
+                              f"of {self.name!r}; declared: "
+                              f"{', '.join(sorted(declared)) or 'none'}")
+
+    def piece_derivatives(self, geometry: PointGeometry, points: np.ndarray, h: float,
+                          mu: float, names: Sequence[str]) -> PieceDerivatives:
+        r"""Derivatives of :meth:`coupling` and :meth:`contact_cones` with respect to the
+        model's own parameters ``names`` (each one of ``differentiable``).
+
+        ``points`` (N, 2) are the pusher positions, ``geometry`` the contact geometry at
+        them, ``mu`` the pusher friction the task passes to :meth:`contact_cones`. A model
+        without differentiable parameters has nothing to differentiate.
+        """
+        self._check_differentiable(names)
+        raise NotImplementedError(f"{type(self).__name__} declares "
+                                  f"{[p.name for p in self.differentiable]} but does not "
+                                  "implement piece_derivatives")
+
+    def cone_mu_derivative(self, geometry: PointGeometry, h: float, mu: float
+                           ) -> tuple[np.ndarray, np.ndarray]:
+        """``(dG/dmu (r, k), dg/dmu (r,))`` of :meth:`contact_cones` (the task's ``mu_pusher``).
+
+        The default is that of Anitescu's rows, ``dG = +-Jt``, ``dg = 0``; a model that
+        overrides :meth:`contact_cones` must override this too before ``mu_pusher`` can be
+        identified with it.
+        """
+        if type(self).contact_cones is not ContactModel.contact_cones:
+            raise NotImplementedError(
+                f"{type(self).__name__} overrides contact_cones but not cone_mu_derivative: "
+                "its rows' derivative with respect to the pusher friction is unknown")
+        dG = np.empty((2 * geometry.n_points, geometry.Jt.shape[1]))
+        dG[0::2] = geometry.Jt
+        dG[1::2] = -geometry.Jt
+        return dG, np.zeros(2 * geometry.n_points)
+
+    def cone_gap_derivative(self, geometry: PointGeometry, h: float, mu: float) -> np.ndarray:
+        """``d g_r / d phi_i`` (r,) of :meth:`contact_cones`, ``i`` the point of row ``r``.
+
+        For a geometry parameter that shifts every signed distance (the pusher radius: ``phi
+        = sd - r_p``, rows ``G`` unchanged). Default: Anitescu's ``g = phi / h``; a model that
+        overrides :meth:`contact_cones` must override this too.
+        """
+        if type(self).contact_cones is not ContactModel.contact_cones:
+            raise NotImplementedError(
+                f"{type(self).__name__} overrides contact_cones but not cone_gap_derivative")
+        return np.full(2 * geometry.n_points, 1.0 / h)
 
     def __repr__(self) -> str:
         return f"{type(self).__name__}(n_points={self.n_points}, width={self.width})"

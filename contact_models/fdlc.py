@@ -14,13 +14,15 @@ implicitly on the next velocity, Gauss-Newton linearised at the current position
 
 from __future__ import annotations
 
-from collections.abc import Mapping
+import math
+from collections.abc import Mapping, Sequence
 from typing import Any
 
 import numpy as np
 
 from bilevel.errors import ConfigError
-from contact_models.base import ContactModel, Coupling, positive
+from bilevel.parameters import Parameter, PieceDerivatives
+from contact_models.base import ContactModel, Coupling, PointGeometry, positive
 
 
 class FDLC(ContactModel):
@@ -85,6 +87,46 @@ class FDLC(ContactModel):
         dH = alpha * (np.einsum("eak,eb->eabk", dD, D) + np.einsum("ea,ebk->eabk", D, dD))
         df = -self.stiffness * np.einsum("ea,eb->eab", D, D) - stretch[:, None, None] * dD
         return Coupling(cols, H, f, dH, df)
+
+    # -- differentiable parameters (identification) -------------------------------------
+    differentiable = (
+        Parameter("stiffness", "contact_model", 0.0, math.inf, "N/m",
+                  "spring stiffness k of each neighbour link"),
+        Parameter("damping", "contact_model", 0.0, math.inf, "N s/m",
+                  "damping c of each neighbour link"),
+    )
+
+    def piece_derivatives(self, geometry: PointGeometry, points: np.ndarray, h: float,
+                          mu: float, names: Sequence[str]) -> PieceDerivatives:
+        r"""Coupling derivatives: with ``alpha = k h^2 + c h`` and ``D`` the link row,
+
+        .. math::
+
+            \frac{\partial H_c}{\partial k} = h^2 D^\top D,\quad
+            \frac{\partial f_c}{\partial k} = -(l - L) D^\top,\quad
+            \frac{\partial H_c}{\partial c} = h D^\top D,\quad
+            \frac{\partial f_c}{\partial c} = 0;
+
+        the cone rows do not depend on them.
+        """
+        self._check_differentiable(names)
+        coupling = self.coupling(points, h, derivatives=False)  # checks the points apart
+        r = points[1:] - points[:-1]
+        length = np.hypot(r[:, 0], r[:, 1])
+        n = r / length[:, None]
+        D = np.concatenate([-n, n], axis=1)  # (E, 4)
+        DD = np.einsum("ea,eb->eab", D, D)
+        E, p = D.shape[0], len(names)
+        dH = np.zeros((E, 4, 4, p))
+        df = np.zeros((E, 4, p))
+        for j, name in enumerate(names):
+            if name == "stiffness":
+                dH[..., j] = h * h * DD
+                df[..., j] = -(length - self.rest_length)[:, None] * D
+            else:  # damping
+                dH[..., j] = h * DD
+        return PieceDerivatives(p, coupling.cols, dH, df, np.zeros((0, 3), dtype=np.intp),
+                                None, None)
 
     def __repr__(self) -> str:
         return (f"FDLC(n_points={self.n_points}, width={self.width}, "

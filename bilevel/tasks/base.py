@@ -28,12 +28,13 @@ from dataclasses import dataclass
 from typing import Any, ClassVar, Literal
 
 import numpy as np
-from pydantic import BaseModel, ConfigDict, Field
+from pydantic import BaseModel, ConfigDict, Field, ValidationError
 
 from bilevel.cone_program import Cone, ConeProgram
-from bilevel.errors import InvalidInputError
+from bilevel.errors import ConfigError, InvalidInputError
+from bilevel.parameters import Parameter, PieceDerivatives, concatenate_directions
 from bilevel.sensitivity import SparseDirections
-from contact_models.base import ContactModel
+from contact_models.base import ContactModel, PointGeometry
 
 __all__ = ["CostTable", "StateLayout", "StepData", "Task", "TaskTable"]
 
@@ -138,6 +139,27 @@ class Task:
     ``layout`` (:class:`StateLayout`, configuration only), ``q0``, ``n``, ``m``,
     ``cones``, ``structure`` (``(P_mask, A_mask)``, fixed), ``contact_rows`` (slice),
     ``contact_model``, ``table``.
+
+    **Differentiable parameters** (used by :mod:`bilevel.identify`). A task lists the
+    ``[task]`` keys its step depends on smoothly in ``differentiable`` (a tuple of
+    :class:`bilevel.parameters.Parameter`: name, table ``"task"``, bounds, unit) and
+    implements :meth:`task_parameter_derivatives` (``dP, dq, dA, db`` of the program with
+    respect to them, one :class:`~bilevel.SparseDirections` direction per name) and
+    :meth:`contact_geometry`. The contact model declares its own (``[contact_model]``
+    keys) the same way and returns the derivatives of its pieces; the base class scatters
+    them into the program (:meth:`piece_directions`) by the conventions below, so a task
+    whose program uses the pieces that way gets the contact model's parameters for free:
+
+    - coupling ``(H_c, f_c)`` on the pusher velocities (``layout.pusher``): ``P += H_c``,
+      ``q -= h f_c`` there;
+    - cone rows ``s = g + G v`` at ``contact_rows``: ``A = -G``, ``b = g`` there.
+
+    :meth:`parameters` lists both (by plain name; dotted ``table.name`` when the two
+    declare the same name), :meth:`parameter_values` reads them, :meth:`with_parameters`
+    rebuilds the task at other values (validated by the config schemas) and
+    :meth:`parameter_derivatives` gives the derivatives of any mix, in the order asked.
+    The tests check every declared parameter against finite differences of the program
+    data, on the compiled and the numpy paths.
     """
 
     name: ClassVar[str] = ""
@@ -227,6 +249,145 @@ class Task:
     def meta(self) -> dict[str, Any]:
         """Task facts stored in every run file (for plots and validation)."""
         return {"task": self.table.model_dump(), "layout": self.layout.to_dict()}
+
+    # ------------------------------------------------------------------ parameters
+    #: the task's physical parameters the step depends on smoothly (keys of ``[task]``);
+    #: a task declaring one supplies its derivative in :meth:`task_parameter_derivatives`
+    differentiable: ClassVar[tuple[Parameter, ...]] = ()
+
+    def parameters(self) -> dict[str, Parameter]:
+        """Every differentiable parameter by name: the task's, then its contact model's.
+
+        A name both declare is listed under its dotted keys only (``task.x``,
+        ``contact_model.x``).
+        """
+        declared = list(self.differentiable) + list(self.contact_model.differentiable)
+        counts: dict[str, int] = {}
+        for par in declared:
+            counts[par.name] = counts.get(par.name, 0) + 1
+        return {(par.name if counts[par.name] == 1 else par.key): par for par in declared}
+
+    def parameter(self, name: str) -> tuple[str, Parameter]:
+        """``(name, Parameter)`` for a plain or dotted name (``"contact_model.stiffness"``)."""
+        table = self.parameters()
+        if name in table:
+            return name, table[name]
+        for key, par in table.items():
+            if par.key == name:
+                return key, par
+        raise InvalidInputError("params", f"unknown parameter {name!r} of task {self.name!r} "
+                                f"with contact model {self.contact_model.name!r}; "
+                                f"differentiable: {', '.join(table) or 'none'}")
+
+    def parameter_values(self, names: Sequence[str] | None = None) -> dict[str, float]:
+        """Current values of the named parameters (default: all of :meth:`parameters`)."""
+        names = list(self.parameters()) if names is None else list(names)
+        model = self.contact_model.parameter_values()
+        out = {}
+        for name in names:
+            key, par = self.parameter(name)
+            out[key] = (float(getattr(self.table, par.name)) if par.table == "task"
+                        else model[par.name])
+        return out
+
+    def with_parameters(self, values: Mapping[str, float]) -> Task:
+        """This task rebuilt with the given parameters changed (the contact model too).
+
+        Values are validated by the ``[task]`` schema and the contact model's
+        ``from_config``; a bad one raises :class:`bilevel.ConfigError` naming its key.
+        """
+        task_values: dict[str, float] = {}
+        model_values: dict[str, float] = {}
+        for name, value in values.items():
+            _, par = self.parameter(name)
+            (task_values if par.table == "task" else model_values)[par.name] = float(value)
+        model = (self.contact_model.with_parameters(model_values) if model_values
+                 else self.contact_model)
+        table = self.table
+        if task_values:
+            try:
+                table = type(self.table).model_validate({**self.table.model_dump(),
+                                                         **task_values})
+            except ValidationError as exc:
+                err = exc.errors()[0]
+                loc = ".".join(str(x) for x in err["loc"])
+                raise ConfigError(f"task.{loc}", f"{err['msg']} (got {err.get('input')!r})"
+                                  ) from None
+        return type(self)(table, model)
+
+    def parameter_derivatives(self, data: StepData, names: Sequence[str]) -> SparseDirections:
+        r"""``dP, dq, dA, db`` of the step's program with respect to the named parameters.
+
+        One direction per name, in order (plain or dotted names, see :meth:`parameters`).
+        The task's own parameters come from :meth:`task_parameter_derivatives`, the contact
+        model's from its :meth:`~contact_models.ContactModel.piece_derivatives`, scattered
+        by :meth:`contact_parameter_derivatives`.
+        """
+        parts = []
+        for name in names:
+            key, par = self.parameter(name)
+            if par.table == "task":
+                parts.append(self.task_parameter_derivatives(data, [par.name]))
+            else:
+                parts.append(self.contact_parameter_derivatives(data, [par.name]))
+        return concatenate_directions(parts, self.n, self.m)
+
+    def task_parameter_derivatives(self, data: StepData, names: Sequence[str]
+                                   ) -> SparseDirections:
+        """The program's derivatives with respect to the task's own ``differentiable``."""
+        raise InvalidInputError("params", f"task {self.name!r} declares no differentiable "
+                                f"parameters of its own, asked for {list(names)}")
+
+    def contact_geometry(self, q: np.ndarray) -> PointGeometry:
+        """The contact geometry at ``q`` (without derivatives), for parameter derivatives."""
+        raise NotImplementedError
+
+    def contact_parameter_derivatives(self, data: StepData, names: Sequence[str]
+                                      ) -> SparseDirections:
+        """The contact model's parameters, scattered by the task conventions (class doc)."""
+        geometry = self.contact_geometry(data.q)
+        points = self.layout.points_of(data.q)
+        pieces = self.contact_model.piece_derivatives(geometry, points, self.h,
+                                                      self.table.mu_pusher, names)
+        return self.piece_directions(pieces)
+
+    def piece_directions(self, pieces: PieceDerivatives) -> SparseDirections:
+        r"""Contact-model piece derivatives as program data derivatives.
+
+        By the conventions: the coupling acts on the pusher velocities, ``P`` gains
+        ``H_c`` and ``q`` gains ``-h f_c`` there (pusher coordinates start at
+        ``layout.pusher[0]``); the cone rows ``s = g + G v`` sit at ``contact_rows``, i.e.
+        ``A = -G`` and ``b = g`` there.
+        """
+        p, n, m = pieces.p, self.n, self.m
+        dq = np.zeros((n, p))
+        db = np.zeros((m, p))
+        dP = dA = None
+        if pieces.dH is not None or pieces.df is not None:
+            c = self.layout.pusher[0] + np.asarray(pieces.coupling_cols)
+            E, k = c.shape
+            if pieces.dH is not None:
+                shape = (E, k, k, p)
+                dP = (np.broadcast_to(c[:, :, None, None], shape).ravel(),
+                      np.broadcast_to(c[:, None, :, None], shape).ravel(),
+                      np.broadcast_to(np.arange(p)[None, None, None, :], shape).ravel(),
+                      np.asarray(pieces.dH, dtype=float).ravel())
+            if pieces.df is not None:
+                np.add.at(dq, (np.broadcast_to(c[:, :, None], (E, k, p)),
+                               np.broadcast_to(np.arange(p), (E, k, p))),
+                          -self.h * np.asarray(pieces.df, dtype=float))
+        rows = self.contact_rows.start + np.arange(np.asarray(pieces.rows_cols).shape[0])
+        if pieces.dG is not None:
+            cols = np.asarray(pieces.rows_cols)
+            R, k = cols.shape
+            shape = (R, k, p)
+            dA = (np.broadcast_to(rows[:, None, None], shape).ravel(),
+                  np.broadcast_to(cols[:, :, None], shape).ravel(),
+                  np.broadcast_to(np.arange(p)[None, None, :], shape).ravel(),
+                  -np.asarray(pieces.dG, dtype=float).ravel())
+        if pieces.dg is not None:
+            db[rows] += pieces.dg
+        return SparseDirections(p, dP=dP, dq=dq, dA=dA, db=db)
 
     def __repr__(self) -> str:
         return f"{type(self).__name__}({self.contact_model!r})"

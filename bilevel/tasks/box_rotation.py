@@ -42,6 +42,7 @@ from pydantic import Field
 
 from bilevel.cone_program import Cone, ConeProgram, NonnegativeCone
 from bilevel.errors import ConfigError, InvalidInputError
+from bilevel.parameters import Parameter, PieceDerivatives, concatenate_directions
 from bilevel.sensitivity import SparseDirections, compiled_enabled
 from bilevel.tasks import kernels
 from bilevel.tasks.base import CostTable, StateLayout, StepData, Task, TaskTable, check_sequence
@@ -316,6 +317,87 @@ class BoxRotation(Task):
         r_idx = 2 + np.arange(rows.n_rows)
         np.add.at(db, (np.broadcast_to(r_idx[:, None], rows.cols.shape), rows.cols), rows.dg)
         return SparseDirections(p, dP=dP, dq=dq, dA=dA, db=db)
+
+    # ------------------------------------------------------------------ parameters
+    differentiable = (
+        Parameter("mu_surface", "task", 0.0, math.inf, "",
+                  "box-surface friction at the corners (torque limit mu_s m g a / sqrt 2)"),
+        Parameter("mu_pusher", "task", 0.0, math.inf, "", "pusher-box friction"),
+        Parameter("box_mass", "task", 1e-9, math.inf, "kg",
+                  "box mass (yaw inertia m a^2 / 6 and corner loads m g / 4)"),
+        Parameter("pusher_mass", "task", 1e-9, math.inf, "kg",
+                  "total pusher mass, split over the points"),
+        Parameter("pusher_radius", "task", 0.0, math.inf, "m",
+                  "pusher radius: the contact's stand-off, phi = sd - r"),
+    )
+
+    def contact_geometry(self, q: np.ndarray) -> PointGeometry:
+        return self._geometry(np.asarray(q, dtype=float), False)
+
+    def task_parameter_derivatives(self, data: StepData, names) -> SparseDirections:
+        r"""Derivatives of the step's program with respect to the task's parameters.
+
+        With ``tau_max = mu_s m g a / sqrt 2``, ``I = m a^2 / 6``, point masses ``M w_i``
+        (``w`` the contact model's mass fractions) and the smoothed friction's
+        ``P_aa = h tau_max / eps_omega``:
+
+        - ``mu_surface``: ``dq_sigma = h tau_max / mu_s`` (and ``dP_aa``);
+        - ``box_mass``: ``dP_00 = a^2/6``, ``dq_0 = -(a^2/6) omega_prev``,
+          ``dq_sigma = h tau_max / m`` (and ``dP_aa``);
+        - ``pusher_mass``: ``dP_jj = w_i``, ``dq_j = -w_i v_prev,j`` on point i's coordinates;
+        - ``pusher_radius``: ``db = -dg/dphi`` on the contact rows (``phi = sd - r``);
+        - ``mu_pusher``: the contact model's ``dG/dmu`` on the contact rows (``dA = -dG``).
+        """
+        nq, h, n, m = self.nq, self.h, self.n, self.m
+        par = self.params
+        unit_mu = BoxParameters(box_side=par.box_side, box_mass=par.box_mass, mu_surface=1.0,
+                                gravity=par.gravity).friction_torque_limit  # tau_max / mu_s
+        unit_m = BoxParameters(box_side=par.box_side, box_mass=1.0, mu_surface=par.mu_surface,
+                               gravity=par.gravity).friction_torque_limit  # tau_max / m
+        eps_omega = (self.friction_smoothing / par.corner_radius if self.viscous is not None
+                     else None)
+        parts = []
+        for name in names:
+            dq = np.zeros((n, 1))
+            db = np.zeros((m, 1))
+            dP: list[tuple[int, int, float]] = []
+            if name in ("mu_surface", "box_mass"):
+                per = unit_mu if name == "mu_surface" else unit_m
+                dq[self.sigma, 0] = h * per
+                if eps_omega is not None:
+                    dP.append((self.viscous, self.viscous, h * per / eps_omega))
+                if name == "box_mass":
+                    d_inertia = par.box_side**2 / 6.0
+                    dP.append((0, 0, d_inertia))
+                    dq[0, 0] = -d_inertia * data.v_prev[0]
+            elif name == "pusher_mass":
+                w = np.repeat(self.contact_model.mass_fractions(), 2)
+                j = np.arange(1, nq)
+                dP.extend(zip(j.tolist(), j.tolist(), w.tolist()))
+                dq[j, 0] = -w * data.v_prev[1:]
+            elif name == "pusher_radius":
+                geometry = self.contact_geometry(data.q)
+                gap = self.contact_model.cone_gap_derivative(geometry, h, self.table.mu_pusher)
+                db[self.contact_rows, 0] = -gap
+            elif name == "mu_pusher":
+                geometry = self.contact_geometry(data.q)
+                mu = self.table.mu_pusher
+                dG, dg = self.contact_model.cone_mu_derivative(geometry, h, mu)
+                cols = self.contact_model.contact_cones(geometry, h, mu).cols
+                parts.append(self.piece_directions(PieceDerivatives(
+                    1, np.zeros((0, 4), dtype=np.intp), None, None, cols, dG[..., None],
+                    dg[:, None])))
+                continue
+            else:
+                raise InvalidInputError("params", f"{name!r} is not a differentiable parameter "
+                                        f"of {self.name!r}")
+            coo = None
+            if dP:
+                r, c, v = (np.array(x) for x in zip(*dP))
+                coo = (r.astype(np.intp), c.astype(np.intp), np.zeros(len(v), np.intp),
+                       v.astype(float))
+            parts.append(SparseDirections(1, dP=coo, dq=dq, db=db))
+        return concatenate_directions(parts, n, m)
 
     # ------------------------------------------------------------------ readouts
     def friction_torque(self, z: np.ndarray) -> float:
