@@ -1,0 +1,1134 @@
+r"""Fit physical parameters of the optimization-based dynamics to recorded trajectories.
+
+**Problem.** Recorded trajectories give states :math:`x_t` (``t = 0..T``) and the controls
+:math:`u_t` applied over each planner step. For parameters :math:`\theta` (declared by the
+task and its contact model, see :class:`bilevel.tasks.Task`), the dynamics predicts
+:math:`\hat x_{t+1} = f(x_t, u_t; \theta)` by solving the step's cone program. The fit
+minimizes the weighted prediction error over windows of ``K`` steps (``K = 1``, the
+default, is the one-step error; the model is rolled from the recorded :math:`x_t` with the
+recorded controls)
+
+.. math::
+
+    L(\theta) = \tfrac12 \sum_{\text{windows } t} \sum_{k=1}^{K}
+    \| W (\hat x_{t+k}(\theta) - x_{t+k}) \|^2,
+    \qquad \theta_{lo} \le \theta \le \theta_{hi},
+
+with :math:`W` diagonal: ``1/sigma_g`` for the coordinates of group ``g`` (the object yaw,
+the other configuration coordinates, and the same two for velocities in ``dynamic``
+mode), ``sigma_g`` the RMS one-step change of that group in the data, so that every group
+counts in units of its typical motion (``weights=`` overrides it).
+
+**Derivatives.** Every step's prediction is differentiated through its KKT conditions,
+never by finite differences: ``Task.parameter_derivatives`` gives the program's data
+derivatives with respect to :math:`\theta` (:class:`bilevel.SparseDirections`). The
+gradient of :math:`L` comes from the adjoint of each step (:meth:`bilevel.KKTSystem.adjoint`
+with :math:`g_x = h\,W^\top r` on the velocity; for ``K > 1`` the adjoint is carried
+backwards through the window with the state data derivatives), and the Gauss-Newton
+Jacobian :math:`J = \partial r/\partial\theta` from the forward derivative
+(:meth:`bilevel.KKTSystem.jacobian` on the parameter directions, chained through the window
+with the state Jacobians); the tests check that :math:`J^\top r` equals the adjoint
+gradient and central differences of :math:`L`. With ``kappa > 0`` each step is predicted
+*and* differentiated at its central-path point :math:`s \circ z = \kappa e` (the smoothed
+dynamics): stick/slip makes :math:`L` kinked in :math:`\theta`, the central path smooths
+it. A list of kappas is a continuation, each stage started from the last.
+
+**Outer loop.** ``method="gauss_newton"`` (default): scipy's bounded trust-region
+least squares (``least_squares(method="trf")``) on :math:`r, J`; ``method="lbfgsb"``:
+L-BFGS-B on :math:`L` and its adjoint gradient. Parameters are scaled by their initial
+values.
+
+**Identifiability.** At the fit, with :math:`J_{rel} = J\,\mathrm{diag}(\theta)` (the
+sensitivity to relative changes), the Gauss-Newton Hessian :math:`H = J_{rel}^\top J_{rel}`
+is reported (eigenvalues, eigenvectors, condition number), with standard errors
+:math:`\sqrt{\mathrm{diag}(\hat\sigma^2 (J^\top J)^{-1})}`,
+:math:`\hat\sigma^2 = \|r\|^2 / (n_r - p)`, and 95 % ranges :math:`\pm 1.96` of them. A
+parameter is *not determined* when the predictions do not depend on it on these data
+(its column of :math:`J_{rel}` is below ``1e-8`` of the largest) or when it takes part
+(eigenvector component above 0.1) in a direction whose eigenvalue is below ``1e-10`` of
+the largest (only a combination is determined); *poorly determined* when its relative
+standard error exceeds 10 %; *identified* otherwise. The standard errors assume
+independent residuals (for ``K > 1`` windows overlap and they are optimistic).
+
+Data formats
+------------
+Every file gives whole trajectories; several files can be fitted together if they come
+from the same model (task, mode, contact model, point count).
+
+``bilevel validate`` trial files (``OUT/trials/<run id>__<controller>__<pad>.npz``): the
+recorded box yaw ``yaw_deg`` (trials, K) and pusher position ``pusher`` (trials, K, 2) at
+the times ``time`` (K,) are sampled at the planner steps ``t h``; the controls are the
+plan's (open loop; the force noise of the trial is not recorded and stays in the
+residual). The plan is read from ``RESULTS/runs/<run id>.npz`` (``RESULTS`` is found as
+``OUT/..`` or given by ``plans=``/``--plans``). States: ``[yaw, points]`` with the points
+at the pusher position plus the planner's point offsets along the pad, turned by the pad
+yaw (``pad_yaw_deg`` if the file has it, else the planned line angle); ``dynamic`` mode
+velocities are ``(q_t - q_{t-1}) / h`` (the model's own definition), ``v_0`` the plan's.
+
+Plain NPZ (a plan file ``runs/<id>.npz`` is one):
+
+==========  ============================  =============================================
+array       shape                         meaning
+==========  ============================  =============================================
+states      (T+1, nx) or (B, T+1, nx)     state at every planner step, the task's layout
+controls    (T, nu) or (B, T, nu)         control applied from step t to t+1
+meta        0-d string (optional)         JSON object with ``config`` (a nested config:
+                                          ``task``, ``contact_model`` tables) or the
+                                          ``task`` and ``contact_model`` tables directly
+==========  ============================  =============================================
+
+CSV: a header row, then one row per planner step: an optional ``trajectory`` column (rows
+with the same value, in file order, form one trajectory; without it the file is one
+trajectory), the state ``x0 .. x{nx-1}`` and the control ``u0 .. u{nu-1}`` applied from
+this step to the next (left empty on a trajectory's last row).
+
+Layouts (box_rotation with N points): ``x = [theta, x_1, y_1, ..., x_N, y_N]`` (rad, m),
+followed by the velocities of the same coordinates in ``dynamic`` mode;
+``u = [u_x1, u_y1, ..., u_xN, u_yN]`` (N, world frame). The model comes from the files'
+meta (trial files: the plan's config), else the defaults; a ``config`` mapping (``bilevel
+identify --config FILE --set KEY=VALUE``, ``--task``, ``--contact-model``) overrides it.
+
+Outputs (:func:`write_outputs`, atomic)
+---------------------------------------
+``identified.toml`` (the fitted model's ``[task]`` and ``[contact_model]`` tables with the
+identified values, and ``[study]`` naming that contact model: ``bilevel run identified.toml``
+re-plans with it), ``identify.json`` (values, standard errors, ranges, identifiability,
+prediction error before and after, iterations, time) and ``identify.png`` (recorded
+against one-step predicted trajectories, before and after).
+"""
+
+from __future__ import annotations
+
+import copy
+import csv
+import io
+import json
+import math
+import time
+from collections.abc import Mapping, Sequence
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from bilevel import io as bio
+from bilevel.config import resolve
+from bilevel.dynamics import DynamicsOptions, make_dynamics
+from bilevel.errors import InvalidInputError, SolverError
+from bilevel.parameters import Parameter, adjoint_gradient, concatenate_directions
+from bilevel.sensitivity import KKTSystem, central_point
+from bilevel.solvers import make_backend, solve_with
+from bilevel.tasks import Task
+
+__all__ = [
+    "DataError",
+    "Dataset",
+    "Evaluation",
+    "IdentifyResult",
+    "PredictionProblem",
+    "Trajectory",
+    "identify",
+    "load_dataset",
+    "write_outputs",
+]
+
+#: relative column norm of J_rel below which a parameter does not affect the predictions
+ZERO_SENSITIVITY = 1e-8
+#: eigenvalue ratio of H below which a direction is not determined
+NULL_EIGENVALUE = 1e-10
+#: eigenvector component above which a parameter takes part in a direction
+PARTICIPATION = 0.1
+#: relative standard error above which a parameter is poorly determined
+POOR_RELATIVE_SE = 0.1
+
+
+class DataError(InvalidInputError):
+    """A data file that is missing or malformed; ``field`` is ``"<file>:<array>"``."""
+
+
+# ============================================================================ data
+
+
+@dataclass
+class Trajectory:
+    """One recorded trajectory: ``states`` (T+1, nx), ``controls`` (T, nu)."""
+
+    states: np.ndarray
+    controls: np.ndarray
+    label: str = ""
+
+    @property
+    def horizon(self) -> int:
+        return int(self.controls.shape[0])
+
+
+@dataclass
+class Dataset:
+    """Trajectories of one model, and the nested config of that model.
+
+    ``config`` holds at least the ``task`` and ``contact_model`` tables (it is resolved by
+    :func:`bilevel.config.resolve`); ``notes`` say how the states were built.
+    """
+
+    trajectories: list[Trajectory]
+    config: dict[str, Any]
+    sources: list[str] = field(default_factory=list)
+    notes: list[str] = field(default_factory=list)
+
+    @property
+    def n_transitions(self) -> int:
+        return sum(t.horizon for t in self.trajectories)
+
+
+def _check_array(arr: Any, src: str, name: str, ndim: tuple[int, ...]) -> np.ndarray:
+    a = np.asarray(arr)
+    if a.dtype.kind not in "fiu":
+        raise DataError(f"{src}:{name}", f"must be a numeric array, got dtype {a.dtype}")
+    a = a.astype(float)
+    if a.ndim not in ndim:
+        raise DataError(f"{src}:{name}", f"must have {' or '.join(map(str, ndim))} "
+                        f"dimensions, got shape {a.shape}")
+    return a
+
+
+def _check_finite(a: np.ndarray, src: str, name: str) -> None:
+    bad = ~np.isfinite(a)
+    if bad.any():
+        idx = tuple(int(i) for i in np.argwhere(bad)[0])
+        raise DataError(f"{src}:{name}", f"contains NaN or infinite values (first at index "
+                        f"{idx})")
+
+
+def _meta_json(raw: Any, src: str) -> dict[str, Any]:
+    arr = np.asarray(raw)
+    if arr.shape != () or arr.dtype.kind not in "US":
+        raise DataError(f"{src}:meta", "must be a 0-d string array holding a JSON object")
+    text = arr.item()
+    try:
+        meta = json.loads(text.decode() if isinstance(text, bytes) else text)
+    except json.JSONDecodeError as exc:
+        raise DataError(f"{src}:meta", f"is not valid JSON ({exc})") from None
+    if not isinstance(meta, dict):
+        raise DataError(f"{src}:meta", "must be a JSON object")
+    return meta
+
+
+def _model_tables(meta: Mapping[str, Any]) -> dict[str, Any]:
+    """The model's config tables from a file's meta (``config`` or direct tables)."""
+    cfg = meta.get("config")
+    source = cfg if isinstance(cfg, Mapping) else meta
+    out: dict[str, Any] = {}
+    for table in ("task", "contact_model", "solver"):
+        value = source.get(table)
+        if isinstance(value, Mapping):
+            out[table] = dict(value)
+    if "contact_model" in out and "name" not in out["contact_model"] and "model" in meta:
+        out["contact_model"]["name"] = meta["model"]
+    return out
+
+
+def _split_batch(states: np.ndarray, controls: np.ndarray, src: str, label: str
+                 ) -> list[Trajectory]:
+    if states.ndim == 2:
+        states, controls = states[None], controls[None] if controls.ndim == 2 else controls
+    if states.ndim != 3 or controls.ndim != 3:
+        raise DataError(f"{src}:controls", f"states {states.shape} and controls "
+                        f"{controls.shape} must both be one trajectory (T+1, nx), (T, nu) or "
+                        "a batch (B, T+1, nx), (B, T, nu)")
+    B, T1, _ = states.shape
+    if controls.shape[0] != B or controls.shape[1] != T1 - 1 or T1 < 2:
+        raise DataError(f"{src}:controls", f"has shape {controls.shape}; with states "
+                        f"{states.shape} it must be ({B}, {T1 - 1}, nu) (one control per "
+                        "step, at least one step)")
+    return [Trajectory(states[b], controls[b], f"{label}[{b}]" if B > 1 else label)
+            for b in range(B)]
+
+
+def _load_plain_npz(path: Path, npz: Any) -> tuple[list[Trajectory], dict[str, Any]]:
+    src = str(path)
+    states = _check_array(npz["states"], src, "states", (2, 3))
+    controls = _check_array(npz["controls"], src, "controls", (2, 3))
+    _check_finite(states, src, "states")
+    _check_finite(controls, src, "controls")
+    tables = _model_tables(_meta_json(npz["meta"], src)) if "meta" in npz.files else {}
+    return _split_batch(states, controls, src, path.stem), tables
+
+
+def _find_plan(trial_path: Path, run_id: str, plans: Path | None) -> Path:
+    candidates = ([plans / "runs" / f"{run_id}.npz"] if plans is not None else
+                  [trial_path.parent.parent.parent / "runs" / f"{run_id}.npz",
+                   trial_path.parent.parent / "runs" / f"{run_id}.npz"])
+    for c in candidates:
+        if c.is_file():
+            return c
+    raise DataError(f"{trial_path}:meta.run_id", f"the plan {run_id!r} was not found at "
+                    f"{', '.join(map(str, candidates))}; pass the results directory of "
+                    "`bilevel run` (plans=, --plans)")
+
+
+def _load_trials(path: Path, npz: Any, plans: Path | None
+                 ) -> tuple[list[Trajectory], dict[str, Any], list[str]]:
+    from bilevel.validate.execute import planned_line_angle
+    from bilevel.validate.plans import load_plan
+
+    src = str(path)
+    meta = _meta_json(npz["meta"], src) if "meta" in npz.files else {}
+    run_id = meta.get("run_id")
+    if not isinstance(run_id, str):
+        raise DataError(f"{src}:meta.run_id", "missing: a trial file names its plan's run id")
+    plan_path = _find_plan(path, run_id, plans)
+    plan = load_plan(plan_path, run_id)
+    with np.load(plan_path, allow_pickle=False) as plan_npz:
+        tables = _model_tables(_meta_json(plan_npz["meta"], str(plan_path)))
+    t = _check_array(npz["time"], src, "time", (1,))
+    yaw = _check_array(npz["yaw_deg"], src, "yaw_deg", (2,))
+    pusher = _check_array(npz["pusher"], src, "pusher", (3,))
+    n_trials, K = yaw.shape
+    if t.shape != (K,) or pusher.shape != (n_trials, K, 2):
+        raise DataError(f"{src}:pusher", f"time {t.shape}, yaw_deg {yaw.shape} and pusher "
+                        f"{pusher.shape} must be (K,), (trials, K), (trials, K, 2)")
+    pad_yaw = None
+    if "pad_yaw_deg" in npz.files:
+        pad_yaw = _check_array(npz["pad_yaw_deg"], src, "pad_yaw_deg", (2,))
+        if pad_yaw.shape != yaw.shape:
+            raise DataError(f"{src}:pad_yaw_deg", f"has shape {pad_yaw.shape}, expected "
+                            f"{yaw.shape} like yaw_deg")
+    h, T, N = plan.task.time_step, plan.horizon, plan.n_points
+    idx = np.array([int(np.argmin(np.abs(t - k * h))) for k in range(T + 1)])
+    off = np.abs(t[idx] - np.arange(T + 1) * h)
+    if off.max() > 1e-6:
+        k = int(np.argmax(off))
+        raise DataError(f"{src}:time", f"has no sample at the planner step t = {k * h:g} s "
+                        f"(nearest {t[idx[k]]:g} s); the recording must include every "
+                        "planner step")
+    # the planner's point offsets along the pad (pad frame), turned by the pad yaw
+    offsets = plan.points[0] - plan.centroid[0]
+    notes = []
+    if N > 1:
+        if pad_yaw is None:
+            psi = np.broadcast_to(planned_line_angle(plan), (n_trials, T + 1))
+            notes.append(f"{path.name}: no pad_yaw_deg recorded; the points are placed "
+                         "along the planned line angle")
+        else:
+            psi = np.radians(pad_yaw[:, idx])
+            psi = psi - psi[:, :1] + planned_line_angle(plan)[0]
+    trajectories = []
+    nq = 1 + 2 * N
+    for i in range(n_trials):
+        q = np.empty((T + 1, nq))
+        q[:, 0] = np.radians(yaw[i, idx])
+        c = pusher[i, idx]
+        if N == 1:
+            q[:, 1:] = c
+        else:
+            cs, sn = np.cos(psi[i] - planned_line_angle(plan)[0]), \
+                np.sin(psi[i] - planned_line_angle(plan)[0])
+            rx = cs[:, None] * offsets[None, :, 0] - sn[:, None] * offsets[None, :, 1]
+            ry = sn[:, None] * offsets[None, :, 0] + cs[:, None] * offsets[None, :, 1]
+            pts = np.stack([c[:, None, 0] + rx, c[:, None, 1] + ry], axis=-1)
+            q[:, 1:] = pts.reshape(T + 1, 2 * N)
+        if not np.all(np.isfinite(q)):
+            raise DataError(f"{src}:yaw_deg", f"trial {i} has non-finite samples at the "
+                            "planner steps")
+        if plan.dynamic:
+            v = np.empty_like(q)
+            v[0] = plan.states[0, nq:]
+            v[1:] = np.diff(q, axis=0) / h
+            states = np.concatenate([q, v], axis=1)
+        else:
+            states = q
+        trajectories.append(Trajectory(states, plan.controls.copy(), f"{run_id}#{i}"))
+    return trajectories, tables, notes
+
+
+def _load_csv(path: Path) -> tuple[list[Trajectory], dict[str, Any]]:
+    src = str(path)
+    with open(path, newline="") as handle:
+        reader = csv.DictReader(handle)
+        header = reader.fieldnames or []
+        rows = list(reader)
+    xs = sorted((c for c in header if c.startswith("x") and c[1:].isdigit()),
+                key=lambda c: int(c[1:]))
+    us = sorted((c for c in header if c.startswith("u") and c[1:].isdigit()),
+                key=lambda c: int(c[1:]))
+    if not xs or not us:
+        raise DataError(f"{src}:header", f"needs state columns x0.. and control columns "
+                        f"u0.. (and optionally 'trajectory'); got {', '.join(header)}")
+    for cols, name in ((xs, "x"), (us, "u")):
+        if [int(c[1:]) for c in cols] != list(range(len(cols))):
+            raise DataError(f"{src}:header", f"{name} columns must be {name}0..{name}"
+                            f"{len(cols) - 1} without gaps, got {', '.join(cols)}")
+    groups: dict[str, list[tuple[int, dict[str, str]]]] = {}
+    for line, row in enumerate(rows, start=2):
+        groups.setdefault(row.get("trajectory", "") or "", []).append((line, row))
+
+    def number(text: str | None, line: int, col: str) -> float:
+        try:
+            value = float(text)  # type: ignore[arg-type]
+        except (TypeError, ValueError):
+            raise DataError(f"{src}:{col}", f"line {line}: not a number: {text!r}") from None
+        if not math.isfinite(value):
+            raise DataError(f"{src}:{col}", f"line {line}: non-finite value {text!r}")
+        return value
+
+    trajectories = []
+    for name, items in groups.items():
+        if len(items) < 2:
+            raise DataError(f"{src}:trajectory", f"trajectory {name!r} has {len(items)} row; "
+                            "a trajectory needs at least two (one step)")
+        states = np.array([[number(r[c], line, c) for c in xs] for line, r in items])
+        controls = np.array([[number(r[c], line, c) for c in us] for line, r in items[:-1]])
+        trajectories.append(Trajectory(states, controls, f"{path.stem}:{name}" if name
+                                       else path.stem))
+    return trajectories, {}
+
+
+def _structure(tables: Mapping[str, Any]) -> tuple[Any, ...]:
+    task = tables.get("task", {})
+    cm = tables.get("contact_model", {})
+    return (task.get("name", "box_rotation"), task.get("mode", "quasi_dynamic"),
+            cm.get("name", "point"), cm.get("n_points") if cm.get("name") != "point" else 1)
+
+
+def _merge(base: Mapping[str, Any], over: Mapping[str, Any]) -> dict[str, Any]:
+    out = copy.deepcopy(dict(base))
+    for table, value in over.items():
+        if isinstance(value, Mapping) and isinstance(out.get(table), Mapping):
+            out[table] = {**out[table], **value}
+        else:
+            out[table] = copy.deepcopy(value)
+    return out
+
+
+def load_dataset(
+    paths: Sequence[str | Path] | str | Path,
+    *,
+    config: Mapping[str, Any] | None = None,
+    plans: str | Path | None = None,
+) -> Dataset:
+    """Read trajectories from trial files, plain NPZ or CSV files (module docstring).
+
+    Parameters
+    ----------
+    paths : path or paths
+        Data files (``.npz``: trial file or plain; ``.csv``).
+    config : mapping, optional
+        Nested config tables that override the files' model (``task``, ``contact_model``,
+        ``solver``).
+    plans : path, optional
+        The ``bilevel run`` results directory of the trial files' plans.
+
+    Raises
+    ------
+    DataError
+        Missing file, unknown format, missing array, wrong shape, non-finite value, or files
+        of different models; the message names the file and the array.
+    """
+    if isinstance(paths, (str, Path)):
+        paths = [paths]
+    paths = [Path(p) for p in paths]
+    if not paths:
+        raise DataError("data", "no data files given")
+    trajectories: list[Trajectory] = []
+    notes: list[str] = []
+    tables: dict[str, Any] | None = None
+    first = ""
+    plans_dir = Path(plans) if plans is not None else None
+    for path in paths:
+        src = str(path)
+        if not path.is_file():
+            raise DataError(src, "data file not found")
+        if path.suffix.lower() == ".csv":
+            trajs, tab = _load_csv(path)
+        elif path.suffix.lower() == ".npz":
+            try:
+                npz = np.load(path, allow_pickle=False)
+            except (OSError, ValueError) as exc:
+                raise DataError(src, f"not a readable .npz file ({exc})") from None
+            with npz:
+                files = set(npz.files)
+                if {"time", "yaw_deg", "pusher"} <= files:
+                    trajs, tab, more = _load_trials(path, npz, plans_dir)
+                    notes.extend(more)
+                elif {"states", "controls"} <= files:
+                    trajs, tab = _load_plain_npz(path, npz)
+                else:
+                    missing = sorted({"states", "controls"} - files)
+                    raise DataError(f"{src}:{missing[0]}", "missing; a data file holds "
+                                    "'states' and 'controls' (plain NPZ) or 'time', "
+                                    "'yaw_deg' and 'pusher' (a bilevel validate trial file); "
+                                    f"this one has {', '.join(sorted(files)) or 'nothing'}")
+        else:
+            raise DataError(src, f"unknown data format {path.suffix!r}; allowed: .npz, .csv")
+        if tables is None:
+            tables, first = tab, src
+        elif tab and _structure(tab) != _structure(tables):
+            raise DataError(src, f"its model {_structure(tab)} (task, mode, contact model, "
+                            f"points) differs from {_structure(tables)} of {first}; fit one "
+                            "model at a time")
+        trajectories.extend(trajs)
+    merged = _merge(tables or {}, config or {})
+    return Dataset(trajectories, merged, [str(p) for p in paths], notes)
+
+
+# ============================================================================ the problem
+
+
+@dataclass
+class Evaluation:
+    """Residuals (and derivatives) of the prediction error at one parameter point."""
+
+    theta: np.ndarray
+    residuals: np.ndarray  # (R,)
+    jacobian: np.ndarray | None  # (R, p) d r / d theta (physical units)
+    gradient: np.ndarray | None  # (p,) d L / d theta from the adjoint
+    solves: int
+    degenerate: int  # steps whose KKT matrix was singular (least-squares derivatives)
+    predictions: list[np.ndarray] = field(default_factory=list)  # one-step, K = 1 only
+
+    @property
+    def cost(self) -> float:
+        """``L = 1/2 ||r||^2``."""
+        return 0.5 * float(self.residuals @ self.residuals)
+
+
+def default_weights(dataset: Dataset, layout: Any) -> np.ndarray:
+    """``1/sigma_g`` per state coordinate (module docstring); 1 for groups that never move."""
+    steps = np.concatenate([np.diff(t.states, axis=0) for t in dataset.trajectories])
+    nx = steps.shape[1]
+    nq = layout.nq
+    groups = np.zeros(nx, dtype=int)
+    groups[:nq] = 1
+    groups[layout.yaw] = 0
+    if nx > nq:
+        groups[nq:] = 3
+        groups[nq + layout.yaw] = 2
+    weights = np.ones(nx)
+    for g in np.unique(groups):
+        sel = groups == g
+        rms = float(np.sqrt(np.mean(steps[:, sel] ** 2)))
+        weights[sel] = 1.0 / rms if rms > 0 else 1.0
+    return weights
+
+
+class PredictionProblem:
+    """The prediction error of a dataset as a function of the named parameters.
+
+    Parameters
+    ----------
+    dataset : Dataset
+    names : sequence of str
+        Parameters to fit (plain or dotted names of ``Task.parameters()``); the others stay
+        at the dataset config's values.
+    multi_step : int
+        Window length K (1: one-step prediction error).
+    weights : (nx,) array, optional
+        Residual weights ``W`` (default :func:`default_weights`).
+    kappa : float
+        Complementarity of the predictions and derivatives (0: exact).
+    """
+
+    def __init__(self, dataset: Dataset, names: Sequence[str], *, multi_step: int = 1,
+                 weights: np.ndarray | None = None, kappa: float = 0.0):
+        cfg = resolve({k: v for k, v in dataset.config.items()
+                       if k in ("task", "contact_model", "solver", "gradient")})
+        dynamics = make_dynamics(cfg)
+        self.config = cfg
+        self.task: Task = dynamics.task
+        self.options: DynamicsOptions = dynamics.options
+        self.velocity = dynamics.velocity
+        self.nx, self.nu, self.nq, self.h = dynamics.nx, dynamics.nu, dynamics.nq, dynamics.h
+        self.layout = dynamics.layout
+        if isinstance(names, str) or not names:
+            raise InvalidInputError("params", "give at least one parameter to fit")
+        keys = [self.task.parameter(n)[0] for n in names]
+        dup = sorted({k for k in keys if keys.count(k) > 1})
+        if dup:
+            raise InvalidInputError("params", f"listed twice: {', '.join(dup)}")
+        self.names = keys
+        self.parameters: list[Parameter] = [self.task.parameter(n)[1] for n in keys]
+        self.initial = np.array([self.task.parameter_values(keys)[k] for k in keys])
+        if isinstance(multi_step, bool) or not isinstance(multi_step, (int, np.integer)) \
+                or multi_step < 1:
+            raise InvalidInputError("multi_step", f"must be an integer >= 1, got {multi_step!r}")
+        self.multi_step = int(multi_step)
+        if not (math.isfinite(kappa) and kappa >= 0):
+            raise InvalidInputError("kappa", f"must be finite and >= 0, got {kappa!r}")
+        self.kappa = float(kappa)
+        self.dataset = dataset
+        for i, traj in enumerate(dataset.trajectories):
+            if traj.states.ndim != 2 or traj.states.shape[1] != self.nx:
+                raise DataError(f"{traj.label or i}:states", f"has shape {traj.states.shape}; "
+                                f"the model ({self.task.name}, {cfg.task.mode}, "
+                                f"{self.task.contact_model.name} with N = "
+                                f"{self.task.n_points}) needs (T+1, {self.nx})")
+            if traj.controls.shape != (traj.horizon, self.nu):
+                raise DataError(f"{traj.label or i}:controls", f"has shape "
+                                f"{traj.controls.shape}, expected ({traj.horizon}, {self.nu})")
+            _check_finite(traj.states, traj.label or str(i), "states")
+            _check_finite(traj.controls, traj.label or str(i), "controls")
+        self.windows = [(i, t) for i, traj in enumerate(dataset.trajectories)
+                        for t in range(traj.horizon - self.multi_step + 1)]
+        if not self.windows:
+            raise InvalidInputError("multi_step", f"K = {self.multi_step} is longer than "
+                                    "every trajectory")
+        if weights is None:
+            weights = default_weights(dataset, self.layout)
+        weights = np.asarray(weights, dtype=float)
+        if weights.shape != (self.nx,) or not np.all(np.isfinite(weights)) \
+                or np.any(weights < 0):
+            raise InvalidInputError("weights", f"must be {self.nx} finite values >= 0, got "
+                                    f"{weights.tolist()}")
+        self.weights = weights
+        self._backend = make_backend(self.options.solver, **dict(self.options.solver_settings))
+        self._tasks: dict[bytes, Task] = {}
+        self.retries = 0  # solves repeated with a fresh backend
+
+    @property
+    def n_residuals(self) -> int:
+        return len(self.windows) * self.multi_step * self.nx
+
+    def task_at(self, theta: np.ndarray) -> Task:
+        """The task rebuilt at ``theta`` (the last few are kept)."""
+        key = np.asarray(theta, dtype=float).tobytes()
+        task = self._tasks.get(key)
+        if task is None:
+            task = self.task.with_parameters(dict(zip(self.names, map(float, theta))))
+            if len(self._tasks) >= 8:
+                self._tasks.pop(next(iter(self._tasks)))
+            self._tasks[key] = task
+        return task
+
+    def _solve(self, program: Any) -> Any:
+        """Solve with the reused backend; once more with a fresh one if that fails (the
+        reused Clarabel solver's data update was seen to stall on programs a fresh solver
+        solves)."""
+        opts = self.options
+        sol = solve_with(self._backend, program, opts.solver, kkt_tolerance=opts.kkt_tolerance)
+        if not sol.solved:
+            fresh = make_backend(opts.solver, **dict(opts.solver_settings))
+            retry = solve_with(fresh, program, opts.solver, kkt_tolerance=opts.kkt_tolerance)
+            self.retries += 1
+            if retry.solved:
+                return retry
+        return sol
+
+    def _split(self, x: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        nq = self.nq
+        return (x[:nq], x[nq:]) if self.velocity else (x, np.zeros(nq))
+
+    def _next(self, x: np.ndarray, v: np.ndarray) -> np.ndarray:
+        q = x[: self.nq] + self.h * v
+        return np.concatenate([q, v]) if self.velocity else q
+
+    def evaluate(self, theta: Sequence[float], *, jacobian: bool = False,
+                 gradient: bool = False, predictions: bool = False) -> Evaluation:
+        """Residuals ``r = W (x_hat - x)`` of every window; ``J`` and the adjoint gradient on
+        request; ``predictions`` keeps the one-step predicted states (``K = 1``).
+
+        Raises
+        ------
+        SolverError
+            A step's program was not solved (the message names the trajectory and step).
+        """
+        theta = np.asarray(theta, dtype=float)
+        task = self.task_at(theta)
+        nx, nq, h, K, p = self.nx, self.nq, self.h, self.multi_step, len(self.names)
+        w = self.weights
+        res = np.empty((len(self.windows), K, nx))
+        J = np.zeros((len(self.windows), K, nx, p)) if jacobian else None
+        grad = np.zeros(p) if gradient else None
+        solves = degenerate = 0
+        preds: dict[int, np.ndarray] = {}
+        n_state = 2 * nq if self.velocity else nq  # state columns of the data derivatives
+        for wi, (i, t0) in enumerate(self.windows):
+            traj = self.dataset.trajectories[i]
+            x = traj.states[t0]
+            S = np.zeros((nx, p))  # d x_hat / d theta
+            tape = []
+            for k in range(K):
+                q, v_prev = self._split(x)
+                u = traj.controls[t0 + k]
+                program, data = task.program(q, v_prev, u)
+                sol = self._solve(program)
+                solves += 1
+                if not sol.solved:
+                    raise SolverError(sol.status.value, f"lower-level solve failed "
+                                      f"({sol.status}) on {traj.label or i} step {t0 + k} at "
+                                      f"{dict(zip(self.names, theta.tolist()))}")
+                y, s, z = sol.x, sol.s, sol.z
+                if self.kappa > 0:
+                    y, s, z, _ = central_point(program, y, s, z, self.kappa)
+                x_next = self._next(x, y[:nq])
+                res[wi, k] = w * (x_next - traj.states[t0 + k + 1])
+                if K == 1 and predictions:
+                    preds.setdefault(i, np.full_like(traj.states, np.nan))[t0 + 1] = x_next
+                if jacobian or gradient:
+                    system = KKTSystem(program, y, s, z)
+                    degenerate += bool(system.degenerate)
+                    pdirs = task.parameter_derivatives(data, self.names)
+                    chained = k > 0
+                    if jacobian:
+                        if chained:
+                            sdirs = task.data_derivatives(data, self.velocity)
+                            dy = system.jacobian(concatenate_directions(
+                                [sdirs, pdirs], program.n, program.m))[0][:nq]
+                            dv = dy[:, :n_state] @ S[:n_state] + dy[:, sdirs.p:]
+                        else:
+                            dv = system.jacobian(pdirs)[0][:nq]
+                        S_next = np.empty((nx, p))
+                        S_next[:nq] = S[:nq] + h * dv
+                        if self.velocity:
+                            S_next[nq:] = dv
+                        J[wi, k] = w[:, None] * S_next
+                        S = S_next
+                    if gradient:
+                        tape.append((system, data, pdirs, program.n))
+                x = x_next
+            if gradient:
+                carry = np.zeros(nx)
+                for k in range(K - 1, -1, -1):
+                    system, data, pdirs, n = tape[k]
+                    lam = w * res[wi, k] + carry  # dL / d x_hat_{k+1}
+                    gx = np.zeros(n)
+                    gx[:nq] = h * lam[:nq] + (lam[nq:] if self.velocity else 0.0)
+                    adjoint = system.adjoint(gx)
+                    grad += adjoint_gradient(adjoint, pdirs)
+                    if k > 0:
+                        g_state = adjoint_gradient(adjoint,
+                                                   task.data_derivatives(data, self.velocity))
+                        carry = np.zeros(nx)
+                        carry[:nq] = lam[:nq] + g_state[:nq]
+                        if self.velocity:
+                            carry[nq:] = g_state[nq : 2 * nq]
+        out = Evaluation(theta, res.ravel(), None if J is None else J.reshape(-1, p), grad,
+                         solves, degenerate)
+        if predictions:
+            out.predictions = [preds.get(i, np.full_like(tr.states, np.nan))
+                               for i, tr in enumerate(self.dataset.trajectories)]
+        return out
+
+    def error_summary(self, ev: Evaluation) -> dict[str, Any]:
+        """Prediction error of an evaluation: weighted RMS and per-coordinate RMS (SI)."""
+        res = ev.residuals.reshape(-1, self.nx)
+        w = np.where(self.weights > 0, self.weights, 1.0)
+        raw = res / w  # x_hat - x in physical units
+        names = list(self.layout.names) or [f"q{j}" for j in range(self.nq)]
+        if self.velocity:
+            names = names + [f"v_{n}" for n in names]
+        yaw = [self.layout.yaw] + ([self.nq + self.layout.yaw] if self.velocity else [])
+        others = [j for j in range(self.nq) if j not in yaw]
+        out = {
+            "weighted_rms": float(np.sqrt(np.mean(res**2))),
+            "cost": ev.cost,
+            "yaw_rms_deg": float(np.degrees(np.sqrt(np.mean(raw[:, self.layout.yaw] ** 2)))),
+            "position_rms_mm": float(1e3 * np.sqrt(np.mean(raw[:, others] ** 2)))
+            if others else 0.0,
+            "per_coordinate_rms": {n: float(np.sqrt(np.mean(raw[:, j] ** 2)))
+                                   for j, n in enumerate(names)},
+        }
+        return out
+
+
+# ============================================================================ the fit
+
+
+@dataclass
+class IdentifyResult:
+    """Outcome of :func:`identify` (see :meth:`to_dict` for the JSON layout)."""
+
+    names: list[str]
+    parameters: list[Parameter]
+    initial: np.ndarray
+    values: np.ndarray
+    bounds: list[tuple[float, float]]
+    standard_errors: np.ndarray
+    status: list[str]
+    reasons: list[str]
+    hessian: np.ndarray  # relative (J_rel' J_rel)
+    eigenvalues: np.ndarray
+    eigenvectors: np.ndarray  # columns
+    before: dict[str, Any]
+    after: dict[str, Any]
+    before_one_step: dict[str, Any]
+    after_one_step: dict[str, Any]
+    iterations: int
+    function_evaluations: int
+    solves: int
+    wall_time_s: float
+    settings: dict[str, Any]
+    data: dict[str, Any]
+    config: dict[str, Any]
+    stages: list[dict[str, Any]]
+    degenerate_steps: int
+    predictions_before: list[np.ndarray] = field(default_factory=list)
+    predictions_after: list[np.ndarray] = field(default_factory=list)
+    dataset: Dataset | None = None
+
+    @property
+    def identified(self) -> dict[str, float]:
+        return dict(zip(self.names, map(float, self.values)))
+
+    def to_dict(self) -> dict[str, Any]:
+        def num(v: float) -> float | None:
+            return float(v) if math.isfinite(v) else None
+
+        params = {}
+        for j, (name, par) in enumerate(zip(self.names, self.parameters)):
+            se = float(self.standard_errors[j])
+            value = float(self.values[j])
+            lo, hi = self.bounds[j]
+            params[name] = {
+                "key": par.key, "unit": par.unit, "initial": float(self.initial[j]),
+                "value": value, "standard_error": num(se),
+                "relative_standard_error": num(se / abs(value)) if value != 0 else None,
+                "range_95": [num(value - 1.96 * se), num(value + 1.96 * se)],
+                "bounds": [num(lo), num(hi)],
+                "at_bound": bool(np.isclose(value, lo, rtol=1e-9, atol=1e-12)
+                                 or np.isclose(value, hi, rtol=1e-9, atol=1e-12)),
+                "status": self.status[j], "reason": self.reasons[j],
+            }
+        lam = self.eigenvalues
+        cond = float(lam[-1] / lam[0]) if lam.size and lam[0] > 0 else None
+        return {
+            "parameters": params,
+            "identifiability": {
+                "hessian_relative": self.hessian.tolist(),
+                "eigenvalues": [float(x) for x in lam],
+                "eigenvectors": [dict(zip(self.names, map(float, self.eigenvectors[:, k])))
+                                 for k in range(lam.size)],
+                "condition_number": cond,
+                "not_determined": [n for n, s in zip(self.names, self.status)
+                                   if s == "not determined"],
+                "poorly_determined": [n for n, s in zip(self.names, self.status)
+                                      if s == "poorly determined"],
+                "rules": {"zero_sensitivity": ZERO_SENSITIVITY,
+                          "null_eigenvalue": NULL_EIGENVALUE,
+                          "participation": PARTICIPATION,
+                          "poor_relative_standard_error": POOR_RELATIVE_SE},
+            },
+            "prediction_error": {"before": self.before, "after": self.after,
+                                 "one_step_before": self.before_one_step,
+                                 "one_step_after": self.after_one_step},
+            "iterations": self.iterations,
+            "function_evaluations": self.function_evaluations,
+            "lower_level_solves": self.solves,
+            "degenerate_steps": self.degenerate_steps,
+            "wall_time_s": self.wall_time_s,
+            "stages": self.stages,
+            "settings": self.settings,
+            "data": self.data,
+        }
+
+
+def _identifiability(problem: PredictionProblem, ev: Evaluation, values: np.ndarray
+                     ) -> tuple[np.ndarray, list[str], list[str], np.ndarray, np.ndarray,
+                                np.ndarray]:
+    J = ev.jacobian
+    p = J.shape[1]
+    dof = max(J.shape[0] - p, 1)
+    sigma2 = float(ev.residuals @ ev.residuals) / dof
+    scale = np.where(values != 0, np.abs(values), np.maximum(np.abs(problem.initial), 1.0))
+    J_rel = J * scale
+    H = J_rel.T @ J_rel
+    lam, V = np.linalg.eigh(H)
+    col = np.linalg.norm(J_rel, axis=0)
+    top = max(float(col.max()), 1e-300)
+    null = lam <= NULL_EIGENVALUE * max(float(lam[-1]), 1e-300)
+    # covariance on the determined subspace (pseudo-inverse), relative units
+    inv = np.zeros_like(H)
+    for k in range(p):
+        if not null[k]:
+            inv += np.outer(V[:, k], V[:, k]) / lam[k]
+    se = np.sqrt(np.maximum(np.diag(inv), 0.0) * sigma2) * scale
+    status, reasons = [], []
+    for j in range(p):
+        partners = [problem.names[i] for k in np.flatnonzero(null)
+                    if abs(V[j, k]) > PARTICIPATION
+                    for i in np.flatnonzero(np.abs(V[:, k]) > PARTICIPATION) if i != j]
+        if col[j] <= ZERO_SENSITIVITY * top:
+            status.append("not determined")
+            reasons.append("the predictions do not depend on it on these data")
+            se[j] = math.inf
+        elif any(abs(V[j, k]) > PARTICIPATION for k in np.flatnonzero(null)):
+            status.append("not determined")
+            partners = sorted(set(partners))
+            reasons.append("only a combination with " + ", ".join(partners) + " is determined"
+                           if partners else "it lies in a direction the data do not determine")
+            se[j] = math.inf
+        elif values[j] != 0 and se[j] / abs(values[j]) > POOR_RELATIVE_SE:
+            status.append("poorly determined")
+            reasons.append(f"relative standard error {100 * se[j] / abs(values[j]):.0f}%")
+        else:
+            status.append("identified")
+            reasons.append("")
+    return se, status, reasons, H, lam, V
+
+
+def _kappas(kappa: float | Sequence[float]) -> list[float]:
+    values = [kappa] if isinstance(kappa, (int, float)) else list(kappa)
+    if not values:
+        raise InvalidInputError("kappa", "give at least one value")
+    for k in values:
+        if isinstance(k, bool) or not isinstance(k, (int, float)) or not math.isfinite(k) \
+                or k < 0:
+            raise InvalidInputError("kappa", f"values must be finite numbers >= 0, got {k!r}")
+    return [float(k) for k in values]
+
+
+def identify(
+    dataset: Dataset,
+    params: Sequence[str],
+    *,
+    kappa: float | Sequence[float] = 0.0,
+    multi_step: int = 1,
+    method: str = "gauss_newton",
+    weights: np.ndarray | None = None,
+    initial: Mapping[str, float] | None = None,
+    bounds: Mapping[str, tuple[float, float]] | None = None,
+    max_iterations: int = 50,
+    tolerance: float = 1e-10,
+) -> IdentifyResult:
+    """Fit ``params`` to ``dataset`` (module docstring).
+
+    Parameters
+    ----------
+    dataset : Dataset
+    params : sequence of str
+        Names from ``Task.parameters()`` (e.g. ``mu_surface``, ``stiffness``).
+    kappa : float or sequence
+        Complementarity of the smoothed predictions; a sequence is a continuation (e.g.
+        ``[1e-4, 0]``). The last stage gives the values and the identifiability.
+    multi_step : int
+        Window length K of the prediction error.
+    method : {"gauss_newton", "lbfgsb"}
+    weights : (nx,) array, optional
+    initial : mapping, optional
+        Start values (default: the dataset config's).
+    bounds : mapping name -> (lower, upper), optional
+        Overrides the declared bounds.
+    max_iterations : int
+        Per stage (Jacobian evaluations for Gauss-Newton, iterations for L-BFGS-B);
+        0 evaluates the initial values only.
+    tolerance : float
+        Relative tolerance on the cost and the step.
+
+    Returns
+    -------
+    IdentifyResult
+    """
+    from scipy.optimize import least_squares, minimize
+
+    if method not in ("gauss_newton", "lbfgsb"):
+        raise InvalidInputError("method", f"unknown method {method!r}; allowed: gauss_newton, "
+                                "lbfgsb")
+    if isinstance(max_iterations, bool) or not isinstance(max_iterations, int) \
+            or max_iterations < 0:
+        raise InvalidInputError("max_iterations", f"must be an integer >= 0, got "
+                                f"{max_iterations!r}")
+    kappas = _kappas(kappa)
+    started = time.perf_counter()
+    problems = [PredictionProblem(dataset, params, multi_step=multi_step, weights=weights,
+                                  kappa=k) for k in kappas]
+    base = problems[-1]
+    names = base.names
+    theta0 = base.initial.copy()
+    for name, value in (initial or {}).items():
+        key = base.task.parameter(name)[0]
+        if key not in names:
+            raise InvalidInputError("initial", f"{name!r} is not among the fitted parameters "
+                                    f"{', '.join(names)}")
+        theta0[names.index(key)] = float(value)
+    lo = np.array([p.lower for p in base.parameters], dtype=float)
+    hi = np.array([p.upper for p in base.parameters], dtype=float)
+    for name, (a, b) in (bounds or {}).items():
+        key = base.task.parameter(name)[0]
+        if key not in names:
+            raise InvalidInputError("bounds", f"{name!r} is not among the fitted parameters "
+                                    f"{', '.join(names)}")
+        j = names.index(key)
+        lo[j], hi[j] = float(a), float(b)
+    for j, name in enumerate(names):
+        if not (lo[j] <= theta0[j] <= hi[j]) or not lo[j] < hi[j]:
+            raise InvalidInputError(f"bounds.{name}", f"initial value {theta0[j]:g} must lie "
+                                    f"in [{lo[j]:g}, {hi[j]:g}] with lower < upper")
+    scale = np.where(theta0 != 0, np.abs(theta0), 1.0)
+    # one-step and K-step errors at the start (K = 1 problem also for the figure)
+    one_step = (base if multi_step == 1 else
+                PredictionProblem(dataset, names, multi_step=1, weights=base.weights,
+                                  kappa=kappas[-1]))
+    ev0 = one_step.evaluate(theta0, predictions=True)
+    before_one = one_step.error_summary(ev0)
+    before = before_one if multi_step == 1 else base.error_summary(base.evaluate(theta0))
+    solves = ev0.solves
+    iterations = nfev = 0
+    stages = []
+    theta = theta0.copy()
+    for problem in problems:
+        cache: dict[bytes, Evaluation] = {}
+
+        def evaluate(s: np.ndarray, problem=problem, cache=cache) -> Evaluation:
+            nonlocal solves
+            key = s.tobytes()
+            if key not in cache:
+                cache.clear()
+                ev = problem.evaluate(s * scale, jacobian=method == "gauss_newton",
+                                      gradient=method == "lbfgsb")
+                solves += ev.solves
+                cache[key] = ev
+            return cache[key]
+
+        s0 = np.clip(theta / scale, lo / scale, hi / scale)
+        if max_iterations == 0:
+            stages.append({"kappa": problem.kappa, "iterations": 0, "message": "evaluated only"})
+            continue
+        if method == "gauss_newton":
+            sol = least_squares(lambda s: evaluate(s).residuals,
+                                s0, jac=lambda s: evaluate(s).jacobian * scale,
+                                bounds=(lo / scale, hi / scale), method="trf", x_scale=1.0,
+                                ftol=tolerance, xtol=tolerance, gtol=tolerance,
+                                max_nfev=max(2, 2 * max_iterations))
+            it, fe = int(sol.njev), int(sol.nfev)
+        else:
+            sol = minimize(lambda s: (evaluate(s).cost, evaluate(s).gradient * scale), s0,
+                           jac=True, method="L-BFGS-B",
+                           bounds=list(zip(lo / scale, hi / scale)),
+                           options={"maxiter": max_iterations, "ftol": tolerance,
+                                    "gtol": tolerance})
+            it, fe = int(sol.nit), int(sol.nfev)
+        theta = np.clip(sol.x * scale, lo, hi)
+        iterations += it
+        nfev += fe
+        stages.append({"kappa": problem.kappa, "iterations": it, "function_evaluations": fe,
+                       "cost": float(sol.cost if method == "gauss_newton" else sol.fun),
+                       "message": str(sol.message)})
+    final = base.evaluate(theta, jacobian=True)
+    solves += final.solves
+    se, status, reasons, H, lam, V = _identifiability(base, final, theta)
+    ev1 = one_step.evaluate(theta, predictions=True) if one_step is not base else None
+    if ev1 is None:
+        ev1 = base.evaluate(theta, predictions=True)
+    solves += ev1.solves
+    after_one = one_step.error_summary(ev1)
+    after = after_one if multi_step == 1 else base.error_summary(final)
+    cfg = base.task.with_parameters(dict(zip(names, map(float, theta))))
+    fitted_config = {"task": cfg.table.model_dump(),
+                     "contact_model": {"name": cfg.contact_model.name,
+                                       **cfg.contact_model.config()}}
+    return IdentifyResult(
+        names=names, parameters=base.parameters, initial=theta0, values=theta,
+        bounds=list(zip(lo.tolist(), hi.tolist())), standard_errors=se, status=status,
+        reasons=reasons, hessian=H, eigenvalues=lam, eigenvectors=V, before=before,
+        after=after, before_one_step=before_one, after_one_step=after_one,
+        iterations=iterations, function_evaluations=nfev, solves=solves,
+        wall_time_s=time.perf_counter() - started,
+        settings={"kappa": kappas, "multi_step": multi_step, "method": method,
+                  "weights": base.weights.tolist(), "max_iterations": max_iterations,
+                  "tolerance": tolerance},
+        data={"trajectories": len(dataset.trajectories),
+              "transitions": dataset.n_transitions, "residuals": base.n_residuals,
+              "sources": dataset.sources, "notes": dataset.notes,
+              "model": {"task": base.task.name, "mode": base.config.task.mode,
+                        "contact_model": base.task.contact_model.name,
+                        "n_points": base.task.n_points}},
+        config=fitted_config, stages=stages, degenerate_steps=final.degenerate,
+        predictions_before=ev0.predictions, predictions_after=ev1.predictions,
+        dataset=dataset,
+    )
+
+
+# ============================================================================ outputs
+
+
+def _toml_value(value: Any) -> str:
+    if isinstance(value, bool):
+        return "true" if value else "false"
+    if isinstance(value, (int, float)):
+        return repr(value)
+    if isinstance(value, str):
+        return '"' + value.replace("\\", "\\\\").replace('"', '\\"') + '"'
+    if isinstance(value, (list, tuple)):
+        return "[" + ", ".join(_toml_value(v) for v in value) + "]"
+    raise TypeError(f"cannot write {value!r} to TOML")
+
+
+def identified_toml(result: IdentifyResult) -> str:
+    """The config fragment of the fitted model (module docstring)."""
+    task = result.config["task"]
+    model = result.config["contact_model"]
+    fitted = {p.key for p in result.parameters}
+    lines = [
+        "# Written by `bilevel identify`: the fitted model's [task] and [contact_model]",
+        "# tables, identified values marked. `bilevel run identified.toml` re-plans with it;",
+        "# copy the tables into another study to use them there.",
+        f"# data: {', '.join(result.data['sources'])}",
+        "",
+        "[study]",
+        f"name = {_toml_value(str(task.get('name', 'task')) + '_identified')}",
+        f"contact_models = [{_toml_value(model['name'])}]",
+        "",
+    ]
+    for table, values in (("task", task), ("contact_model", model)):
+        lines.append(f"[{table}]")
+        for key, value in values.items():
+            if value is None:
+                continue
+            mark = ""
+            if f"{table}.{key}" in fitted:
+                j = [p.key for p in result.parameters].index(f"{table}.{key}")
+                mark = f"  # identified ({result.status[j]})"
+            lines.append(f"{key} = {_toml_value(value)}{mark}")
+        lines.append("")
+    return "\n".join(lines)
+
+
+def _figure(result: IdentifyResult, path: Path) -> Path:
+    from matplotlib.backends.backend_agg import FigureCanvasAgg
+    from matplotlib.figure import Figure
+
+    ds = result.dataset
+    show = list(range(min(3, len(ds.trajectories))))
+    layout = make_dynamics(resolve({k: v for k, v in ds.config.items()
+                                    if k in ("task", "contact_model", "solver")})).layout
+    a = layout.pusher[0]
+    rows = [(layout.yaw, "yaw [deg]", np.degrees), (a, "pusher x_1 [mm]", lambda v: 1e3 * v),
+            (a + 1, "pusher y_1 [mm]", lambda v: 1e3 * v)]
+    fig = Figure(figsize=(4.2 * len(show), 7.5))
+    FigureCanvasAgg(fig)
+    axes = fig.subplots(len(rows), len(show), squeeze=False, sharex="col")
+    for c, i in enumerate(show):
+        traj = ds.trajectories[i]
+        steps = np.arange(traj.states.shape[0])
+        for r, (j, label, conv) in enumerate(rows):
+            ax = axes[r, c]
+            ax.plot(steps, conv(traj.states[:, j]), "k-", lw=1.2, label="recorded")
+            ax.plot(steps, conv(result.predictions_before[i][:, j]), "x", color="tab:red",
+                    ms=5, label="predicted, initial parameters")
+            ax.plot(steps, conv(result.predictions_after[i][:, j]), "o", color="tab:blue",
+                    ms=4, mfc="none", label="predicted, identified")
+            if c == 0:
+                ax.set_ylabel(label)
+            if r == 0:
+                ax.set_title(traj.label or f"trajectory {i}", fontsize=9)
+            if r == len(rows) - 1:
+                ax.set_xlabel("planner step")
+    axes[0, 0].legend(fontsize=8)
+    b, f = result.before_one_step, result.after_one_step
+    fig.suptitle("one-step predictions from the recorded states; weighted RMS error "
+                 f"{b['weighted_rms']:.3g} -> {f['weighted_rms']:.3g}", fontsize=10)
+    fig.tight_layout()
+    buf = io.BytesIO()
+    fig.savefig(buf, format="png", dpi=110)
+    return bio.write_bytes(path, buf.getvalue())
+
+
+def write_outputs(result: IdentifyResult, out: str | Path, *, figure: bool = True
+                  ) -> list[Path]:
+    """Write ``identified.toml``, ``identify.json`` and ``identify.png`` to ``out``."""
+    out = Path(out)
+    files = [bio.write_text(out / "identified.toml", identified_toml(result)),
+             bio.write_json(out / "identify.json", result.to_dict())]
+    if figure:
+        files.append(_figure(result, out / "identify.png"))
+    return files
