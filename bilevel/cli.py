@@ -1,4 +1,5 @@
-"""The ``bilevel`` command: run studies, list plugins, redraw figures, check gradients.
+"""The ``bilevel`` command: run studies, list plugins, redraw figures, check gradients,
+identify parameters.
 
 Errors print one line (``bilevel: error: ...``) and exit non-zero: 2 for bad input
 (configuration, arguments, files), 1 for a failed solve, 130 when interrupted.
@@ -197,6 +198,73 @@ def _cmd_check_gradients(args: argparse.Namespace) -> int:
     return 0
 
 
+def _pairs(items: Sequence[str], option: str) -> dict[str, str]:
+    out = {}
+    for item in items:
+        key, sep, value = item.partition("=")
+        if not sep or not key.strip():
+            raise _UsageError(f"{option}: expected NAME=VALUE, got {item!r}")
+        out[key.strip()] = value.strip()
+    return out
+
+
+def _number(text: str, option: str) -> float:
+    try:
+        return float(text)
+    except ValueError:
+        raise _UsageError(f"{option}: not a number: {text!r}") from None
+
+
+def _cmd_identify(args: argparse.Namespace) -> int:
+    from bilevel import identify as ident
+    from bilevel.config import apply_overrides, load
+
+    config = apply_overrides(load(args.config) if args.config else {}, list(args.set))
+    if args.task:
+        config.setdefault("task", {})["name"] = args.task
+    if args.contact_model:
+        config.setdefault("contact_model", {})["name"] = args.contact_model
+    params = [p.strip() for p in args.params.split(",") if p.strip()]
+    kappa = [_number(k, "--kappa") for k in args.kappa.split(",")]
+    initial = {k: _number(v, "--initial") for k, v in _pairs(args.initial, "--initial").items()}
+    bounds = {}
+    for name, text in _pairs(args.bound, "--bound").items():
+        lo, sep, hi = text.partition(":")
+        if not sep:
+            raise _UsageError(f"--bound: expected NAME=LOWER:UPPER, got {name}={text}")
+        bounds[name] = (_number(lo or "-inf", "--bound"), _number(hi or "inf", "--bound"))
+    dataset = ident.load_dataset(args.data, config=config, plans=args.plans)
+    result = ident.identify(dataset, params, kappa=kappa, multi_step=args.multi_step,
+                            method=args.method.replace("-", "_"), initial=initial,
+                            bounds=bounds, max_iterations=args.max_iterations)
+    out = Path(args.out) if args.out else Path("results") / "identify"
+    files = ident.write_outputs(result, out, figure=not args.no_figure)
+    doc = result.to_dict()
+    print(f"{len(dataset.trajectories)} trajectories, {dataset.n_transitions} steps, "
+          f"{result.iterations} iterations, {result.solves} lower-level solves, "
+          f"{result.wall_time_s:.1f} s")
+    print(f"{'parameter':<16} {'initial':>11} {'identified':>11} {'std. error':>11}  status")
+    for name, row in doc["parameters"].items():
+        se = row["standard_error"]
+        se_text = "-" if se is None else f"{se:.3g}"
+        reason = f" ({row['reason']})" if row["reason"] else ""
+        bound = ", at bound" if row["at_bound"] else ""
+        print(f"{name:<16} {row['initial']:>11.5g} {row['value']:>11.5g} {se_text:>11}  "
+              f"{row['status']}{reason}{bound}")
+    b, a = result.before_one_step, result.after_one_step
+    print(f"one-step prediction error (weighted RMS): {b['weighted_rms']:.4g} -> "
+          f"{a['weighted_rms']:.4g}; yaw {b['yaw_rms_deg']:.3g} -> {a['yaw_rms_deg']:.3g} "
+          f"deg, positions {b['position_rms_mm']:.3g} -> {a['position_rms_mm']:.3g} mm")
+    if args.multi_step > 1:
+        print(f"{args.multi_step}-step prediction error (weighted RMS): "
+              f"{result.before['weighted_rms']:.4g} -> {result.after['weighted_rms']:.4g}")
+    for note in dataset.notes:
+        print(f"note: {note}")
+    for path in files:
+        print(path)
+    return 0
+
+
 def gradient_errors(dyn: Any, x: np.ndarray, u: np.ndarray, kappa: float,
                     eps: float) -> tuple[float, float, bool]:
     """Max |A - A_fd|, max |B - B_fd| (central differences) and whether the step has a kink
@@ -254,6 +322,52 @@ def build_parser() -> argparse.ArgumentParser:
     check.add_argument("--steps", type=int, default=10, help="rollout length")
     check.add_argument("--eps", type=float, default=1e-7, help="finite-difference step")
     check.set_defaults(func=_cmd_check_gradients)
+
+    from bilevel.identify import FORMAT_HELP
+
+    ident = sub.add_parser(
+        "identify", help="fit task and contact-model parameters to recorded trajectories",
+        description="Fit physical parameters of the planner's model to recorded trajectories "
+        "by minimizing the prediction error of the optimization-based dynamics, with "
+        "gradients from the KKT adjoint of every step (see bilevel.identify).",
+        epilog=FORMAT_HELP, formatter_class=argparse.RawDescriptionHelpFormatter)
+    ident.add_argument("data", nargs="+", metavar="DATA",
+                       help="trial files of bilevel validate (trials/*.npz), plain .npz or "
+                       ".csv files (formats below)")
+    ident.add_argument("--params", required=True, metavar="A,B,...",
+                       help="parameters to fit, e.g. mu_surface,mu_pusher,stiffness,damping "
+                       "(box_rotation: mu_surface, mu_pusher, box_mass, pusher_mass, "
+                       "pusher_radius; fdlc: stiffness, damping)")
+    ident.add_argument("--task", default=None, help="task of the model (default: the data's, "
+                       "else box_rotation)")
+    ident.add_argument("--contact-model", default=None,
+                       help="contact model (default: the data's, else point)")
+    ident.add_argument("--config", default=None, metavar="TOML",
+                       help="config file whose [task] and [contact_model] tables override "
+                       "the data's model")
+    ident.add_argument("--set", action="append", default=[], metavar="KEY=VALUE",
+                       help="override a model key, e.g. contact_model.n_points=4")
+    ident.add_argument("--plans", default=None, metavar="RESULTS_DIR",
+                       help="bilevel run results of the trial files' plans (default: found "
+                       "next to the trials)")
+    ident.add_argument("--out", default=None, metavar="DIR",
+                       help="output directory (default results/identify)")
+    ident.add_argument("--kappa", default="0", metavar="K[,K...]",
+                       help="complementarity of the smoothed predictions; a list is a "
+                       "continuation, e.g. 1e-5,0 (default 0: exact)")
+    ident.add_argument("--multi-step", type=int, default=1, metavar="K",
+                       help="prediction windows of K steps (default 1: one-step error)")
+    ident.add_argument("--method", choices=["gauss-newton", "lbfgsb"], default="gauss-newton",
+                       help="bounded Gauss-Newton (trust region, default) or L-BFGS-B on the "
+                       "adjoint gradient")
+    ident.add_argument("--initial", action="append", default=[], metavar="NAME=VALUE",
+                       help="start value (default: the model's)")
+    ident.add_argument("--bound", action="append", default=[], metavar="NAME=LO:HI",
+                       help="bounds (default: the declared physical ones)")
+    ident.add_argument("--max-iterations", type=int, default=50,
+                       help="per kappa stage; 0 evaluates the start values only")
+    ident.add_argument("--no-figure", action="store_true", help="skip identify.png")
+    ident.set_defaults(func=_cmd_identify)
 
     try:
         from bilevel.validate import command as validate_command

@@ -16,8 +16,9 @@ recorded controls)
 
 with :math:`W` diagonal: ``1/sigma_g`` for the coordinates of group ``g`` (the object yaw,
 the other configuration coordinates, and the same two for velocities in ``dynamic``
-mode), ``sigma_g`` the RMS one-step change of that group in the data, so that every group
-counts in units of its typical motion (``weights=`` overrides it).
+mode), ``sigma_g`` the RMS one-step change of that group in the data (at least 1e-3 of the
+largest group's), so that every group counts in units of its typical motion (``weights=``
+overrides it).
 
 **Derivatives.** Every step's prediction is differentiated through its KKT conditions,
 never by finite differences: ``Task.parameter_derivatives`` gives the program's data
@@ -36,7 +37,11 @@ it. A list of kappas is a continuation, each stage started from the last.
 **Outer loop.** ``method="gauss_newton"`` (default): scipy's bounded trust-region
 least squares (``least_squares(method="trf")``) on :math:`r, J`; ``method="lbfgsb"``:
 L-BFGS-B on :math:`L` and its adjoint gradient. Parameters are scaled by their initial
-values.
+values :math:`\theta_0`, and a pull :math:`\tfrac12 \epsilon^2 \|(\theta - \theta_0)/
+\theta_0\|^2`, :math:`\epsilon = 10^{-6}` (``PRIOR``), keeps the directions the data do not
+determine where they started (a trust-region step would otherwise wander along them); its
+bias on a determined parameter is :math:`\epsilon^2/\lambda` relative, below ``1e-9`` for the
+eigenvalues :math:`\lambda` seen here.
 
 **Identifiability.** At the fit, with :math:`J_{rel} = J\,\mathrm{diag}(\theta)` (the
 sensitivity to relative changes), the Gauss-Newton Hessian :math:`H = J_{rel}^\top J_{rel}`
@@ -122,6 +127,7 @@ from bilevel.solvers import make_backend, solve_with
 from bilevel.tasks import Task
 
 __all__ = [
+    "FORMAT_HELP",
     "DataError",
     "Dataset",
     "Evaluation",
@@ -133,6 +139,31 @@ __all__ = [
     "write_outputs",
 ]
 
+#: the data formats, for ``bilevel identify --help``
+FORMAT_HELP = """\
+data formats:
+  bilevel validate trial files (RESULTS/validation/trials/*.npz): yaw_deg (trials, K),
+    pusher (trials, K, 2), time (K,) [, pad_yaw_deg (trials, K)], meta (run_id); sampled at
+    the planner steps; the controls are the plan's, read from RESULTS/runs/<run_id>.npz
+    (--plans RESULTS when the trials are not under RESULTS/validation).
+  plain .npz: states (T+1, nx) or (B, T+1, nx); controls (T, nu) or (B, T, nu);
+    optional meta: 0-d string with a JSON object {"config": {"task": {...},
+    "contact_model": {...}}} or {"task": {...}, "contact_model": {...}}. A plan file
+    runs/<id>.npz is one.
+  .csv: header, one row per planner step: [trajectory,] x0..x{nx-1}, u0..u{nu-1}; rows
+    with the same trajectory value form one trajectory; the controls of a trajectory's last
+    row are left empty.
+  layout (box_rotation, N points): x = [theta, x_1, y_1, ..., x_N, y_N] (rad, m), then
+    the same coordinates' velocities in dynamic mode; u = [u_x1, u_y1, ...] (N).
+
+outputs in --out: identified.toml (the fitted [task] and [contact_model] tables:
+  `bilevel run identified.toml` re-plans with them), identify.json (values, standard
+  errors, 95% ranges, identifiability, prediction error before and after, iterations,
+  time), identify.png (recorded against one-step predicted trajectories).
+"""
+
+#: weight of the pull towards the start values (in units of the start values)
+PRIOR = 1e-6
 #: relative column norm of J_rel below which a parameter does not affect the predictions
 ZERO_SENSITIVITY = 1e-8
 #: eigenvalue ratio of H below which a direction is not determined
@@ -493,8 +524,27 @@ class Evaluation:
         return 0.5 * float(self.residuals @ self.residuals)
 
 
+def model_config(config: Mapping[str, Any]) -> dict[str, Any]:
+    """The tables of ``config`` that define the model (``task``, ``contact_model`` with the
+    keys its model declares, ``solver``, ``gradient``)."""
+    from contact_models import get_contact_model_class
+
+    out = {k: copy.deepcopy(dict(v)) for k, v in config.items()
+           if k in ("task", "contact_model", "solver", "gradient") and isinstance(v, Mapping)}
+    cm = out.get("contact_model")
+    if cm is not None:
+        cls = get_contact_model_class(cm.get("name", "point"))
+        out["contact_model"] = {k: v for k, v in cm.items()
+                                if k == "name" or k in cls.parameters}
+    return out
+
+
 def default_weights(dataset: Dataset, layout: Any) -> np.ndarray:
-    """``1/sigma_g`` per state coordinate (module docstring); 1 for groups that never move."""
+    """``1/sigma_g`` per state coordinate (module docstring).
+
+    A group that (nearly) never moves gets ``sigma_g`` = 1e-3 of the largest group's, so
+    that rounding-level steps do not become huge weights; nothing moves at all: weights 1.
+    """
     steps = np.concatenate([np.diff(t.states, axis=0) for t in dataset.trajectories])
     nx = steps.shape[1]
     nq = layout.nq
@@ -504,11 +554,12 @@ def default_weights(dataset: Dataset, layout: Any) -> np.ndarray:
     if nx > nq:
         groups[nq:] = 3
         groups[nq + layout.yaw] = 2
+    rms = {g: float(np.sqrt(np.mean(steps[:, groups == g] ** 2))) for g in np.unique(groups)}
+    floor = 1e-3 * max(rms.values())
     weights = np.ones(nx)
-    for g in np.unique(groups):
-        sel = groups == g
-        rms = float(np.sqrt(np.mean(steps[:, sel] ** 2)))
-        weights[sel] = 1.0 / rms if rms > 0 else 1.0
+    if floor > 0:
+        for g, value in rms.items():
+            weights[groups == g] = 1.0 / max(value, floor)
     return weights
 
 
@@ -531,8 +582,7 @@ class PredictionProblem:
 
     def __init__(self, dataset: Dataset, names: Sequence[str], *, multi_step: int = 1,
                  weights: np.ndarray | None = None, kappa: float = 0.0):
-        cfg = resolve({k: v for k, v in dataset.config.items()
-                       if k in ("task", "contact_model", "solver", "gradient")})
+        cfg = resolve(model_config(dataset.config))
         dynamics = make_dynamics(cfg)
         self.config = cfg
         self.task: Task = dynamics.task
@@ -965,6 +1015,8 @@ def identify(
     iterations = nfev = 0
     stages = []
     theta = theta0.copy()
+    anchor = theta0 / scale
+    prior_jac = PRIOR * np.eye(len(names))
     for problem in problems:
         cache: dict[bytes, Evaluation] = {}
 
@@ -984,15 +1036,21 @@ def identify(
             stages.append({"kappa": problem.kappa, "iterations": 0, "message": "evaluated only"})
             continue
         if method == "gauss_newton":
-            sol = least_squares(lambda s: evaluate(s).residuals,
-                                s0, jac=lambda s: evaluate(s).jacobian * scale,
-                                bounds=(lo / scale, hi / scale), method="trf", x_scale=1.0,
-                                ftol=tolerance, xtol=tolerance, gtol=tolerance,
-                                max_nfev=max(2, 2 * max_iterations))
+            sol = least_squares(
+                lambda s, ev=evaluate: np.concatenate([ev(s).residuals, PRIOR * (s - anchor)]),
+                s0, jac=lambda s, ev=evaluate: np.vstack([ev(s).jacobian * scale, prior_jac]),
+                bounds=(lo / scale, hi / scale), method="trf", x_scale=1.0,
+                ftol=tolerance, xtol=tolerance, gtol=tolerance,
+                max_nfev=max(2, 2 * max_iterations))
             it, fe = int(sol.njev), int(sol.nfev)
         else:
-            sol = minimize(lambda s: (evaluate(s).cost, evaluate(s).gradient * scale), s0,
-                           jac=True, method="L-BFGS-B",
+            def cost(s: np.ndarray, ev_at=evaluate) -> tuple[float, np.ndarray]:
+                ev = ev_at(s)
+                d = s - anchor
+                return (ev.cost + 0.5 * PRIOR**2 * float(d @ d),
+                        ev.gradient * scale + PRIOR**2 * d)
+
+            sol = minimize(cost, s0, jac=True, method="L-BFGS-B",
                            bounds=list(zip(lo / scale, hi / scale)),
                            options={"maxiter": max_iterations, "ftol": tolerance,
                                     "gtol": tolerance})
@@ -1077,7 +1135,7 @@ def identified_toml(result: IdentifyResult) -> str:
             mark = ""
             if f"{table}.{key}" in fitted:
                 j = [p.key for p in result.parameters].index(f"{table}.{key}")
-                mark = f"  # identified ({result.status[j]})"
+                mark = f"  # fitted: {result.status[j]}"
             lines.append(f"{key} = {_toml_value(value)}{mark}")
         lines.append("")
     return "\n".join(lines)
@@ -1089,8 +1147,7 @@ def _figure(result: IdentifyResult, path: Path) -> Path:
 
     ds = result.dataset
     show = list(range(min(3, len(ds.trajectories))))
-    layout = make_dynamics(resolve({k: v for k, v in ds.config.items()
-                                    if k in ("task", "contact_model", "solver")})).layout
+    layout = make_dynamics(resolve(model_config(ds.config))).layout
     a = layout.pusher[0]
     rows = [(layout.yaw, "yaw [deg]", np.degrees), (a, "pusher x_1 [mm]", lambda v: 1e3 * v),
             (a + 1, "pusher y_1 [mm]", lambda v: 1e3 * v)]
