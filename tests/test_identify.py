@@ -419,11 +419,18 @@ def test_validate_trial_files_are_read_and_fitted(tmp_path):
         with np.load(path) as z:
             k = [int(np.argmin(np.abs(z["time"] - t * 0.05))) for t in range(5)]
             yaw, pusher = np.radians(z["yaw_deg"][:, k]), z["pusher"][:, k]
+            pad_yaw = np.radians(z["pad_yaw_deg"][:, k])
         for i, traj in enumerate(ds.trajectories):
             np.testing.assert_allclose(traj.states[:, 0], yaw[i])
-            centroid = traj.states[:, 1:].reshape(5, -1, 2).mean(axis=1)
-            np.testing.assert_allclose(centroid, pusher[i], atol=1e-12)
+            points = traj.states[:, 1:].reshape(5, -1, 2)
+            np.testing.assert_allclose(points.mean(axis=1), pusher[i], atol=1e-12)
             np.testing.assert_array_equal(traj.controls, plan.controls)
+            if plan.n_points == 2:  # the points sit on the recorded (rigid, turning) pad
+                link = points[:, 1] - points[:, 0]
+                np.testing.assert_allclose(np.linalg.norm(link, axis=1), 0.005, rtol=1e-12)
+                turned = np.arctan2(-link[:, 0], link[:, 1])
+                np.testing.assert_allclose(turned, pad_yaw[i] - pad_yaw[i, 0], atol=1e-12)
+                assert np.ptp(pad_yaw[i]) > 1e-4  # the pad did turn
         result = identify(ds, ["pusher_mass", "pusher_radius"], max_iterations=5)
         assert result.after_one_step["weighted_rms"] <= result.before_one_step["weighted_rms"]
     # trials elsewhere: the plans are found through plans=

@@ -101,6 +101,8 @@ class Execution:
         Yaw at the end of the plan, ``t = T h`` (rad).
     params : dict
         The executed parameters (friction, sizes, pad, gains, calibration).
+    pad_yaw : ndarray (K,)
+        Pad yaw (rad) with ``pad_yaw = "actuated"``, else zeros.
     """
 
     time: np.ndarray
@@ -110,6 +112,7 @@ class Execution:
     final_yaw: float
     horizon_yaw: float
     params: dict[str, Any] = field(default_factory=dict)
+    pad_yaw: np.ndarray | None = None
 
 
 @dataclass(frozen=True)
@@ -362,12 +365,15 @@ def execute_plan(
     rec_yaw = np.empty(k)
     rec_p = np.empty((k, 2))
     rec_f = np.empty((k, 2))
+    rec_psi = np.zeros(k)
 
     def record(i: int) -> None:
         rec_t[i] = d.time
         rec_yaw[i] = d.qpos[0]
         rec_p[i] = d.qpos[1:3]
         rec_f[i] = contact_force_on_box(m, d)[:2]
+        if scene.pusher.yaw:
+            rec_psi[i] = d.qpos[3]
 
     record(0)
     counter = {"step": 0, "row": 1}
@@ -424,7 +430,8 @@ def execute_plan(
     }
     r = counter["row"]
     return Execution(time=rec_t[:r], yaw=rec_yaw[:r], pusher=rec_p[:r], force=rec_f[:r],
-                     final_yaw=float(d.qpos[0]), horizon_yaw=horizon_yaw, params=params)
+                     final_yaw=float(d.qpos[0]), horizon_yaw=horizon_yaw, params=params,
+                     pad_yaw=rec_psi[:r])
 
 
 def yaw_error_deg(execution: Execution, goal_deg: float) -> float:

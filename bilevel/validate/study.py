@@ -15,7 +15,8 @@ and the key, results stored under ``OUT/tasks`` for resume). With final yaw
 Outputs (all written atomically) in ``OUT``: ``validation.json`` and ``validation.csv``
 (one row per plan, controller and pad), ``trials/<run id>__<controller>__<pad>.npz`` (yaw
 over time per trial, perturbation parameters, the nominal run and the plan's yaw) and
-``validation.png``.
+``validation.png``. A trial file also holds the pad yaw ``pad_yaw_deg`` over time (read by
+``bilevel identify``).
 """
 
 from __future__ import annotations
@@ -110,6 +111,7 @@ def run_trial(spec: TrialSpec, seed: np.random.SeedSequence) -> dict[str, Any]:
         "yaw_deg": np.degrees(ex.yaw),
         "pusher": ex.pusher,
         "force": ex.force,
+        "pad_yaw_deg": np.degrees(ex.pad_yaw),
         "params": ex.params,
     }
 
@@ -313,6 +315,9 @@ def validate_plans(
                   for k in ("mu_pusher", "mu_surface", "pad_width", "pad_offset", "box_side",
                             "friction_torque", "max_noise")}
         path = out / "trials" / f"{_safe(p.run_id)}__{c}__{pd}.npz"
+        # the pad yaw (for bilevel identify); trials stored by an older version lack it
+        pad_yaw = ({"pad_yaw_deg": _stack([t["pad_yaw_deg"] for t in trs])}
+                   if all("pad_yaw_deg" in t for t in trs) else {})
         files.append(_save_npz(
             path,
             time=trs[0]["time"],
@@ -331,6 +336,7 @@ def validate_plans(
                                       "n_points": p.n_points, "controller": c, "pad": pd,
                                       "seed": seed, "trials": trials})),
             **{f"param_{k}": v for k, v in params.items()},
+            **pad_yaw,
         ))
         series.append({"row": row, "time": trs[0]["time"], "yaw_deg": yaw,
                        "plan_time": np.arange(p.horizon + 1) * p.task.time_step,
