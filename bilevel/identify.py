@@ -43,10 +43,10 @@ determine where they started (a trust-region step would otherwise wander along t
 bias on a determined parameter is :math:`\epsilon^2/\lambda` relative, below ``1e-9`` for the
 eigenvalues :math:`\lambda` seen here.
 
-**Identifiability.** At the fit, with :math:`J_{rel} = J\,\mathrm{diag}(\theta)` (the
-sensitivity to relative changes), the Gauss-Newton Hessian :math:`H = J_{rel}^\top J_{rel}`
-is reported (eigenvalues, eigenvectors, condition number), with standard errors
-:math:`\sqrt{\mathrm{diag}(\hat\sigma^2 (J^\top J)^{-1})}`,
+**Identifiability.** At the fit, with :math:`J_{rel} = J\,\mathrm{diag}(\theta_0)` (the
+sensitivity to changes relative to the start values), the Gauss-Newton Hessian
+:math:`H = J_{rel}^\top J_{rel}` is reported (eigenvalues, eigenvectors, condition
+number), with standard errors :math:`\sqrt{\mathrm{diag}(\hat\sigma^2 (J^\top J)^{-1})}`,
 :math:`\hat\sigma^2 = \|r\|^2 / (n_r - p)`, and 95 % ranges :math:`\pm 1.96` of them. A
 parameter is *not determined* when the predictions do not depend on it on these data
 (its column of :math:`J_{rel}` is below ``1e-8`` of the largest) or when it takes part
@@ -879,7 +879,9 @@ def _identifiability(problem: PredictionProblem, ev: Evaluation, values: np.ndar
     p = J.shape[1]
     dof = max(J.shape[0] - p, 1)
     sigma2 = float(ev.residuals @ ev.residuals) / dof
-    scale = np.where(values != 0, np.abs(values), np.maximum(np.abs(problem.initial), 1.0))
+    # sensitivities to changes of the size of the start values (the optimizer's scaling):
+    # the fitted value may sit at a bound of 0
+    scale = np.where(problem.initial != 0, np.abs(problem.initial), 1.0)
     J_rel = J * scale
     H = J_rel.T @ J_rel
     lam, V = np.linalg.eigh(H)
@@ -1012,26 +1014,38 @@ def identify(
     before_one = one_step.error_summary(ev0)
     before = before_one if multi_step == 1 else base.error_summary(base.evaluate(theta0))
     solves = ev0.solves
-    iterations = nfev = 0
+    iterations = nfev = rejected = 0
     stages = []
     theta = theta0.copy()
     anchor = theta0 / scale
     prior_jac = PRIOR * np.eye(len(names))
     for problem in problems:
         cache: dict[bytes, Evaluation] = {}
+        s0 = np.clip(theta / scale, lo / scale, hi / scale)
+        start = s0.tobytes()
 
-        def evaluate(s: np.ndarray, problem=problem, cache=cache) -> Evaluation:
-            nonlocal solves
+        def evaluate(s: np.ndarray, problem=problem, cache=cache, start_key=start
+                     ) -> Evaluation:
+            nonlocal solves, rejected
             key = s.tobytes()
             if key not in cache:
                 cache.clear()
-                ev = problem.evaluate(s * scale, jacobian=method == "gauss_newton",
-                                      gradient=method == "lbfgsb")
+                try:
+                    ev = problem.evaluate(s * scale, jacobian=method == "gauss_newton",
+                                          gradient=method == "lbfgsb")
+                except SolverError:
+                    if key == start_key:
+                        raise
+                    # a trial point where a step's program is not solved: a rejected step
+                    # (trf shrinks its trust region on non-finite residuals)
+                    rejected += 1
+                    nan = np.full(problem.n_residuals, np.nan)
+                    ev = Evaluation(s * scale, nan, np.full((nan.size, len(names)), np.nan),
+                                    np.full(len(names), np.nan), 0, 0)
                 solves += ev.solves
                 cache[key] = ev
             return cache[key]
 
-        s0 = np.clip(theta / scale, lo / scale, hi / scale)
         if max_iterations == 0:
             stages.append({"kappa": problem.kappa, "iterations": 0, "message": "evaluated only"})
             continue
@@ -1047,6 +1061,8 @@ def identify(
             def cost(s: np.ndarray, ev_at=evaluate) -> tuple[float, np.ndarray]:
                 ev = ev_at(s)
                 d = s - anchor
+                if not np.isfinite(ev.cost):  # rejected: L-BFGS-B's line search backs off
+                    return math.inf, np.zeros_like(s)
                 return (ev.cost + 0.5 * PRIOR**2 * float(d @ d),
                         ev.gradient * scale + PRIOR**2 * d)
 
@@ -1059,6 +1075,7 @@ def identify(
         iterations += it
         nfev += fe
         stages.append({"kappa": problem.kappa, "iterations": it, "function_evaluations": fe,
+                       "rejected_unsolved": rejected,
                        "cost": float(sol.cost if method == "gauss_newton" else sol.fun),
                        "message": str(sol.message)})
     final = base.evaluate(theta, jacobian=True)
