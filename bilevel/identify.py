@@ -29,7 +29,9 @@ backwards through the window with the state data derivatives), and the Gauss-New
 Jacobian :math:`J = \partial r/\partial\theta` from the forward derivative
 (:meth:`bilevel.KKTSystem.jacobian` on the parameter directions, chained through the window
 with the state Jacobians); the tests check that :math:`J^\top r` equals the adjoint
-gradient and central differences of :math:`L`. With ``kappa > 0`` each step is predicted
+gradient and central differences of :math:`L`. A step whose lower-level solve misses the
+KKT tolerance but stays below ``ACCEPT_KKT`` (1e-6) is used and counted; an unsolved step
+at a trial point of the outer loop rejects that point. With ``kappa > 0`` each step is predicted
 *and* differentiated at its central-path point :math:`s \circ z = \kappa e` (the smoothed
 dynamics): stick/slip makes :math:`L` kinked in :math:`\theta`, the central path smooths
 it. A list of kappas is a continuation, each stage started from the last.
@@ -123,6 +125,7 @@ from bilevel.dynamics import DynamicsOptions, make_dynamics
 from bilevel.errors import InvalidInputError, SolverError
 from bilevel.parameters import Parameter, adjoint_gradient, concatenate_directions
 from bilevel.sensitivity import KKTSystem, central_point
+from bilevel.solution import Status
 from bilevel.solvers import make_backend, solve_with
 from bilevel.tasks import Task
 
@@ -162,6 +165,9 @@ outputs in --out: identified.toml (the fitted [task] and [contact_model] tables:
   time), identify.png (recorded against one-step predicted trajectories).
 """
 
+#: KKT residual up to which an inaccurate lower-level solution is used (prediction errors
+#: are orders of magnitude larger); the count is reported
+ACCEPT_KKT = 1e-6
 #: weight of the pull towards the start values (in units of the start values)
 PRIOR = 1e-6
 #: relative column norm of J_rel below which a parameter does not affect the predictions
@@ -634,6 +640,7 @@ class PredictionProblem:
         self._backend = make_backend(self.options.solver, **dict(self.options.solver_settings))
         self._tasks: dict[bytes, Task] = {}
         self.retries = 0  # solves repeated with a fresh backend
+        self.inaccurate = 0  # steps accepted with a KKT residual in (tolerance, ACCEPT_KKT]
 
     @property
     def n_residuals(self) -> int:
@@ -660,9 +667,18 @@ class PredictionProblem:
             fresh = make_backend(opts.solver, **dict(opts.solver_settings))
             retry = solve_with(fresh, program, opts.solver, kkt_tolerance=opts.kkt_tolerance)
             self.retries += 1
-            if retry.solved:
-                return retry
+            if retry.solved or retry.kkt_residual < sol.kkt_residual:
+                sol = retry
         return sol
+
+    def _usable(self, sol: Any) -> bool:
+        """Solved, or inaccurate with a KKT residual below ``ACCEPT_KKT`` (counted)."""
+        if sol.solved:
+            return True
+        if sol.status is Status.INACCURATE and sol.kkt_residual <= ACCEPT_KKT:
+            self.inaccurate += 1
+            return True
+        return False
 
     def _split(self, x: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         nq = self.nq
@@ -703,7 +719,7 @@ class PredictionProblem:
                 program, data = task.program(q, v_prev, u)
                 sol = self._solve(program)
                 solves += 1
-                if not sol.solved:
+                if not self._usable(sol):
                     raise SolverError(sol.status.value, f"lower-level solve failed "
                                       f"({sol.status}) on {traj.label or i} step {t0 + k} at "
                                       f"{dict(zip(self.names, theta.tolist()))}")
@@ -812,6 +828,7 @@ class IdentifyResult:
     config: dict[str, Any]
     stages: list[dict[str, Any]]
     degenerate_steps: int
+    inaccurate_solves: int = 0
     predictions_before: list[np.ndarray] = field(default_factory=list)
     predictions_after: list[np.ndarray] = field(default_factory=list)
     dataset: Dataset | None = None
@@ -865,6 +882,7 @@ class IdentifyResult:
             "function_evaluations": self.function_evaluations,
             "lower_level_solves": self.solves,
             "degenerate_steps": self.degenerate_steps,
+            "inaccurate_solves_accepted": self.inaccurate_solves,
             "wall_time_s": self.wall_time_s,
             "stages": self.stages,
             "settings": self.settings,
@@ -1108,6 +1126,8 @@ def identify(
                         "contact_model": base.task.contact_model.name,
                         "n_points": base.task.n_points}},
         config=fitted_config, stages=stages, degenerate_steps=final.degenerate,
+        inaccurate_solves=sum(pr.inaccurate for pr in problems)
+        + (one_step.inaccurate if one_step is not base else 0),
         predictions_before=ev0.predictions, predictions_after=ev1.predictions,
         dataset=dataset,
     )

@@ -1,0 +1,89 @@
+"""Synthetic identification: data from the planner's own model at known, non-default values.
+
+    python experiments/identify_synthetic.py --out results/identify_synthetic
+    bilevel identify results/identify_synthetic/fdlc.npz \\
+        --params mu_surface,mu_pusher,pusher_mass,box_mass,pusher_radius,stiffness,damping \\
+        --out results/identify_synthetic/fdlc
+
+writes ``fdlc.npz`` and ``point.npz`` (plain NPZ data files: 6 trajectories of 8 steps,
+random pushes from random spots of the face, Gaussian noise of 1 um on positions and 10
+urad on the yaw; the same data as ``tests/test_identify.py``) and, unless ``--no-fit``,
+fits them and prints the recovered values against the true ones.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+from pathlib import Path
+
+import numpy as np
+
+from bilevel.dynamics import OptimizationDynamics, make_dynamics
+from bilevel.identify import Dataset, Trajectory, identify, write_outputs
+
+TRUE = {"mu_surface": 0.8, "mu_pusher": 0.4, "pusher_mass": 8.0, "box_mass": 1.3,
+        "pusher_radius": 0.0012, "stiffness": 1500.0, "damping": 6.0}
+
+
+def simulate(model: str, true: dict[str, float], B: int = 6, T: int = 8, noise: float = 1e-6,
+             seed: int = 1) -> Dataset:
+    """The data of ``tests/test_identify.py::simulate`` (same seeds, same numbers)."""
+    cfg = {"task": {"mode": "quasi_dynamic"}, "contact_model": {"name": model}}
+    base = make_dynamics(cfg)
+    dyn = OptimizationDynamics(base.task.with_parameters(true), base.options)
+    rng = np.random.default_rng(seed)
+    trajectories = []
+    N, nq = dyn.n_points, dyn.nq
+    for b in range(B):
+        x = dyn.x0.copy()
+        x[2:nq:2] += rng.uniform(-0.007, 0.007)
+        xs, us = [x], []
+        for _ in range(T):
+            u = np.tile([rng.uniform(5, 25), rng.uniform(-8, 8)], N) + rng.normal(0, 3, 2 * N)
+            x = dyn.step(x, u)
+            xs.append(x)
+            us.append(u)
+        X = np.array(xs)
+        scale = np.full(X.shape[1], noise)
+        scale[0] *= 10.0
+        trajectories.append(Trajectory(X + rng.normal(0, 1, X.shape) * scale, np.array(us),
+                                       f"sim{b}"))
+    return Dataset(trajectories, cfg)
+
+
+def main() -> int:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--out", type=Path, default=Path("results/identify_synthetic"))
+    parser.add_argument("--no-fit", action="store_true")
+    args = parser.parse_args()
+    for model in ("fdlc", "point"):
+        names = [n for n in TRUE if model == "fdlc" or n not in ("stiffness", "damping")]
+        true = {n: TRUE[n] for n in names}
+        ds = simulate(model, true)
+        args.out.mkdir(parents=True, exist_ok=True)
+        np.savez(args.out / f"{model}.npz",
+                 states=np.stack([t.states for t in ds.trajectories]),
+                 controls=np.stack([t.controls for t in ds.trajectories]),
+                 meta=np.array(json.dumps({"config": ds.config})))
+        if args.no_fit:
+            continue
+        result = identify(ds, names)
+        write_outputs(result, args.out / model)
+        print(f"\n{model}: {ds.n_transitions} steps, {result.iterations} iterations, "
+              f"{result.solves} lower-level solves, {result.wall_time_s:.1f} s; one-step "
+              f"weighted RMS {result.before_one_step['weighted_rms']:.3g} -> "
+              f"{result.after_one_step['weighted_rms']:.3g}")
+        print("| parameter | true | start | identified | error | std. error | status |")
+        print("|---|---:|---:|---:|---:|---:|---|")
+        for j, name in enumerate(names):
+            v, se = result.values[j], result.standard_errors[j]
+            se_text = "-" if not np.isfinite(se) else f"{se:.2g}"
+            why = f" ({result.reasons[j]})" if result.reasons[j] else ""
+            print(f"| {name} | {true[name]:g} | {result.initial[j]:g} | {v:.5g} | "
+                  f"{100 * (v / true[name] - 1):+.2f}% | {se_text} | {result.status[j]}{why} |")
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
