@@ -54,8 +54,10 @@ parameter is *not determined* when the predictions do not depend on it on these 
 (its column of :math:`J_{rel}` is below ``1e-8`` of the largest) or when it takes part
 (eigenvector component above 0.1) in a direction whose eigenvalue is below ``1e-10`` of
 the largest (only a combination is determined); *poorly determined* when its relative
-standard error exceeds 10 %; *identified* otherwise. The standard errors assume
-independent residuals (for ``K > 1`` windows overlap and they are optimistic).
+standard error exceeds 10 %; *at bound* when the fit ends on a bound (the data push it
+past the physical range: the value is the bound, not an estimate); *identified*
+otherwise. The standard errors assume independent residuals (for ``K > 1`` windows
+overlap and they are optimistic).
 
 Data formats
 ------------
@@ -852,8 +854,7 @@ class IdentifyResult:
                 "relative_standard_error": num(se / abs(value)) if value != 0 else None,
                 "range_95": [num(value - 1.96 * se), num(value + 1.96 * se)],
                 "bounds": [num(lo), num(hi)],
-                "at_bound": bool(np.isclose(value, lo, rtol=1e-9, atol=1e-12)
-                                 or np.isclose(value, hi, rtol=1e-9, atol=1e-12)),
+                "at_bound": _at_bound(value, lo, hi),
                 "status": self.status[j], "reason": self.reasons[j],
             }
         lam = self.eigenvalues
@@ -870,6 +871,7 @@ class IdentifyResult:
                                    if s == "not determined"],
                 "poorly_determined": [n for n, s in zip(self.names, self.status)
                                       if s == "poorly determined"],
+                "at_bound": [n for n, s in zip(self.names, self.status) if s == "at bound"],
                 "rules": {"zero_sensitivity": ZERO_SENSITIVITY,
                           "null_eigenvalue": NULL_EIGENVALUE,
                           "participation": PARTICIPATION,
@@ -890,7 +892,8 @@ class IdentifyResult:
         }
 
 
-def _identifiability(problem: PredictionProblem, ev: Evaluation, values: np.ndarray
+def _identifiability(problem: PredictionProblem, ev: Evaluation, values: np.ndarray,
+                     lo: np.ndarray, hi: np.ndarray
                      ) -> tuple[np.ndarray, list[str], list[str], np.ndarray, np.ndarray,
                                 np.ndarray]:
     J = ev.jacobian
@@ -927,6 +930,11 @@ def _identifiability(problem: PredictionProblem, ev: Evaluation, values: np.ndar
             reasons.append("only a combination with " + ", ".join(partners) + " is determined"
                            if partners else "it lies in a direction the data do not determine")
             se[j] = math.inf
+        elif _at_bound(values[j], lo[j], hi[j]):
+            status.append("at bound")
+            bound = lo[j] if np.isclose(values[j], lo[j], rtol=1e-9, atol=1e-12) else hi[j]
+            reasons.append(f"the data push it past its bound {bound:g}: the value is the "
+                           "bound, not an estimate")
         elif values[j] != 0 and se[j] / abs(values[j]) > POOR_RELATIVE_SE:
             status.append("poorly determined")
             reasons.append(f"relative standard error {100 * se[j] / abs(values[j]):.0f}%")
@@ -934,6 +942,11 @@ def _identifiability(problem: PredictionProblem, ev: Evaluation, values: np.ndar
             status.append("identified")
             reasons.append("")
     return se, status, reasons, H, lam, V
+
+
+def _at_bound(value: float, lo: float, hi: float) -> bool:
+    return bool(np.isclose(value, lo, rtol=1e-9, atol=1e-12)
+                or np.isclose(value, hi, rtol=1e-9, atol=1e-12))
 
 
 def _kappas(kappa: float | Sequence[float]) -> list[float]:
@@ -1098,7 +1111,7 @@ def identify(
                        "message": str(sol.message)})
     final = base.evaluate(theta, jacobian=True)
     solves += final.solves
-    se, status, reasons, H, lam, V = _identifiability(base, final, theta)
+    se, status, reasons, H, lam, V = _identifiability(base, final, theta, lo, hi)
     ev1 = one_step.evaluate(theta, predictions=True) if one_step is not base else None
     if ev1 is None:
         ev1 = base.evaluate(theta, predictions=True)

@@ -271,6 +271,7 @@ def test_bounds_and_initial_values_are_respected():
     assert result.initial[0] == 12.0
     assert result.values[0] == pytest.approx(9.0)
     assert result.to_dict()["parameters"]["pusher_mass"]["at_bound"]
+    assert result.status == ["at bound"] and "past its bound 9" in result.reasons[0]
     with pytest.raises(InvalidInputError, match="bounds.pusher_mass"):
         identify(ds, ["pusher_mass"], bounds={"pusher_mass": (1.0, 5.0)})
     evaluated = identify(ds, ["pusher_mass"], max_iterations=0)
