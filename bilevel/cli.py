@@ -248,7 +248,7 @@ def _cmd_identify(args: argparse.Namespace) -> int:
         se = row["standard_error"]
         se_text = "-" if se is None else f"{se:.3g}"
         reason = f" ({row['reason']})" if row["reason"] else ""
-        bound = ", at bound" if row["at_bound"] else ""
+        bound = ", at bound" if row["at_bound"] and row["status"] != "at bound" else ""
         print(f"{name:<16} {row['initial']:>11.5g} {row['value']:>11.5g} {se_text:>11}  "
               f"{row['status']}{reason}{bound}")
     b, a = result.before_one_step, result.after_one_step
