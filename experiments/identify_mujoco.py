@@ -13,8 +13,9 @@
    on perturbations of another seed (``--test-seed``), in the *same* world: the re-planned
    plans are executed with the original plans' task and pad parameters, so that only the
    planner's model differs;
-5. the one-step prediction error on the held-out trials of the original plans, with the
-   planner's nominal parameters and with the identified ones.
+5. the one-step (and, with ``--multi-step K``, the K-step) prediction error on the held-out
+   trials of the original plans, with the planner's nominal parameters and with the
+   identified ones.
 
 Writes ``OUT/summary.json`` and prints the tables of the README section.
 """
@@ -53,6 +54,8 @@ def main() -> int:
     parser.add_argument("--params-fdlc", default="stiffness,damping",
                         help="added for the FDLC fit")
     parser.add_argument("--kappa", default="0", help="identify's kappa (list: continuation)")
+    parser.add_argument("--multi-step", type=int, default=1,
+                        help="identify's prediction window K (1: one-step error)")
     parser.add_argument("--workers", type=int, default=2)
     args = parser.parse_args()
     kappa = [float(k) for k in args.kappa.split(",")]
@@ -75,14 +78,21 @@ def main() -> int:
             files = sorted((out / "train" / "trials").glob(f"{model}*__admittance__flat.npz"))
             dataset = load_dataset(files, plans=args.results)
             t0 = time.perf_counter()
-            result = identify(dataset, names, kappa=kappa)
+            result = identify(dataset, names, kappa=kappa, multi_step=args.multi_step)
             write_outputs(result, out / f"identify_{model}")
             # the held-out one-step error of the original plans' trials
             test_files = sorted((out / "test_before" / "trials").glob(
                 f"{model}*__admittance__flat.npz"))
-            test = PredictionProblem(load_dataset(test_files, plans=args.results), names)
+            test_data = load_dataset(test_files, plans=args.results)
+            test = PredictionProblem(test_data, names)
             nominal = test.error_summary(test.evaluate(test.initial))
             fitted = test.error_summary(test.evaluate(result.values))
+            test_k = {}
+            if args.multi_step > 1:
+                k_problem = PredictionProblem(test_data, names, multi_step=args.multi_step,
+                                              weights=test.weights)
+                test_k = {"before": k_problem.error_summary(k_problem.evaluate(test.initial)),
+                          "after": k_problem.error_summary(k_problem.evaluate(result.values))}
             doc = result.to_dict()
             summary["models"][model] = {
                 "parameters": doc["parameters"],
@@ -92,6 +102,7 @@ def main() -> int:
                 "train_one_step": {"before": result.before_one_step,
                                    "after": result.after_one_step},
                 "test_one_step": {"before": nominal, "after": fitted},
+                "test_multi_step": test_k,
                 "fit_time_s": time.perf_counter() - t0, "iterations": result.iterations,
                 "lower_level_solves": result.solves,
                 "transitions": dataset.n_transitions,
@@ -134,7 +145,9 @@ def _print(summary: dict[str, Any]) -> None:
             why = f" ({p['reason']})" if p["reason"] else ""
             print(f"| {name} | {p['initial']:.4g} | {p['value']:.4g} | {se} | "
                   f"{p['status']}{why}{', at bound' if p['at_bound'] else ''} |")
-        for part in ("train_one_step", "test_one_step"):
+        for part in ("train_one_step", "test_one_step", "test_multi_step"):
+            if not m.get(part):
+                continue
             b, a = m[part]["before"], m[part]["after"]
             print(f"{part}: weighted RMS {b['weighted_rms']:.3f} -> {a['weighted_rms']:.3f}, "
                   f"yaw {b['yaw_rms_deg']:.2f} -> {a['yaw_rms_deg']:.2f} deg, positions "
