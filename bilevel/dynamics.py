@@ -43,7 +43,8 @@ from bilevel.solvers import make_backend, solve_error, solve_with
 from bilevel.tasks import StateLayout, StepData, Task, make_task
 from contact_models import make_contact_model
 
-__all__ = ["DynamicsOptions", "OptimizationDynamics", "make_dynamics"]
+__all__ = ["DynamicsOptions", "FixedPointChain", "OptimizationDynamics", "SolvedStep",
+           "make_dynamics"]
 
 
 @dataclass(frozen=True)
@@ -92,8 +93,44 @@ class DynamicsOptions:
 
 
 @dataclass
-class _Step:
-    """What one solve left behind, for Jacobians and readouts on the same (x, u)."""
+class FixedPointChain:
+    r"""The chain rule through the Coulomb fixed point ``v = S(theta, c)``, ``c = c(theta, v)``.
+
+    With ``S_c = dv/dc`` (the KKT derivative along the shifted rows, ``dv_shift`` (nq, r)),
+    ``c_v`` (``shift.d_velocity`` (r, nq)) and ``c_theta`` the shift's explicit derivative
+    along some data directions (r, p):
+
+    .. math:: (I - S_c c_v)\, \frac{dv}{d\theta} = S_\theta + S_c c_\theta .
+
+    :meth:`forward` gives ``dv/dtheta`` (nq, p); :meth:`adjoint` the gradient of
+    ``g' v`` through the fixed point (the adjoint of the program taken at ``M^{-T} g``).
+    """
+
+    shift: Any  # bilevel.tasks.base.RowShift
+    dv_shift: np.ndarray  # (nq, r)
+    lhs: np.ndarray  # (nq, nq): I - S_c c_v
+
+    def forward(self, system: KKTSystem, directions: SparseDirections,
+                c_theta: np.ndarray | None) -> np.ndarray:
+        """``dv/dtheta`` (nq, p) along ``directions`` (whose shift derivative is
+        ``c_theta`` (r, p), or None if the shift does not depend on them)."""
+        nq = self.lhs.shape[0]
+        rhs = system.jacobian(directions)[0][:nq]
+        if c_theta is not None:
+            rhs = rhs + self.dv_shift @ c_theta
+        return np.linalg.solve(self.lhs, rhs)
+
+    def adjoint_weights(self, g: np.ndarray) -> np.ndarray:
+        """``b = M^{-T} g`` (nq,): the weights on ``v`` of the program's own adjoint, so that
+        ``g' dv/dtheta = b' S_theta + (b' S_c) c_theta``."""
+        return np.linalg.solve(self.lhs.T, g)
+
+
+@dataclass
+class SolvedStep:
+    """What one step's solve left behind, for Jacobians and readouts on the same (x, u):
+    the program it solved (with ``coulomb``, the fixed point's shifted program), the task's
+    data of the program and the refined solution."""
 
     program: ConeProgram
     data: StepData
@@ -140,7 +177,7 @@ class OptimizationDynamics:
         # backends with per-key state (ProxQP warm starts) take the time index as key
         self._keyed_backend = "key" in inspect.signature(self._backend.solve_raw).parameters
         self.solve_count = 0
-        self._solves: dict[bytes, _Step] = {}
+        self._solves: dict[bytes, SolvedStep] = {}
         self._zero_velocity = np.zeros(self.nq)
 
     # ------------------------------------------------------------------ helpers
@@ -161,7 +198,7 @@ class OptimizationDynamics:
         nq = self.nq
         return (x[:nq], x[nq:]) if self.velocity else (x, self._zero_velocity)
 
-    def _solve(self, x: np.ndarray, u: np.ndarray, t: int | None = None) -> _Step:
+    def _solve(self, x: np.ndarray, u: np.ndarray, t: int | None = None) -> SolvedStep:
         key = x.tobytes() + u.tobytes()
         hit = self._solves.get(key)
         if hit is not None:
@@ -169,7 +206,7 @@ class OptimizationDynamics:
         q, v_prev = self._split(x)
         program, data = self.task.program(q, v_prev, u)
         solution = self._solve_program(program, x, u, t)
-        step = _Step(program, data, solution)
+        step = SolvedStep(program, data, solution)
         if self.options.contact_friction == "coulomb":
             step = self._coulomb_fixed_point(step, x, u, t)
         if len(self._solves) >= self.options.cache_size:
@@ -187,8 +224,8 @@ class OptimizationDynamics:
             raise solve_error(solution, f"at x={x.tolist()}, u={u.tolist()}")
         return solution
 
-    def _coulomb_fixed_point(self, step: _Step, x: np.ndarray, u: np.ndarray,
-                             t: int | None) -> _Step:
+    def _coulomb_fixed_point(self, step: SolvedStep, x: np.ndarray, u: np.ndarray,
+                             t: int | None) -> SolvedStep:
         r"""Programs with the contact rows' ``b`` shifted by ``c`` until ``c = c(v(c))``.
 
         ``v(c)`` is the solution of the program shifted by ``c`` and ``c(v)`` the contact
@@ -207,7 +244,7 @@ class OptimizationDynamics:
             residual = new.shift - shift if k > 1 else new.shift
             size = float(np.max(np.abs(residual), initial=0.0))
             if size <= self.options.coulomb_tolerance:
-                return _Step(step.program, data, step.solution, True, k - 1)
+                return SolvedStep(step.program, data, step.solution, True, k - 1)
             if k == 1 or size >= best:
                 update = residual  # plain fixed-point update
             else:
@@ -224,7 +261,7 @@ class OptimizationDynamics:
             b[new.rows] += shift
             program = ConeProgram(base.P, base.q, base.A, b, base.cones,
                                   structure=base.structure, validate=False)
-            step = _Step(program, data, self._solve_program(program, x, u, t))
+            step = SolvedStep(program, data, self._solve_program(program, x, u, t))
         raise SolverError("coulomb_not_converged",
                           f"the Coulomb fixed point did not converge in "
                           f"{self.options.coulomb_iterations} programs at x={x.tolist()}, "
@@ -301,29 +338,38 @@ class OptimizationDynamics:
         x, u = self._check(x, u)
         kappa = self.kappa if kappa is None else float(kappa)
         step = self._solve(x, u, t)
+        system = self.kkt_system(step, kappa)
+        directions = self.task.data_derivatives(step.data, self.velocity)
+        if not step.coulomb:
+            return system.jacobian(directions)[0][: self.nq]
+        chain = self.fixed_point_chain(step, system)
+        return chain.forward(system, directions, chain.shift.d_theta)
+
+    def solved_step(self, x: Any, u: Any, t: int | None = None) -> SolvedStep:
+        """The step's :class:`SolvedStep`: the program the step solved (the Coulomb fixed
+        point's, if so), the task's data for it and the refined solution (cached)."""
+        x, u = self._check(x, u)
+        return self._solve(x, u, t)
+
+    def kkt_system(self, step: SolvedStep, kappa: float) -> KKTSystem:
+        """The factored KKT system of a solved step at the solution (``kappa = 0``) or at its
+        central-path point ``s o z = kappa e``."""
         sol = step.solution
         y, s, z = sol.x, sol.s, sol.z
         if kappa > 0:
             y, s, z, _ = central_point(step.program, y, s, z, kappa)
-        directions = self.task.data_derivatives(step.data, self.velocity)
-        if not step.coulomb:
-            dy, _, _ = KKTSystem(step.program, y, s, z).jacobian(directions)
-            return dy[: self.nq]
-        # at the fixed point v = S(theta, c), c = c(theta, v): the shift's own directions
-        # (one db column per shifted row) give dS/dc, then (I - S_c c_v) dv = S_theta + S_c c_theta
-        shift = self.task.coulomb_shift(step.data, sol.x[: self.nq], True, self.velocity)
-        p, r, m = directions.p, shift.rows.size, step.program.m
-        db_shift = np.zeros((m, r))
-        db_shift[shift.rows, np.arange(r)] = 1.0
-        dq = directions.dq if directions.dq is not None else np.zeros((step.program.n, p))
-        db = directions.db if directions.db is not None else np.zeros((m, p))
-        extended = SparseDirections(
-            p + r, dP=directions.dP, dA=directions.dA,
-            dq=np.hstack([dq, np.zeros((dq.shape[0], r))]), db=np.hstack([db, db_shift]))
-        dy, _, _ = KKTSystem(step.program, y, s, z).jacobian(extended)
-        dv_theta, dv_shift = dy[: self.nq, :p], dy[: self.nq, p:]
-        lhs = np.eye(self.nq) - dv_shift @ shift.d_velocity
-        return np.linalg.solve(lhs, dv_theta + dv_shift @ shift.d_theta)
+        return KKTSystem(step.program, y, s, z)
+
+    def fixed_point_chain(self, step: SolvedStep, system: KKTSystem) -> FixedPointChain:
+        """The Coulomb fixed point's chain rule at a solved step (see :class:`FixedPointChain`)."""
+        shift = self.task.coulomb_shift(step.data, step.solution.x[: self.nq], True,
+                                        self.velocity)
+        r, m = shift.rows.size, step.program.m
+        db = np.zeros((m, r))
+        db[shift.rows, np.arange(r)] = 1.0
+        dv_shift = system.jacobian(db=db)[0][: self.nq]
+        return FixedPointChain(shift, dv_shift,
+                               np.eye(self.nq) - dv_shift @ shift.d_velocity)
 
     def _fd_jacobians(self, x: np.ndarray, u: np.ndarray, t: int | None
                       ) -> tuple[np.ndarray, np.ndarray]:

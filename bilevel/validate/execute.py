@@ -106,6 +106,8 @@ class Execution:
         Box centre (m); the origin for the box-rotation hinge.
     final_position, horizon_position : ndarray (2,)
         Box centre after the settle period and at ``t = T h`` (m).
+    pad_yaw : ndarray (K,)
+        Pad yaw (rad) with ``pad_yaw = "actuated"``, else zeros.
     """
 
     time: np.ndarray
@@ -118,6 +120,7 @@ class Execution:
     position: np.ndarray = field(default_factory=lambda: np.zeros((0, 2)))
     final_position: np.ndarray = field(default_factory=lambda: np.zeros(2))
     horizon_position: np.ndarray = field(default_factory=lambda: np.zeros(2))
+    pad_yaw: np.ndarray | None = None
 
 
 @dataclass(frozen=True)
@@ -384,6 +387,7 @@ def execute_plan(
     rec_pos = np.empty((k, 2))
     rec_p = np.empty((k, 2))
     rec_f = np.empty((k, 2))
+    rec_psi = np.zeros(k)
 
     def record(i: int) -> None:
         box = task_scene.read(scene, d)
@@ -392,6 +396,8 @@ def execute_plan(
         rec_pos[i] = box.position
         rec_p[i] = d.qpos[p]
         rec_f[i] = contact_force_on_box(m, d)[:2]
+        if scene.pusher.yaw:
+            rec_psi[i] = d.qpos[scene.pad_yaw_qpos]
 
     record(0)
     counter = {"step": 0, "row": 1}
@@ -456,7 +462,7 @@ def execute_plan(
     return Execution(time=rec_t[:r], yaw=rec_yaw[:r], pusher=rec_p[:r], force=rec_f[:r],
                      final_yaw=final.yaw, horizon_yaw=horizon_yaw, params=params,
                      position=rec_pos[:r], final_position=final.position,
-                     horizon_position=horizon_position)
+                     horizon_position=horizon_position, pad_yaw=rec_psi[:r])
 
 
 def yaw_error_deg(execution: Execution, goal_deg: float) -> float:

@@ -20,7 +20,8 @@ Plans whose box translates (planar pushing) also get the final position error
 Outputs (all written atomically) in ``OUT``: ``validation.json`` and ``validation.csv``
 (one row per plan, controller and pad), ``trials/<run id>__<controller>__<pad>.npz`` (yaw
 over time per trial, perturbation parameters, the nominal run and the plan's yaw) and
-``validation.png``.
+``validation.png``. A trial file also holds the pad yaw ``pad_yaw_deg`` over time (read by
+``bilevel identify``).
 """
 
 from __future__ import annotations
@@ -124,6 +125,7 @@ def run_trial(spec: TrialSpec, seed: np.random.SeedSequence) -> dict[str, Any]:
         "yaw_deg": np.degrees(ex.yaw),
         "pusher": ex.pusher,
         "force": ex.force,
+        "pad_yaw_deg": np.degrees(ex.pad_yaw),
         "params": ex.params,
         "position": ex.position,
         "final_position": ex.final_position,
@@ -358,6 +360,9 @@ def validate_plans(
                 "plan_position": p.position,
                 "goal_position": p.goal_position,
             }
+        # the pad yaw (for bilevel identify); trials stored by an older version lack it
+        pad_yaw = ({"pad_yaw_deg": _stack([t["pad_yaw_deg"] for t in trs])}
+                   if all("pad_yaw_deg" in t for t in trs) else {})
         files.append(_save_npz(
             path,
             time=trs[0]["time"],
@@ -377,6 +382,7 @@ def validate_plans(
                                       "seed": seed, "trials": trials})),
             **{f"param_{k}": v for k, v in params.items()},
             **positions,
+            **pad_yaw,
         ))
         series.append({"row": row, "time": trs[0]["time"], "yaw_deg": yaw,
                        "plan_time": np.arange(p.horizon + 1) * p.task.time_step,
