@@ -193,15 +193,25 @@ class OptimizerTable(BaseModel):
     model_config = ConfigDict(extra="allow", allow_inf_nan=False)
     name: str = Field("ilqr", description="upper-level optimizer (bilevel list shows them)")
     kappa_schedule: list[Annotated[float, Field(ge=0.0, le=1.0)]] = Field(
-        default_factory=lambda: [1e-3, 1e-5, 1e-7], min_length=1, max_length=20,
+        default_factory=lambda: [1e-3, 1e-5, 1e-5, 1e-7], min_length=1, max_length=20,
         description="continuation: the complementarity kappa of the gradients in each stage")
     friction_smoothing_schedule: list[Annotated[float, Field(ge=0.0, le=1.0)]] = Field(
-        default_factory=lambda: [1e-3, 1e-4, 0.0], max_length=20,
+        default_factory=lambda: [1e-3, 1e-4, 1e-4, 0.0], max_length=20,
         description="corner-speed smoothing eps [m/s] of the forward model per stage (one per "
         "kappa_schedule stage, or empty for none); the last stage should be exact (0)")
+    relaxed_contact_schedule: list[bool] | None = Field(
+        None, max_length=20,
+        description="per stage, whether its forward model uses Anitescu's relaxed pusher cone "
+        "instead of the task's contact law (a smoothing: plans from it are refined under the "
+        "exact law); unset: every stage but the last two; the last stage must be false")
     initial_force: float = Field(
         1.0, ge=-1e3, le=1e3, description="total force along +x at the initial guess [N], "
         "split equally over the points (the paper: 'same magnitude')")
+    goal_retries: int = Field(
+        2, ge=0, le=10, description="a plan whose final state misses the task's goal "
+        "tolerance is planned again, each time with one relaxed-contact stage fewer (the "
+        "leading stage becomes exact), up to this many times; the plan of lowest cost is kept "
+        "and every attempt's solves count")
 
     def options(self) -> dict[str, Any]:
         """The optimizer's own options (the keys not listed above)."""
@@ -415,12 +425,21 @@ def _check_plugin_names(cfg: Config) -> None:
     elif extra:
         raise ConfigError(f"optimizer.{sorted(extra)[0]}", "unknown key for this optimizer")
     smoothing = cfg.optimizer.friction_smoothing_schedule
-    if smoothing and len(smoothing) != len(cfg.optimizer.kappa_schedule):
+    stages = len(cfg.optimizer.kappa_schedule)
+    if smoothing and len(smoothing) != stages:
         raise ConfigError(
             "optimizer.friction_smoothing_schedule",
-            f"needs one value per kappa_schedule stage ({len(cfg.optimizer.kappa_schedule)}),"
-            f" got {len(smoothing)}",
+            f"needs one value per kappa_schedule stage ({stages}), got {len(smoothing)}",
         )
+    relaxed = cfg.optimizer.relaxed_contact_schedule
+    if relaxed is not None:
+        if len(relaxed) != stages:
+            raise ConfigError(
+                "optimizer.relaxed_contact_schedule",
+                f"needs one value per kappa_schedule stage ({stages}), got {len(relaxed)}")
+        if relaxed[-1]:
+            raise ConfigError("optimizer.relaxed_contact_schedule", "the last stage must be "
+                              "false: the plan is refined and replayed under the task's law")
 
     family = cfg.solver.name.partition(":")[0]
     if family not in backends:

@@ -29,7 +29,7 @@ from __future__ import annotations
 
 import inspect
 from collections.abc import Mapping
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from typing import Any
 
 import numpy as np
@@ -426,6 +426,14 @@ class OptimizationDynamics:
     def smoothed(self, friction_smoothing: float) -> OptimizationDynamics:
         """The same dynamics on the task's smoothed forward model (continuation)."""
         return OptimizationDynamics(self.task.smoothed(friction_smoothing), self.options)
+
+    def relaxed(self) -> OptimizationDynamics:
+        """The same dynamics with Anitescu's relaxed pusher cone (one program per step):
+        a smoothing of Coulomb's law for the early stages of a continuation."""
+        if self.options.contact_friction == "anitescu":
+            return self
+        return OptimizationDynamics(self.task, replace(self.options,
+                                                       contact_friction="anitescu"))
 
     # ------------------------------------------------------------------ task passthrough
     @property

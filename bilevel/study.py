@@ -83,7 +83,7 @@ __all__ = [
 
 #: summary columns of every task: the run, then the task's goal and metric columns, then these
 RUN_FIELDS = ("id", "model", "n_points")
-SOLVE_FIELDS = ("iterations", "lower_level_solves", "wall_time_s", "converged")
+SOLVE_FIELDS = ("iterations", "lower_level_solves", "wall_time_s", "converged", "attempts")
 
 
 def summary_fields(task_cls: Any) -> tuple[str, ...]:
@@ -175,19 +175,40 @@ def plan_runs(config: Config | Mapping[str, Any] | None = None) -> list[RunSpec]
     return runs
 
 
-def _schedule(cfg: Config, dynamics: Any) -> list[ContinuationStage]:
+def relaxed_stages(cfg: Config) -> list[bool]:
+    """Per stage, whether its forward model uses Anitescu's relaxed cone
+    (``optimizer.relaxed_contact_schedule``; unset: every stage but the last two)."""
+    n = len(cfg.optimizer.kappa_schedule)
+    given = cfg.optimizer.relaxed_contact_schedule
+    return list(given) if given is not None else [i < n - 2 for i in range(n)]
+
+
+def _one_fewer(relaxed: list[bool]) -> list[bool]:
+    """The schedule with its first relaxed stage made exact."""
+    out = list(relaxed)
+    out[out.index(True)] = False
+    return out
+
+
+def _schedule(cfg: Config, dynamics: Any, relaxed: list[bool] | None = None
+              ) -> list[ContinuationStage]:
     """The continuation stages: ``kappa_schedule`` for the gradients, and per stage a forward
-    model smoothed by ``friction_smoothing_schedule`` (``dynamics.smoothed(eps)``, one model
-    per distinct eps, shared by its stages; eps = 0 is ``dynamics`` itself)."""
+    model smoothed by ``friction_smoothing_schedule`` (``dynamics.smoothed(eps)``) and, where
+    :func:`relaxed_stages` says so, on Anitescu's relaxed cone (``dynamics.relaxed()``); one
+    model per distinct pair, shared by its stages; the exact pair (0, not relaxed) is
+    ``dynamics`` itself."""
     kappas = cfg.optimizer.kappa_schedule
     eps_list = cfg.optimizer.friction_smoothing_schedule or [0.0] * len(kappas)
-    models: dict[float, Any] = {}
+    models: dict[tuple[float, bool], Any] = {}
     stages = []
-    for kappa, eps in zip(kappas, eps_list):
-        if eps > 0 and eps not in models:
-            models[eps] = dynamics.smoothed(eps)
-        stages.append(ContinuationStage(kappa=kappa, dynamics=models.get(eps),
-                                        label=f"friction_smoothing={eps:g}"))
+    relaxed = relaxed_stages(cfg) if relaxed is None else relaxed
+    for kappa, eps, relax in zip(kappas, eps_list, relaxed):
+        key = (eps, relax)
+        if key != (0.0, False) and key not in models:
+            model = dynamics.smoothed(eps) if eps > 0 else dynamics
+            models[key] = model.relaxed() if relax else model
+        label = f"friction_smoothing={eps:g}" + (", relaxed contact" if relax else "")
+        stages.append(ContinuationStage(kappa=kappa, dynamics=models.get(key), label=label))
     return stages
 
 
@@ -202,10 +223,19 @@ def run_one(
     cost = task.make_cost(dynamics, spec.goal, cfg.cost, horizon)
     u_init = task.initial_controls(horizon, cfg.optimizer.initial_force)
     optimizer = get_optimizer(cfg.optimizer.name)
-    result = optimizer(
-        dynamics, cost, dynamics.x0, u_init, schedule=_schedule(cfg, dynamics),
-        options=cfg.optimizer.options(), progress=progress,
-    )
+    relaxed = relaxed_stages(cfg)
+    attempts: list[OptimizerResult] = []
+    while True:
+        result = optimizer(
+            dynamics, cost, dynamics.x0, u_init, schedule=_schedule(cfg, dynamics, relaxed),
+            options=cfg.optimizer.options(), progress=progress,
+        )
+        attempts.append(result)
+        if (task.goal_met(result.states[-1], spec.goal, dynamics.layout) or not any(relaxed)
+                or len(attempts) > cfg.optimizer.goal_retries):
+            break
+        relaxed = _one_fewer(relaxed)
+    result = min(attempts, key=lambda r: r.cost)  # every cost is an exact-model replay
     readouts = replay_readouts(dynamics, result.states, result.controls)
     forces = readouts["contact_forces"]
     metrics = task.metrics(result.states, result.controls, readouts, spec.goal,
@@ -213,10 +243,11 @@ def run_one(
     goal_row = task.goal_row(spec.goal)
     row = {
         "id": spec.id, "model": spec.model, "n_points": spec.n_points, **goal_row, **metrics,
-        "iterations": int(result.iterations),
-        "lower_level_solves": int(result.lower_level_solves),
-        "wall_time_s": float(result.wall_time_s),
+        "iterations": int(sum(r.iterations for r in attempts)),
+        "lower_level_solves": int(sum(r.lower_level_solves for r in attempts)),
+        "wall_time_s": float(sum(r.wall_time_s for r in attempts)),
         "converged": bool(result.converged),
+        "attempts": len(attempts),
     }
     meta = {
         "id": spec.id, "model": spec.model, "n_points": spec.n_points, **goal_row,

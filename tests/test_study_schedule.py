@@ -23,7 +23,34 @@ def test_schedule_builds_one_smoothed_model_per_distinct_eps():
     assert stages[2].dynamics is not stages[0].dynamics
     assert stages[3].dynamics is None  # the exact stage runs on the problem's dynamics
     assert [s.dynamics.task.friction_smoothing for s in stages[:3]] == [1e-3, 1e-3, 1e-4]
-    assert stages[0].label == "friction_smoothing=0.001"
+    assert stages[0].label == "friction_smoothing=0.001, relaxed contact"  # the first two
+    assert stages[2].label == "friction_smoothing=0.0001"
+
+
+def test_default_schedule_relaxes_the_contact_in_its_first_stages_only():
+    """Anitescu's cone smooths the contact in the first two of four stages; the last two
+    use the task's own law (Coulomb), the last on the problem's dynamics itself."""
+    cfg = resolve({"contact_model": {"name": "fdlc"}})
+    dyn = make_dynamics(cfg)
+    stages = _schedule(cfg, dyn)
+    assert [s.kappa for s in stages] == [1e-3, 1e-5, 1e-5, 1e-7]
+    laws = [s.dynamics.options.contact_friction for s in stages[:3]]
+    assert laws == ["anitescu", "anitescu", "coulomb"]
+    assert stages[1].dynamics is not stages[2].dynamics  # same eps, other contact law
+    assert [s.dynamics.task.friction_smoothing for s in stages[:3]] == [1e-3, 1e-4, 1e-4]
+    assert stages[3].dynamics is None
+    # a relaxed model on an exact friction stage is the relaxed dynamics itself
+    given = resolve({"optimizer": {"kappa_schedule": [1e-3, 1e-7],
+                                   "friction_smoothing_schedule": [0.0, 0.0],
+                                   "relaxed_contact_schedule": [True, False]}})
+    first, last = _schedule(given, make_dynamics(given))
+    assert first.dynamics.options.contact_friction == "anitescu" and last.dynamics is None
+    with pytest.raises(ConfigError) as info:
+        resolve({"optimizer": {"relaxed_contact_schedule": [True, True, True, True]}})
+    assert info.value.field == "optimizer.relaxed_contact_schedule"
+    with pytest.raises(ConfigError) as info:
+        resolve({"optimizer": {"relaxed_contact_schedule": [True, False]}})
+    assert "one value per kappa_schedule stage" in str(info.value)
 
 
 def test_force_replay_reuses_the_replayed_solves():

@@ -323,6 +323,11 @@ class Task:
         ``normal_velocity`` (T, N), ...; see :meth:`readouts`)."""
         raise NotImplementedError
 
+    def goal_met(self, final_state: np.ndarray, goal: Any, layout: StateLayout) -> bool:
+        """Whether a plan's final state is within the task's goal tolerance (the study
+        re-plans a plan that is not, see ``optimizer.goal_retries``). Default: always."""
+        return True
+
     def meta(self) -> dict[str, Any]:
         """Task facts stored in every run file (for plots and validation)."""
         return {"task": self.table.model_dump(), "layout": self.layout.to_dict()}

@@ -492,6 +492,12 @@ class BoxRotation(Task):
                            normal_velocity=readouts["normal_velocity"], gap=readouts["gap"],
                            time_step=self.h)
 
+    def goal_met(self, final_state, goal, layout):
+        """Final yaw within ``GOAL_TOLERANCE_DEG`` (0.5 deg) of the goal."""
+        from bilevel.metrics import GOAL_TOLERANCE_DEG
+
+        return abs(math.degrees(float(layout.yaw_of(final_state))) - goal) < GOAL_TOLERANCE_DEG
+
     def meta(self) -> dict[str, Any]:
         return {**super().meta(), "time_step": self.h, "box_side": self.params.box_side,
                 "pusher_radius": self.params.pusher_radius, "mu_pusher": self.table.mu_pusher}

@@ -491,6 +491,14 @@ class PlanarPush(Task):
                 **relaxation_artefact(forces, readouts["normal_velocity"], readouts["gap"],
                                       self.h)}
 
+    def goal_met(self, final_state, goal, layout):
+        """Final position within ``position_tolerance_mm`` and yaw within
+        ``yaw_tolerance_deg`` of the goal pose."""
+        pose = self.goal_pose(goal)
+        position = 1e3 * np.linalg.norm(layout.position_of(final_state) - pose[:2])
+        yaw = abs(math.degrees(float(layout.yaw_of(final_state)) - pose[2]))
+        return bool(position <= self.position_tolerance_mm and yaw <= self.yaw_tolerance_deg)
+
     def meta(self) -> dict[str, Any]:
         return {**super().meta(), "time_step": self.h, "box_side": self.table.box_side,
                 "pusher_radius": self.table.pusher_radius, "mu_pusher": self.table.mu_pusher,

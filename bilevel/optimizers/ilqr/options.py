@@ -123,7 +123,7 @@ class ILQROptions(BaseModel):
         ``cost_tolerance`` of every continuation stage but the last (None: the same as the
         last). An intermediate stage only prepares the next one's warm start.
     stagnation_window : int, default 5
-        Stop (``"stagnation"``, converged) when the cost fell by less than
+        Stop (``"stagnation"``, not counted as converged) when the cost fell by less than
         ``w * cost_tolerance`` (relative) over the last ``w`` iterations, rejected ones
         included, once the stage has accepted a step (0: off). It is the cost test over a
         window instead of one step: on the non-smooth exact stage, rejected iterations

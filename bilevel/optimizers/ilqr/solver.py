@@ -43,7 +43,8 @@ of :class:`StageSolver` (crocoddyl's ``SolverDDP`` layout):
 Stopping (:meth:`~StageSolver.solve`, per stage; ``stop_reason``)
 ----------------------------------------------------------------
 ``tol`` is ``cost_tolerance`` in the last stage and ``intermediate_cost_tolerance`` in the
-others; the first four count as converged.
+others; the first three count as converged (``"stagnation"`` stops a stage that makes no
+progress, which is not a convergence test: the result says ``converged = False``).
 
 - ``"cost_tolerance"``: an accepted step with ``(J - J_new) / |J| < tol``.
 - ``"gradient_tolerance"``: the feedforward norm
@@ -548,7 +549,6 @@ def ilqr(
         lower_level_solves=int(solves.total),
         wall_time_s=time.perf_counter() - t0,
         stop_reason=stop_reason,
-        converged=stop_reason in ("cost_tolerance", "gradient_tolerance", "expected_decrease",
-                                 "stagnation"),
+        converged=stop_reason in ("cost_tolerance", "gradient_tolerance", "expected_decrease"),
         info=info,
     )
