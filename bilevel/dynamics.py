@@ -240,7 +240,7 @@ class OptimizationDynamics:
         shift = np.zeros(0)
         best = np.inf
         for k in range(1, self.options.coulomb_iterations + 1):
-            new = self.task.coulomb_shift(data, step.solution.x[: self.nq], True)
+            new = self.task.coulomb_shift(data, step.solution.x[: self.nq], True, config=False)
             residual = new.shift - shift if k > 1 else new.shift
             size = float(np.max(np.abs(residual), initial=0.0))
             if size <= self.options.coulomb_tolerance:
@@ -254,7 +254,10 @@ class OptimizationDynamics:
                 db[new.rows, np.arange(r)] = 1.0
                 dv_dc = KKTSystem(step.program, sol.x, sol.s, sol.z).jacobian(db=db)[0]
                 jac = new.d_velocity @ dv_dc[: self.nq] - np.eye(r)
-                update = -np.linalg.lstsq(jac, residual, rcond=None)[0]
+                try:
+                    update = -np.linalg.solve(jac, residual)
+                except np.linalg.LinAlgError:
+                    update = -np.linalg.lstsq(jac, residual, rcond=None)[0]
             best = min(best, size)
             shift = np.maximum((shift if k > 1 else 0.0) + update, 0.0)
             b = base.b.copy()

@@ -308,7 +308,8 @@ STICK_SPEED = 1e-12
 class CoulombShift:
     """Per contact row: ``shift`` (r,) added to ``g``, in local coordinates ``cols`` (r, k)
     its derivatives ``d_velocity[r, a] = d shift_r / d v[cols[r, a]]`` and ``d_config[r, b]
-    = d shift_r / d q[cols[r, b]]`` (None when not asked for)."""
+    = d shift_r / d q[cols[r, b]]`` (None when not asked for; ``d_config`` also when the
+    geometry carries no derivatives)."""
 
     shift: np.ndarray
     cols: np.ndarray
@@ -329,6 +330,8 @@ def anitescu_coulomb_shift(geometry: PointGeometry, v: np.ndarray, mu: float,
     # the one-sided derivatives, so that the answer does not depend on the last bit of v
     sign = np.where(np.abs(w_t) > STICK_SPEED, np.sign(w_t), 0.0)[:, None]
     d_velocity = np.repeat(mu * sign * geometry.Jt, 2, axis=0)
+    if geometry.dJt is None:  # the geometry was computed without derivatives
+        return CoulombShift(shift, cols, d_velocity, None)
     d_config = np.repeat(mu * sign * np.einsum("iab,ia->ib", geometry.dJt, local_v), 2, axis=0)
     return CoulombShift(shift, cols, d_velocity, d_config)
 

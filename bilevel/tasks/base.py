@@ -260,21 +260,24 @@ class Task:
         raise NotImplementedError
 
     def coulomb_shift(self, data: StepData, v: np.ndarray, derivatives: bool = False,
-                      velocity: bool = False) -> RowShift:
+                      velocity: bool = False, config: bool = True) -> RowShift:
         """The contact model's Coulomb correction of the contact rows at velocity ``v``
         (see :meth:`contact_models.base.ContactModel.coulomb_shift`), in program rows and
-        with derivatives over ``v`` (r, nq) and ``theta = [q, v_prev?, u]`` (r, p)."""
-        geometry = self.contact_geometry(data.q, derivatives)
+        with derivatives over ``v`` (r, nq) and, with ``config``, ``theta = [q, v_prev?, u]``
+        (r, p; only ``q`` enters, through the geometry)."""
+        geometry = self.contact_geometry(data.q, derivatives and config)
         local = self.contact_model.coulomb_shift(geometry, v, self.table.mu_pusher, derivatives)
         r = local.shift.shape[0]
         rows = self.contact_rows.start + np.arange(r)
         if not derivatives:
             return RowShift(rows, local.shift, None, None)
+        index = (np.arange(r)[:, None], local.cols)  # a row's columns are distinct
         d_velocity = np.zeros((r, self.nq))
-        d_theta = np.zeros((r, (2 * self.nq if velocity else self.nq) + self.nu))
-        index = (np.arange(r)[:, None], local.cols)
-        np.add.at(d_velocity, index, local.d_velocity)
-        np.add.at(d_theta, index, local.d_config)  # only q enters, through the geometry
+        d_velocity[index] = local.d_velocity
+        d_theta = None
+        if config:
+            d_theta = np.zeros((r, (2 * self.nq if velocity else self.nq) + self.nu))
+            d_theta[index] = local.d_config
         return RowShift(rows, local.shift, d_velocity, d_theta)
 
     def signed_distance(self, q: np.ndarray, derivatives: bool = False

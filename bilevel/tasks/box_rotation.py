@@ -420,7 +420,15 @@ class BoxRotation(Task):
         return {**super().readouts(data, x, z), "friction_torque": self.friction_torque(z)}
 
     def contact_geometry(self, q, derivatives=False):
-        return self._geometry(np.asarray(q, dtype=float), derivatives)
+        q = np.asarray(q, dtype=float)
+        if not compiled_enabled():
+            return self._geometry(q, derivatives)
+        phi, Jn, Jt, dphi, dJn, dJt = kernels.square_geometry(
+            0.0, 0.0, q[0], q[1:].reshape(self.n_points, 2), self.params.box_side / 2,
+            self.params.pusher_radius, False, derivatives)
+        if not derivatives:
+            return PointGeometry(phi, self._cols, Jn, Jt, None, None, None)
+        return PointGeometry(phi, self._cols, Jn, Jt, dphi, dJn, dJt)
 
     def signed_distance(self, q, derivatives=False):
         q = np.asarray(q, dtype=float)

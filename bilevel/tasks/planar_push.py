@@ -399,7 +399,15 @@ class PlanarPush(Task):
                 "support_wrench": self.support_wrench(data.q, z)}
 
     def contact_geometry(self, q, derivatives=False):
-        return self._geometry(np.asarray(q, dtype=float), derivatives)
+        q = np.asarray(q, dtype=float)
+        if not compiled_enabled():
+            return self._geometry(q, derivatives)
+        phi, Jn, Jt, dphi, dJn, dJt = kernels.square_geometry(
+            q[0], q[1], q[2], q[3:].reshape(self.n_points, 2), self.table.box_side / 2,
+            self.table.pusher_radius, True, derivatives)
+        if not derivatives:
+            return PointGeometry(phi, self._cols, Jn, Jt, None, None, None)
+        return PointGeometry(phi, self._cols, Jn, Jt, dphi, dJn, dJt)
 
     def signed_distance(self, q, derivatives=False):
         q = np.asarray(q, dtype=float)
