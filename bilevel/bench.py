@@ -1,27 +1,41 @@
-"""``bilevel bench``: lower-level step and Jacobian timings, and iLQR solve times, per backend.
+"""``bilevel bench``: lower-level step and Jacobian timings, and plan times, per backend.
 
-All numbers are medians over repetitions, in one process, on the same box-task step
-programs: the states and controls along a solved 20 degree trajectory of each contact
-model. Reported per contact model:
+All numbers are medians over repetitions, in one process, on the box-task step programs at
+states and controls along a solved 20 degree trajectory of each contact model. Compiled
+kernels are warmed up before anything is timed (their one-time compilation is reported
+separately, ``first_call``). Per contact model (point, FDLC N = 2):
 
-- ``bare_clarabel_us``: assembling the step's program, converting it to Clarabel's CSC
-  input and solving it with a fresh Clarabel solver (no refinement, no derivative);
-- per backend ``step_us`` (``dynamics.step``: assembly, solve, refinement) and
-  ``step_jacobians_us`` (step plus ``A, B`` at ``kappa = 1e-5``, the central-path point
-  included) and ``step_jacobians_exact_us`` (``kappa = 0``);
-- ``reference_step_jacobians_us``: the same step and its derivative along every state and
+- ``bare_clarabel_us``: Clarabel alone: a ``clarabel.DefaultSolver`` built from the step's
+  already-assembled CSC matrices and solved (no assembly of ours, no refinement);
+- ``clarabel_update_solve_us``: ``update`` + ``solve`` on a kept Clarabel solver;
+- ``assembly_bare_clarabel_us``: our assembly of the program, its CSC conversion and a
+  fresh Clarabel solve (what this bench called "bare Clarabel" before);
+- per backend and per pusher contact law (``anitescu``: one program per step; ``coulomb``,
+  the default: the fixed point of 1-4 programs), ``step_us`` (``dynamics.step`` on a state
+  not seen before: assembly, solves, refinement), ``step_jacobians_us`` (step plus ``A, B``
+  at ``kappa = 1e-5``, the central-path point included), ``step_jacobians_exact_us``
+  (``kappa = 0``), and their ratios to ``bare_clarabel_us``;
+- ``reference_step_jacobians_us``: the step and its derivative along every state and
   control direction through diffcp (dense mode, Clarabel inside; what cvxpylayers runs
-  underneath). diffcp's dense mode takes no quadratic term, so the program goes in as its
-  epigraph SOCP and the ``dP`` directions (FDLC springs) are left out: a lower bound on
-  that path's cost.
+  underneath), on the epigraph SOCP without the ``dP`` directions: a lower bound on that
+  path's cost.
 
-and per backend ``ilqr_s`` and ``lower_level_solves`` for the fdlc 20 degree solve.
+Then: ``ilqr``, per backend, the FDLC 20-degree plan's wall time (``ilqr_s``) and
+``lower_level_solves`` with the default (Coulomb) contact and, for Clarabel, with
+Anitescu's cone throughout; ``point_count``, step + ``A, B`` for FDLC with N = 2, 4, 8, 16,
+32 points; ``horizon``, the FDLC 20-degree plan for T = 26, 52, 104 (time, solves,
+iterations, time per iteration and step).
 """
 
 from __future__ import annotations
 
 import argparse
+import json
+import os
 import statistics
+import subprocess
+import sys
+import tempfile
 import time
 from datetime import date
 from typing import Any
@@ -32,7 +46,10 @@ from bilevel import io as bio
 
 DEFAULT_BACKENDS = ("clarabel", "proxsuite", "qpsolvers:osqp", "qpsolvers:daqp",
                     "qpsolvers:proxqp", "cvxpy:CLARABEL")
-SLOW_BACKENDS = ("cvxpy",)  # no iLQR solve: thousands of cvxpy solves take minutes
+SLOW_BACKENDS = ("cvxpy",)  # no plan: thousands of cvxpy solves take minutes
+CONTACT_LAWS = ("coulomb", "anitescu")
+POINT_COUNTS = (2, 4, 8, 16, 32)
+HORIZONS = (26, 52, 104)
 
 
 def _median_us(fn, repeats: int) -> float:
@@ -45,12 +62,15 @@ def _median_us(fn, repeats: int) -> float:
     return 1e6 * statistics.median(samples)
 
 
-def _trajectory(model: str, quick: bool) -> tuple[Any, list[tuple[np.ndarray, np.ndarray]]]:
+def _trajectory(model: str, quick: bool, n_points: int | None = None
+                ) -> tuple[Any, list[tuple[np.ndarray, np.ndarray]]]:
     from bilevel.study import plan_runs, run_one
 
-    cfg = {"study": {"goals_deg": [20.0], "contact_models": [model]}}
+    cfg: dict[str, Any] = {"study": {"goals_deg": [20.0], "contact_models": [model]}}
+    if n_points is not None:
+        cfg["contact_model"] = {"n_points": n_points}
     if quick:
-        cfg["optimizer"] = {"max_iterations": 5}
+        cfg["optimizer"] = {"max_iterations": 5, "goal_retries": 0}
     spec = plan_runs(cfg)[0]
     _, arrays, _ = run_one(spec)
     states, controls = arrays["states"], arrays["controls"]
@@ -58,7 +78,8 @@ def _trajectory(model: str, quick: bool) -> tuple[Any, list[tuple[np.ndarray, np
     return spec, [(states[t], controls[t]) for t in picks]
 
 
-def _bare_clarabel(program) -> None:
+def _clarabel_data(program) -> tuple[Any, ...]:
+    """Clarabel's input for a program, assembled once (upper-triangular CSC P, CSC A)."""
     import clarabel
     import scipy.sparse as sp
 
@@ -68,9 +89,32 @@ def _bare_clarabel(program) -> None:
              else clarabel.ZeroConeT(c.dim) for c in program.cones]
     settings = clarabel.DefaultSettings()
     settings.verbose = False
-    solver = clarabel.DefaultSolver(sp.csc_matrix(np.triu(P)), program.q, sp.csc_matrix(A),
-                                    program.b, cones, settings)
-    solver.solve()
+    settings.presolve_enable = False
+    settings.input_sparse_dropzeros = False
+    return (sp.csc_matrix(np.triu(P)), np.array(program.q), sp.csc_matrix(A),
+            np.array(program.b), cones, settings)
+
+
+def _clarabel_alone(program, repeats: int) -> tuple[float, float]:
+    """``(fresh, update_solve)`` [us]: a solver built from ready CSC data and solved, and
+    ``update`` + ``solve`` of a kept one."""
+    import clarabel
+
+    P, q, A, b, cones, settings = _clarabel_data(program)
+    fresh = _median_us(lambda: clarabel.DefaultSolver(P, q, A, b, cones, settings).solve(),
+                       repeats)
+    kept = clarabel.DefaultSolver(P, q, A, b, cones, settings)
+    update = _median_us(lambda: (kept.update(P=P.data, q=q, A=A.data, b=b), kept.solve()),
+                        repeats)
+    return fresh, update
+
+
+def _assembly_and_clarabel(dynamics, x, u) -> None:
+    dynamics.clear_cache()
+    import clarabel
+
+    clarabel.DefaultSolver(*_clarabel_data(dynamics.task.program(*dynamics._split(x), u)[0])
+                           ).solve()
 
 
 def _reference(dynamics, x, u):
@@ -93,7 +137,7 @@ def _reference(dynamics, x, u):
     layout = program.layout
     cones = {"z": len(layout.zero), "l": len(layout.nonneg),
              "q": [idx.shape[1] for idx in layout.soc.values() for _ in idx] + [n + 2]}
-    # data directions of q, A, b (analytic, from the dynamics), one per state/control entry
+    # data directions of q, A, b (from the dynamics), one per state/control entry
     eps = 1e-7
     directions = []
     for j in range(dynamics.nx + dynamics.nu):
@@ -117,6 +161,30 @@ def _reference(dynamics, x, u):
     return run
 
 
+def _step_timings(dyn, points, repeats: int) -> dict[str, float]:
+    def fresh_step(x, u):
+        dyn.clear_cache()
+        dyn.step(x, u)
+
+    def fresh_jac(x, u, kappa):
+        dyn.clear_cache()
+        dyn.step(x, u)
+        dyn.jacobians(x, u, kappa=kappa)
+
+    def med(fn):
+        return statistics.median(_median_us(lambda x=x, u=u: fn(x, u), repeats)
+                                 for x, u in points)
+
+    before = dyn.solve_count
+    for x, u in points:
+        fresh_step(x, u)
+    programs = (dyn.solve_count - before) / len(points)
+    return {"step_us": med(fresh_step),
+            "step_jacobians_us": med(lambda x, u: fresh_jac(x, u, 1e-5)),
+            "step_jacobians_exact_us": med(lambda x, u: fresh_jac(x, u, 0.0)),
+            "programs_per_step": programs}
+
+
 def _step_table(model: str, backends: list[str], quick: bool) -> dict[str, Any]:
     from bilevel.dynamics import make_dynamics
 
@@ -124,41 +192,29 @@ def _step_table(model: str, backends: list[str], quick: bool) -> dict[str, Any]:
     repeats = 20 if quick else 200
     out: dict[str, Any] = {"states": len(points), "repeats": repeats}
     base = make_dynamics(spec.config)
-
-    def bare(x, u):
-        base.clear_cache()
-        _bare_clarabel(base.program(x, u))
-
-    out["bare_clarabel_us"] = statistics.median(
-        _median_us(lambda x=x, u=u: bare(x, u), repeats) for x, u in points)
+    alone = [_clarabel_alone(base.program(x, u), repeats) for x, u in points]
+    bare = out["bare_clarabel_us"] = statistics.median(a[0] for a in alone)
+    out["clarabel_update_solve_us"] = statistics.median(a[1] for a in alone)
+    out["assembly_bare_clarabel_us"] = statistics.median(
+        _median_us(lambda x=x, u=u: _assembly_and_clarabel(base, x, u), repeats)
+        for x, u in points)
     per_backend: dict[str, Any] = {}
     for name in backends:
-        data = spec.config.to_dict()
-        data["solver"]["name"] = name
-        try:
-            dyn = make_dynamics(data)
-        except Exception as exc:  # not installed or unknown: say so in the output
-            per_backend[name] = {"error": str(exc)}
-            continue
-
-        def fresh_step(x, u, dyn=dyn):
-            dyn.clear_cache()
-            dyn.step(x, u)
-
-        def fresh_jac(x, u, kappa, dyn=dyn):
-            dyn.clear_cache()
-            dyn.step(x, u)
-            dyn.jacobians(x, u, kappa=kappa)
-
-        reps = max(5, repeats // 10) if name.startswith(SLOW_BACKENDS) else repeats
-        per_backend[name] = {
-            "step_us": statistics.median(
-                _median_us(lambda x=x, u=u: fresh_step(x, u), reps) for x, u in points),
-            "step_jacobians_us": statistics.median(
-                _median_us(lambda x=x, u=u: fresh_jac(x, u, 1e-5), reps) for x, u in points),
-            "step_jacobians_exact_us": statistics.median(
-                _median_us(lambda x=x, u=u: fresh_jac(x, u, 0.0), reps) for x, u in points),
-        }
+        per_backend[name] = {}
+        for law in CONTACT_LAWS:
+            data = spec.config.to_dict()
+            data["solver"]["name"] = name
+            data["task"]["contact_friction"] = law
+            try:
+                dyn = make_dynamics(data)
+            except Exception as exc:  # not installed or unknown: say so in the output
+                per_backend[name] = {"error": str(exc)}
+                break
+            reps = max(5, repeats // 10) if name.startswith(SLOW_BACKENDS) else repeats
+            row = _step_timings(dyn, points, reps)
+            row["step_over_bare"] = row["step_us"] / bare
+            row["step_jacobians_over_bare"] = row["step_jacobians_us"] / bare
+            per_backend[name][law] = row
     out["backends"] = per_backend
     try:
         ref_reps = max(5, repeats // 20)
@@ -171,26 +227,101 @@ def _step_table(model: str, backends: list[str], quick: bool) -> dict[str, Any]:
     return out
 
 
-def _ilqr_table(backends: list[str], quick: bool) -> dict[str, Any]:
+def _plan(cfg: dict[str, Any]) -> dict[str, Any]:
     from bilevel.study import plan_runs, run_one
 
+    spec = plan_runs(cfg)[0]
+    t0 = time.perf_counter()
+    row, _, _ = run_one(spec)
+    wall = time.perf_counter() - t0
+    return {"ilqr_s": wall, "lower_level_solves": row["lower_level_solves"],
+            "iterations": row["iterations"], "attempts": row["attempts"],
+            "final_error_deg": row["final_error_deg"], "converged": row["converged"],
+            "horizon": spec.config.task.horizon}
+
+
+#: Anitescu's cone throughout: one program per step, the study as the issue's targets state it
+ANITESCU = {"task": {"contact_friction": "anitescu"},
+            "optimizer": {"kappa_schedule": [1e-3, 1e-5, 1e-7],
+                          "friction_smoothing_schedule": [1e-3, 1e-4, 0.0]}}
+
+
+def _ilqr_table(backends: list[str], quick: bool) -> dict[str, Any]:
     out: dict[str, Any] = {"run": "fdlc2_goal20"}
+    base: dict[str, Any] = {"study": {"goals_deg": [20.0], "contact_models": ["fdlc"]}}
+    if quick:
+        base["optimizer"] = {"max_iterations": 5, "goal_retries": 0}
     for name in backends:
         if name.startswith(SLOW_BACKENDS):
-            out[name] = {"skipped": "reference backend, too slow for an iLQR solve"}
+            out[name] = {"skipped": "reference backend, too slow for a plan"}
             continue
-        cfg: dict[str, Any] = {"study": {"goals_deg": [20.0], "contact_models": ["fdlc"]},
-                               "solver": {"name": name}}
-        if quick:
-            cfg["optimizer"] = {"max_iterations": 5}
         try:
-            spec = plan_runs(cfg)[0]
-            row, _, _ = run_one(spec)
+            out[name] = _plan({**base, "solver": {"name": name}})
+            if name == "clarabel":
+                opt = {**ANITESCU["optimizer"], **base.get("optimizer", {})}
+                out["clarabel (anitescu)"] = _plan({**base, **ANITESCU, "optimizer": opt})
         except Exception as exc:
             out[name] = {"error": str(exc)}
-            continue
-        out[name] = {"ilqr_s": row["wall_time_s"], "lower_level_solves": row["lower_level_solves"],
-                     "final_error_deg": row["final_error_deg"], "iterations": row["iterations"]}
+    return out
+
+
+def _point_count_table(quick: bool) -> dict[str, Any]:
+    from bilevel.dynamics import make_dynamics
+
+    out: dict[str, Any] = {}
+    repeats = 10 if quick else 100
+    for n in POINT_COUNTS[:2] if quick else POINT_COUNTS:
+        cfg = {"contact_model": {"name": "fdlc", "n_points": n}}
+        dyn = make_dynamics(cfg)
+        # states: the paper's initial guess pushed for a few steps (no plan per N)
+        u = np.tile([10.0 / n, 0.3], n)
+        u[0::2] *= np.linspace(0.5, 1.5, n)
+        x, points = dyn.x0, []
+        for t in range(4):
+            points.append((x, u))
+            x = dyn.step(x, u, t)
+        out[str(n)] = {k: v for k, v in _step_timings(dyn, points, repeats).items()}
+    base = out["2"]["step_jacobians_us"]
+    for row in out.values():
+        row["over_n2"] = row["step_jacobians_us"] / base
+    return out
+
+
+def _horizon_table(quick: bool) -> dict[str, Any]:
+    out: dict[str, Any] = {}
+    for T in HORIZONS[:1] if quick else HORIZONS:
+        cfg: dict[str, Any] = {"study": {"goals_deg": [20.0], "contact_models": ["fdlc"]},
+                               "task": {"horizon": T}}
+        if quick:
+            cfg["optimizer"] = {"max_iterations": 5, "goal_retries": 0}
+        row = _plan(cfg)
+        row["s_per_iteration_and_step"] = row["ilqr_s"] / max(1, row["iterations"]) / T
+        out[str(T)] = row
+    return out
+
+
+_FIRST_CALL = """
+import time, json
+t0 = time.perf_counter()
+import numpy as np, bilevel
+dyn = bilevel.make_dynamics({"contact_model": {"name": "fdlc"}})
+u = np.tile([5.0, 0.3], 2)
+dyn.step(dyn.x0, u)
+dyn.jacobians(dyn.x0, u, kappa=1e-5)
+print(json.dumps({"seconds": time.perf_counter() - t0}))
+"""
+
+
+def _first_call() -> dict[str, Any]:
+    """Import, build, one step and its Jacobians in a new process: with an empty numba cache
+    (what a new user pays once) and again with the cache it left (every later process)."""
+    out: dict[str, Any] = {}
+    with tempfile.TemporaryDirectory() as cache:
+        env = {**os.environ, "NUMBA_CACHE_DIR": cache}
+        for label in ("cold_cache_s", "warm_cache_s"):
+            run = subprocess.run([sys.executable, "-c", _FIRST_CALL], env=env,
+                                 capture_output=True, text=True, check=True)
+            out[label] = json.loads(run.stdout.strip().splitlines()[-1])["seconds"]
     return out
 
 
@@ -201,7 +332,7 @@ def run_bench(backends: list[str], quick: bool = False, ilqr: bool = True) -> di
     installed = set(available_solvers())
     chosen = [b for b in backends if b.partition(":")[0] in installed]
     versions, machine = environment()
-    for pkg in ("proxsuite", "qpsolvers", "osqp", "daqp", "cvxpy", "diffcp"):
+    for pkg in ("proxsuite", "qpsolvers", "osqp", "daqp", "cvxpy", "diffcp", "numba"):
         try:
             from importlib import metadata
 
@@ -211,8 +342,11 @@ def run_bench(backends: list[str], quick: bool = False, ilqr: bool = True) -> di
     result: dict[str, Any] = {
         "date": date.today().isoformat(),
         "quick": quick,
+        "first_call": None if quick else _first_call(),
         "step": {model: _step_table(model, chosen, quick) for model in ("point", "fdlc")},
+        "point_count": _point_count_table(quick),
         "ilqr": _ilqr_table(chosen, quick) if ilqr else {},
+        "horizon": _horizon_table(quick) if ilqr else {},
         "versions": versions,
         "machine": machine,
     }
@@ -220,32 +354,49 @@ def run_bench(backends: list[str], quick: bool = False, ilqr: bool = True) -> di
 
 
 def format_table(result: dict[str, Any]) -> str:
-    lines = []
+    first = result["first_call"]
+    lines = [] if first is None else [
+        f"first call (import, build, step, A, B): {first['cold_cache_s']:.1f} s with an empty "
+        f"numba cache, {first['warm_cache_s']:.1f} s after"]
     for model, table in result["step"].items():
         bare = table["bare_clarabel_us"]
         ref = table.get("reference_step_jacobians_us")
-        lines.append(f"{model}: bare Clarabel {bare:.0f} us; reference (diffcp) step+jacobians "
+        lines.append(f"{model}: Clarabel alone {bare:.0f} us, update+solve "
+                     f"{table['clarabel_update_solve_us']:.0f} us, our assembly + fresh "
+                     f"Clarabel {table['assembly_bare_clarabel_us']:.0f} us; diffcp step+A,B "
                      + (f"{ref:.0f} us" if ref else "n/a"))
-        lines.append(f"  {'backend':<18} {'step us':>9} {'step+jac us':>12} {'exact us':>9}"
-                     f" {'x bare':>7} {'ref / ours':>10}")
-        for name, row in table["backends"].items():
-            if "error" in row:
-                lines.append(f"  {name:<18} {row['error']}")
+        lines.append(f"  {'backend':<18} {'law':<9} {'step us':>8} {'x bare':>7} "
+                     f"{'step+A,B us':>12} {'x bare':>7} {'exact us':>9} {'programs':>9}")
+        for name, laws in table["backends"].items():
+            if "error" in laws:
+                lines.append(f"  {name:<18} {laws['error']}")
                 continue
-            ratio = row["step_jacobians_us"] / bare
-            speedup = (ref / row["step_jacobians_us"]) if ref else float("nan")
-            lines.append(f"  {name:<18} {row['step_us']:9.0f} {row['step_jacobians_us']:12.0f}"
-                         f" {row['step_jacobians_exact_us']:9.0f} {ratio:7.1f} {speedup:10.1f}")
+            for law, row in laws.items():
+                lines.append(f"  {name:<18} {law:<9} {row['step_us']:8.0f} "
+                             f"{row['step_over_bare']:7.2f} {row['step_jacobians_us']:12.0f} "
+                             f"{row['step_jacobians_over_bare']:7.2f} "
+                             f"{row['step_jacobians_exact_us']:9.0f} "
+                             f"{row['programs_per_step']:9.2f}")
+    lines.append("FDLC point count: step+A,B us (x N=2)")
+    for n, row in result["point_count"].items():
+        lines.append(f"  N={n:<3} {row['step_jacobians_us']:9.0f} ({row['over_n2']:.1f}x)")
     if result["ilqr"]:
-        lines.append("iLQR fdlc 20 deg:")
+        lines.append("plan fdlc 20 deg:")
         for name, row in result["ilqr"].items():
             if name == "run":
                 continue
             if "ilqr_s" in row:
-                lines.append(f"  {name:<18} {row['ilqr_s']:7.2f} s  {row['lower_level_solves']:6d}"
-                             f" solves  error {row['final_error_deg']:+.4f} deg")
+                lines.append(f"  {name:<22} {row['ilqr_s']:7.2f} s {row['lower_level_solves']:7d}"
+                             f" solves {row['iterations']:4d} it  error "
+                             f"{row['final_error_deg']:+.4f} deg")
             else:
-                lines.append(f"  {name:<18} {row.get('skipped') or row.get('error')}")
+                lines.append(f"  {name:<22} {row.get('skipped') or row.get('error')}")
+    if result["horizon"]:
+        lines.append("horizon (fdlc 20 deg, clarabel):")
+        for T, row in result["horizon"].items():
+            lines.append(f"  T={T:<4} {row['ilqr_s']:7.2f} s {row['lower_level_solves']:7d} "
+                         f"solves {row['iterations']:4d} it  "
+                         f"{1e6 * row['s_per_iteration_and_step']:.0f} us per iteration-step")
     return "\n".join(lines)
 
 

@@ -319,7 +319,7 @@ class OptimizationDynamics:
             raise InvalidInputError("kappa", f"must be finite and >= 0, got {kappa}")
         if self.options.gradient_method == "finite_difference":
             return self._fd_jacobians(x, u, t)
-        dv = self.velocity_derivative(x, u, t, kappa)
+        dv = self._velocity_derivative(x, u, t, kappa)
         nq, h = self.nq, self.h
         dv_dq, dv_du = dv[:, :nq], dv[:, -self.nu :]
         if not self.velocity:
@@ -339,7 +339,10 @@ class OptimizationDynamics:
                             kappa: float | None = None) -> np.ndarray:
         """``dv/dtheta`` (nq, p) of the next velocity, ``theta = [q, v_prev (dynamic), u]``."""
         x, u = self._check(x, u)
-        kappa = self.kappa if kappa is None else float(kappa)
+        return self._velocity_derivative(x, u, t, self.kappa if kappa is None else float(kappa))
+
+    def _velocity_derivative(self, x: np.ndarray, u: np.ndarray, t: int | None,
+                             kappa: float) -> np.ndarray:
         step = self._solve(x, u, t)
         system = self.kkt_system(step, kappa)
         directions = self.task.data_derivatives(step.data, self.velocity)

@@ -186,3 +186,28 @@ def test_bench_core_rejects_bad_sizes(capsys):
 
     assert main(["bench", "--core", "--sizes", "ten"]) == EXIT_INPUT
     assert "--sizes" in capsys.readouterr().err
+
+
+def test_bench_reports_the_step_fields_of_issue_10(tmp_path, capsys):
+    """The main bench's JSON names what it timed: Clarabel alone, update+solve, our step and
+    step + A, B per contact law and their ratios, and the point-count table (values are
+    measurements, not asserted)."""
+    import json
+
+    from bilevel.cli import main
+
+    out = tmp_path / "bench.json"
+    assert main(["bench", "--quick", "--backends", "clarabel", "--no-ilqr",
+                 "--json", str(out)]) == 0
+    data = json.loads(out.read_text())
+    for model in ("point", "fdlc"):
+        table = data["step"][model]
+        assert {"bare_clarabel_us", "clarabel_update_solve_us",
+                "assembly_bare_clarabel_us"} <= set(table)
+        for law in ("coulomb", "anitescu"):
+            row = table["backends"]["clarabel"][law]
+            assert row["step_over_bare"] == row["step_us"] / table["bare_clarabel_us"]
+            assert row["programs_per_step"] >= 1
+        assert table["backends"]["clarabel"]["anitescu"]["programs_per_step"] == 1
+    assert set(data["point_count"]) == {"2", "4"} and data["point_count"]["2"]["over_n2"] == 1
+    assert "step+A,B" in capsys.readouterr().out
