@@ -178,6 +178,7 @@ class OptimizationDynamics:
         self._keyed_backend = "key" in inspect.signature(self._backend.solve_raw).parameters
         self.solve_count = 0
         self._solves: dict[bytes, SolvedStep] = {}
+        self._coulomb_warm: dict[int, np.ndarray] = {}  # last fixed point's shift per step
         self._zero_velocity = np.zeros(self.nq)
 
     # ------------------------------------------------------------------ helpers
@@ -205,10 +206,10 @@ class OptimizationDynamics:
             return hit
         q, v_prev = self._split(x)
         program, data = self.task.program(q, v_prev, u)
-        solution = self._solve_program(program, x, u, t)
-        step = SolvedStep(program, data, solution)
         if self.options.contact_friction == "coulomb":
-            step = self._coulomb_fixed_point(step, x, u, t)
+            step = self._coulomb_fixed_point(program, data, x, u, t)
+        else:
+            step = SolvedStep(program, data, self._solve_program(program, x, u, t))
         if len(self._solves) >= self.options.cache_size:
             self._solves.pop(next(iter(self._solves)))  # oldest first
         self._solves[key] = step
@@ -224,29 +225,44 @@ class OptimizationDynamics:
             raise solve_error(solution, f"at x={x.tolist()}, u={u.tolist()}")
         return solution
 
-    def _coulomb_fixed_point(self, step: SolvedStep, x: np.ndarray, u: np.ndarray,
-                             t: int | None) -> SolvedStep:
+    def _coulomb_fixed_point(self, base: ConeProgram, data: StepData, x: np.ndarray,
+                             u: np.ndarray, t: int | None) -> SolvedStep:
         r"""Programs with the contact rows' ``b`` shifted by ``c`` until ``c = c(v(c))``.
 
         ``v(c)`` is the solution of the program shifted by ``c`` and ``c(v)`` the contact
         model's correction; ``c_0 = 0`` is Anitescu's program. Plain iteration
         ``c <- c(v(c))`` converges linearly (a dozen programs for a sliding point), so the
-        fixed point is found by Newton steps on ``F(c) = c(v(c)) - c``, with
-        ``dF/dc = c_v v_c - I`` from the KKT derivative of the shifted program along the
-        shifted rows; a step that does not lower ``|F|`` falls back to the plain update.
+        fixed point is found by Newton steps on ``F(c) = c(v(c)) - c`` from the first
+        program on, with ``dF/dc = c_v v_c - I`` from the KKT derivative of the shifted
+        program along the shifted rows; after a step that did not lower ``|F|`` the plain
+        update is taken.
         Stops when ``|F(c)|_inf <= coulomb_tolerance``; each program counts as a solve.
+        With the time index ``t`` the iteration starts from the shift the last fixed point
+        of step ``t`` ended at (rollouts revisit nearby states at the same step): one or
+        two programs instead of two or three.
         """
-        base, data = step.program, step.data
-        shift = np.zeros(0)
+        shift: np.ndarray | float = 0.0
+        warm = self._coulomb_warm.get(t) if t is not None else None
+        program = base
+        if warm is not None and warm.shape == (self.task.contact_rows.stop
+                                               - self.task.contact_rows.start,):
+            shift = warm
+            b = base.b.copy()
+            b[self.task.contact_rows] += shift
+            program = ConeProgram(base.P, base.q, base.A, b, base.cones,
+                                  structure=base.structure, validate=False)
+        step = SolvedStep(program, data, self._solve_program(program, x, u, t))
         best = np.inf
         for k in range(1, self.options.coulomb_iterations + 1):
             new = self.task.coulomb_shift(data, step.solution.x[: self.nq], True, config=False)
-            residual = new.shift - shift if k > 1 else new.shift
+            residual = new.shift - shift
             size = float(np.max(np.abs(residual), initial=0.0))
             if size <= self.options.coulomb_tolerance:
+                if t is not None:
+                    self._coulomb_warm[t] = np.broadcast_to(shift, new.shift.shape).copy()
                 return SolvedStep(step.program, data, step.solution, True, k - 1)
-            if k == 1 or size >= best:
-                update = residual  # plain fixed-point update
+            if size >= best:
+                update = residual  # Newton did not help: the plain fixed-point update
             else:
                 sol = step.solution
                 r = new.rows.size
@@ -259,7 +275,7 @@ class OptimizationDynamics:
                 except np.linalg.LinAlgError:
                     update = -np.linalg.lstsq(jac, residual, rcond=None)[0]
             best = min(best, size)
-            shift = np.maximum((shift if k > 1 else 0.0) + update, 0.0)
+            shift = np.maximum(shift + update, 0.0)
             b = base.b.copy()
             b[new.rows] += shift
             program = ConeProgram(base.P, base.q, base.A, b, base.cones,
@@ -407,8 +423,9 @@ class OptimizationDynamics:
         return self.task.readouts(step.data, step.solution.x, step.solution.z)
 
     def clear_cache(self) -> None:
-        """Forget cached solves (benchmarks time fresh solves)."""
+        """Forget cached solves and warm starts (benchmarks time fresh solves)."""
         self._solves.clear()
+        self._coulomb_warm.clear()
         cache = getattr(self.task, "_geometry_cache", None)
         if cache is not None:
             cache.clear()
