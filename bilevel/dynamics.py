@@ -362,10 +362,11 @@ class OptimizationDynamics:
         step = self._solve(x, u, t)
         system = self.kkt_system(step, kappa)
         directions = self.task.data_derivatives(step.data, self.velocity)
-        if not step.coulomb:
-            return system.jacobian(directions)[0][: self.nq]
-        chain = self.fixed_point_chain(step, system)
-        return chain.forward(system, directions, chain.shift.d_theta)
+        if step.coulomb:
+            chain = self.fixed_point_chain(step, system)
+            if chain is not None:
+                return chain.forward(system, directions, chain.shift.d_theta)
+        return system.jacobian(directions)[0][: self.nq]
 
     def solved_step(self, x: Any, u: Any, t: int | None = None) -> SolvedStep:
         """The step's :class:`SolvedStep`: the program the step solved (the Coulomb fixed
@@ -382,10 +383,14 @@ class OptimizationDynamics:
             y, s, z, _ = central_point(step.program, y, s, z, kappa)
         return KKTSystem(step.program, y, s, z)
 
-    def fixed_point_chain(self, step: SolvedStep, system: KKTSystem) -> FixedPointChain:
-        """The Coulomb fixed point's chain rule at a solved step (see :class:`FixedPointChain`)."""
+    def fixed_point_chain(self, step: SolvedStep, system: KKTSystem) -> FixedPointChain | None:
+        """The Coulomb fixed point's chain rule at a solved step (see :class:`FixedPointChain`);
+        None when every point sticks or is apart (the shift is 0 with zero derivatives, so
+        the program's own derivative is the fixed point's)."""
         shift = self.task.coulomb_shift(step.data, step.solution.x[: self.nq], True,
                                         self.velocity)
+        if not (shift.d_velocity.any() or shift.d_theta.any()):
+            return None
         r, m = shift.rows.size, step.program.m
         db = np.zeros((m, r))
         db[shift.rows, np.arange(r)] = 1.0

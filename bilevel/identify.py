@@ -586,10 +586,18 @@ class _CoulombChain:
     for both, a smooth approximation).
     """
 
-    def __init__(self, dyn: OptimizationDynamics, step: Any, system: Any, kappa: float):
+    @classmethod
+    def at(cls, dyn: OptimizationDynamics, step: Any, system: Any, kappa: float
+           ) -> _CoulombChain | None:
+        """The chain at a solved step, or None when the shift has no derivative there."""
+        exact_system = system if kappa == 0 else dyn.kkt_system(step, 0.0)
+        exact = dyn.fixed_point_chain(step, exact_system)
+        return None if exact is None else cls(step, system, exact_system, exact)
+
+    def __init__(self, step: Any, system: Any, exact_system: Any, exact: Any):
         self.system = system
-        self.exact_system = system if kappa == 0 else dyn.kkt_system(step, 0.0)
-        self.exact = dyn.fixed_point_chain(step, self.exact_system)
+        self.exact_system = exact_system
+        self.exact = exact
         self.rows = self.exact.shift.rows
         self.nq = self.exact.lhs.shape[0]
         if self.exact_system is system:
@@ -796,7 +804,7 @@ class PredictionProblem:
                     data = step.data
                     pdirs = task.parameter_derivatives(data, self.names)
                     # through Coulomb's fixed point (see _CoulombChain)
-                    chain = (_CoulombChain(dyn, step, system, self.kappa) if step.coulomb
+                    chain = (_CoulombChain.at(dyn, step, system, self.kappa) if step.coulomb
                              else None)
                     c_param = (self._shift_parameter_derivative(task, step, chain.exact)
                                if chain is not None else None)
