@@ -17,11 +17,15 @@ Main entry points
     a plan's (:mod:`bilevel.validate.scenes`).
 :class:`Controller`
     What the execution loop asks for every physics step (:mod:`bilevel.validate.controllers`).
+:class:`MPCController`, :class:`MPCSettings`
+    Closed-loop execution: receding-horizon replans of the planner's problem from the
+    measured state every planner step (:mod:`bilevel.validate.feedback`;
+    ``validate(..., controller="mpc")``).
 :func:`load_plan`, :func:`load_results`, :func:`constant_push_plan`
     Plan files: validated loading, and synthetic plans for tests.
 """
 
-from bilevel.validate.controllers import ControlInput, Controller, OpenLoop
+from bilevel.validate.controllers import ControlInput, Controller, ExecutionContext, OpenLoop
 from bilevel.validate.execute import (
     CONTROLLERS,
     AdmittanceGains,
@@ -33,6 +37,7 @@ from bilevel.validate.execute import (
     planned_line_angle,
     planned_moment,
 )
+from bilevel.validate.feedback import MPCController, MPCSettings, measured_state, planner_model
 from bilevel.validate.model import (
     PAD_KINDS,
     PAD_YAW,
@@ -71,6 +76,7 @@ from bilevel.validate.plans import (
 from bilevel.validate.scenes import SCENES, BoxState, Scene, scene_for
 from bilevel.validate.study import (
     CONTROLLER_CHOICES,
+    MPC_CONTROLLERS,
     PAD_CHOICES,
     POINT_COUNTS,
     SUCCESS_DEG,
@@ -86,6 +92,7 @@ from bilevel.validate.study import (
 __all__ = [
     "CONTROLLERS",
     "CONTROLLER_CHOICES",
+    "MPC_CONTROLLERS",
     "PAD_CHOICES",
     "PAD_KINDS",
     "PAD_YAW",
@@ -102,6 +109,9 @@ __all__ = [
     "Controller",
     "ContactModelParams",
     "Execution",
+    "ExecutionContext",
+    "MPCController",
+    "MPCSettings",
     "OpenLoop",
     "PadSpec",
     "PerturbationSample",
@@ -128,10 +138,12 @@ __all__ = [
     "load_plan",
     "load_results",
     "make_scene",
+    "measured_state",
     "parse_perturbations",
     "plan_from_arrays",
     "planned_line_angle",
     "planned_moment",
+    "planner_model",
     "point_count_study",
     "run_trial",
     "save_plan",

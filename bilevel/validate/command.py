@@ -37,8 +37,13 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                         help="planner results directory (summary.json, runs/*.npz)")
     parser.add_argument("--trials", type=int, default=100,
                         help="Monte Carlo trials per plan, controller and pad (default 100)")
-    parser.add_argument("--controller", choices=CONTROLLER_CHOICES, default="admittance",
-                        help="open-loop controller (default admittance)")
+    parser.add_argument("--controller", choices=CONTROLLER_CHOICES, action="append",
+                        default=None,
+                        help="admittance (open-loop force replay, default), position (open-loop "
+                        "path playback), both (the two), mpc (closed-loop model-predictive "
+                        "control through the admittance interface) or mpc-position (through "
+                        "position commands); repeatable, e.g. --controller admittance "
+                        "--controller mpc compares open loop and MPC on identical trials")
     parser.add_argument("--pad", choices=PAD_CHOICES, default="flat",
                         help="executed pad: flat = the same compliant pad of width d for every "
                         "plan (default; the paper's robot), point, matched (point pad for "
@@ -88,6 +93,33 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                      "m/h with --box-damping I/h reproduces the quasi-dynamic planner's box)")
     sim.add_argument("--settle", type=float, default=None, metavar="S",
                      help="time simulated after the plan before reading the yaw (0.25 s)")
+    mpc = parser.add_argument_group("closed loop (--controller mpc, mpc-position)")
+    mpc.add_argument("--mpc-iterations", type=int, default=None, metavar="K",
+                     help="iLQR iterations per replan (default 2)")
+    mpc.add_argument("--mpc-horizon", type=int, default=None, metavar="N",
+                     help="receding window of N planner steps; 0 = shrinking to the plan's "
+                     "end (default 0)")
+    mpc.add_argument("--mpc-kappa", type=float, default=None, metavar="KAPPA",
+                     help="complementarity of the replans' Jacobians (default 1e-5)")
+    mpc.add_argument("--mpc-line-search-steps", type=int, default=None, metavar="L",
+                     help="step lengths tried per replan iteration (default 4)")
+    mpc.add_argument("--mpc-time-limit", type=float, default=None, metavar="S",
+                     help="wall-time budget of a replan in seconds, enforced by predicting "
+                     "the iterations that fit (default none; results then depend on the "
+                     "machine's speed)")
+    mpc.add_argument("--mpc-estimate-friction", action="store_true",
+                     help="estimate the support friction online from the box's motion and "
+                     "replan on the model with the estimate")
+    mpc.add_argument("--mpc-track", type=float, default=None, metavar="W",
+                     help="weight [1/m^2] of tracking the open-loop plan's pusher points in "
+                     "the replans' cost (default 0)")
+    mpc.add_argument("--mpc-set", action="append", default=None, metavar="KEY=VALUE",
+                     help="override a key of the plan's configuration for the controller's "
+                     "model and cost (TOML value, as bilevel run --set), repeatable, e.g. "
+                     "cost.yaw_reference=true")
+    mpc.add_argument("--mpc-cold-start", action="store_true",
+                     help="start every replan from the open-loop plan instead of the previous "
+                     "solution shifted by one step")
     ex = parser.add_argument_group("execution")
     ex.add_argument("--executor", choices=EXECUTORS, default="local",
                     help="local processes (default) or Dask distributed")
@@ -132,19 +164,50 @@ def _sim_config(args: argparse.Namespace) -> SimConfig:
     return SimConfig(**changes)
 
 
+def _mpc_settings(args: argparse.Namespace) -> Any:
+    from bilevel.validate.feedback import MPCSettings
+
+    changes: dict[str, Any] = {}
+    for opt, name in (("mpc_iterations", "iterations"), ("mpc_kappa", "kappa"),
+                      ("mpc_line_search_steps", "line_search_steps"),
+                      ("mpc_time_limit", "time_limit"), ("mpc_track", "track_pusher")):
+        v = getattr(args, opt, None)
+        if v is not None:
+            changes[name] = v
+    horizon = getattr(args, "mpc_horizon", None)
+    if horizon is not None:
+        if horizon < 0:
+            raise InvalidInputError("mpc.horizon", f"must be 0 (shrinking) or an integer >= 1, "
+                                    f"got {horizon}")
+        changes["horizon"] = horizon or None
+    if getattr(args, "mpc_estimate_friction", False):
+        changes["estimate_friction"] = True
+    if getattr(args, "mpc_cold_start", False):
+        changes["warm_start"] = False
+    if getattr(args, "mpc_set", None):
+        changes["model_set"] = tuple(args.mpc_set)
+    return MPCSettings(**changes)
+
+
 def _table(rows: list[dict[str, Any]]) -> str:
     planar = any("mean_position_error_mm" in r for r in rows)
-    head = f"{'run':<22} {'controller':<10} {'pad':<5} {'goal':>5} {'mean|e|':>8} " \
+    closed = any("replan_median_ms" in r for r in rows)
+    head = f"{'run':<22} {'controller':<12} {'pad':<5} {'goal':>5} {'mean|e|':>8} " \
            f"{'std e':>7} {'success':>7}"
     if planar:
         head += f" {'mean|d| mm':>10}"
+    if closed:
+        head += f" {'replan ms':>9} {'p95':>6} {'max':>6}"
     lines = [head, "-" * len(head)]
     for r in rows:
-        line = (f"{r['run_id']:<22} {r['controller']:<10} {r['pad']:<5} "
+        line = (f"{r['run_id']:<22} {r['controller']:<12} {r['pad']:<5} "
                 f"{r['goal_deg']:>5.1f} {r['mean_abs_error_deg']:>8.2f} "
                 f"{r['std_error_deg']:>7.2f} {r['success_rate']:>7.2f}")
         if planar:
             line += f" {r.get('mean_position_error_mm', float('nan')):>10.2f}"
+        if closed and "replan_median_ms" in r:
+            line += (f" {r['replan_median_ms']:>9.0f} {r['replan_p95_ms']:>6.0f} "
+                     f"{r['replan_max_ms']:>6.0f}")
         lines.append(line)
     return "\n".join(lines)
 
@@ -168,7 +231,8 @@ def run(args: argparse.Namespace) -> int:
         address = getattr(args, "address", None)
         common = dict(
             trials=getattr(args, "trials", 100),
-            controller=getattr(args, "controller", "admittance"),
+            controller=getattr(args, "controller", None) or "admittance",
+            mpc=_mpc_settings(args),
             perturb=perturb, sim=sim, seed=getattr(args, "seed", 0),
             resume=not getattr(args, "no_resume", False),
             figure=not getattr(args, "no_figure", False),

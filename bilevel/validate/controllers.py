@@ -18,14 +18,17 @@ same ``command`` and ``settle_command`` and is passed to ``execute_plan(controll
 
 from __future__ import annotations
 
-from dataclasses import dataclass
-from typing import Protocol, runtime_checkable
+from dataclasses import dataclass, field
+from typing import TYPE_CHECKING, Any, Protocol, runtime_checkable
 
 import numpy as np
 
 from bilevel.validate.scenes import BoxState
 
-__all__ = ["ControlInput", "Controller", "OpenLoop"]
+if TYPE_CHECKING:
+    from bilevel.validate.plans import Plan
+
+__all__ = ["ControlInput", "Controller", "ExecutionContext", "OpenLoop"]
 
 
 @dataclass(frozen=True)
@@ -43,11 +46,42 @@ class ControlInput:
     box: BoxState
     pusher: np.ndarray  # (2,) pusher body position [m]
     pad_yaw: float  # 0 without a pad-yaw joint
+    pusher_velocity: np.ndarray = field(default_factory=lambda: np.zeros(2))  # (2,) [m/s]
+    pad_yaw_rate: float = 0.0  # [rad/s], 0 without a pad-yaw joint
+
+
+@dataclass(frozen=True)
+class ExecutionContext:
+    """What a controller is told before the first physics step.
+
+    Attributes
+    ----------
+    plan : Plan
+        The plan being executed.
+    scene : SceneModel
+        The built (perturbed) scene: gains, pad, calibration.
+    actuation : {"admittance", "position"}
+        What the commands are: forces (and the pad-yaw moment) or positions (and pad yaw).
+    n_sub : int
+        Physics steps per planner step.
+    shift : (T+1, 2) array
+        Touch-off shift of the planned pusher path (the pusher starts on the real face).
+    """
+
+    plan: Plan
+    scene: Any
+    actuation: str
+    n_sub: int
+    shift: np.ndarray
 
 
 @runtime_checkable
 class Controller(Protocol):
-    """A pusher controller of the execution loop (module docstring)."""
+    """A pusher controller of the execution loop (module docstring).
+
+    It may also have ``start(context: ExecutionContext) -> None``, called once before the
+    first physics step.
+    """
 
     def command(self, state: ControlInput) -> np.ndarray:
         """Actuator commands (n_act,) for the next physics step."""

@@ -1,6 +1,8 @@
-r"""Open-loop execution of a plan in MuJoCo: admittance force tracking or position playback.
+r"""Execution of a plan in MuJoCo: admittance force tracking or position playback.
 
-Both controllers run open loop: nothing they command depends on the box's yaw.
+Both interfaces run open loop by default (nothing they command depends on the box's yaw);
+a closed-loop policy (:class:`bilevel.validate.feedback.MPCController`) replaces the
+replayed plan by its own commands through the same interface.
 
 **Admittance** (the paper's experiment). The pusher obeys the admittance law
 
@@ -45,7 +47,7 @@ from typing import Any
 import numpy as np
 
 from bilevel.errors import InvalidInputError
-from bilevel.validate.controllers import ControlInput, Controller, OpenLoop
+from bilevel.validate.controllers import ControlInput, Controller, ExecutionContext, OpenLoop
 from bilevel.validate.model import (
     PAD_KINDS,
     BoxSpec,
@@ -106,6 +108,9 @@ class Execution:
         Box centre (m); the origin for the box-rotation hinge.
     final_position, horizon_position : ndarray (2,)
         Box centre after the settle period and at ``t = T h`` (m).
+    controller : dict or None
+        The policy's ``summary()`` when it has one (the MPC's replan timing and per-step
+        arrays, :meth:`bilevel.validate.feedback.MPCController.summary`).
     """
 
     time: np.ndarray
@@ -118,6 +123,7 @@ class Execution:
     position: np.ndarray = field(default_factory=lambda: np.zeros((0, 2)))
     final_position: np.ndarray = field(default_factory=lambda: np.zeros(2))
     horizon_position: np.ndarray = field(default_factory=lambda: np.zeros(2))
+    controller: dict[str, Any] | None = None
 
 
 @dataclass(frozen=True)
@@ -341,7 +347,9 @@ def execute_plan(
         Perturbation of this trial (default: nominal).
     policy : Controller, optional
         Computes the commands instead of the open-loop replay of the plan (forces for
-        ``admittance``, positions for ``position``).
+        ``admittance``, positions for ``position``); its ``start(ExecutionContext)``, if it
+        has one, is called before the first step, and its ``summary()`` is returned as
+        ``Execution.controller``.
 
     Returns
     -------
@@ -369,6 +377,10 @@ def execute_plan(
         hold = np.zeros(cmds.shape[1]) if controller == "admittance" else cmds[-1]
         policy = OpenLoop(cmds, hold)
         d.ctrl[:] = cmds[0]
+    start = getattr(policy, "start", None)
+    if callable(start):
+        start(ExecutionContext(plan=plan, scene=scene, actuation=controller, n_sub=n_sub,
+                               shift=shift))
     mujoco.mj_forward(m, d)
 
     noise = s.force_noise if s.force_noise is not None else np.zeros((T, 2))
@@ -410,6 +422,8 @@ def execute_plan(
             state = ControlInput(time=float(d.time), step=t, substep=j, index=t * n_sub + j,
                                  box=task_scene.read(scene, d), pusher=np.array(d.qpos[p]),
                                  pad_yaw=float(d.qpos[pad_yaw]) if pad_yaw is not None
+                                 else 0.0, pusher_velocity=np.array(d.qvel[p]),
+                                 pad_yaw_rate=float(d.qvel[pad_yaw]) if pad_yaw is not None
                                  else 0.0)  # read the state
             d.ctrl[:] = policy.command(state)  # compute and apply the pusher command
             advance()  # advance the physics
@@ -453,10 +467,12 @@ def execute_plan(
         "max_noise": float(np.max(np.abs(noise))) if noise.size else 0.0,
     }
     r = counter["row"]
+    summary = getattr(policy, "summary", None)
     return Execution(time=rec_t[:r], yaw=rec_yaw[:r], pusher=rec_p[:r], force=rec_f[:r],
                      final_yaw=final.yaw, horizon_yaw=horizon_yaw, params=params,
                      position=rec_pos[:r], final_position=final.position,
-                     horizon_position=horizon_position)
+                     horizon_position=horizon_position,
+                     controller=summary() if callable(summary) else None)
 
 
 def yaw_error_deg(execution: Execution, goal_deg: float) -> float:

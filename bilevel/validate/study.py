@@ -2,7 +2,12 @@
 
 For each combination the nominal execution and ``trials`` perturbed executions run as
 executor tasks (keys ``"<run id>/<controller>/<pad>/<trial>"``, seeded from the root seed
-and the key, results stored under ``OUT/tasks`` for resume). With final yaw
+and the key, results stored under ``OUT/tasks`` for resume). The closed-loop controllers
+(``"mpc"``: model-predictive control through the admittance interface, ``"mpc-position"``:
+through position commands, :mod:`bilevel.validate.feedback`) draw trial k's perturbation
+from the key of the open-loop controller with the same interface
+(``"<run id>/admittance/<pad>/<k>"``), so that open loop and MPC are compared on identical
+trials. With final yaw
 :math:`\\theta_k` of trial k and goal :math:`\\theta_g` (degrees), the error is
 :math:`e_k = \\theta_k - \\theta_g` and the study reports
 
@@ -16,6 +21,15 @@ Plans whose box translates (planar pushing) also get the final position error
 :math:`d_k = |p_k - p_g|` (mm): ``mean_position_error_mm``, ``std_position_error_mm``,
 ``nominal_position_error_mm``, ``planned_position_error_mm``, and a trial succeeds when
 :math:`|e_k| < 2^\\circ` and :math:`d_k <` :data:`SUCCESS_MM` (5 mm).
+
+Every row has ``mean_effort``, the mean over trials of the applied planner controls'
+:math:`\\sum_t u_t^\\top u_t` [N^2] (open loop: the plan's). MPC rows also have the replan
+timing over every replan of every trial (:data:`MPC_FIELDS`): ``replan_median_ms``,
+``replan_p95_ms``, ``replan_max_ms`` (wall time of one replan), the same statistics of the
+real-time factor ``real_time_factor_*`` (replan time over the planner step h; below 1 the
+controller could run in real time), ``replan_iterations_mean``, ``replan_solves_median``
+(lower-level solves), ``replans`` and ``replan_failures`` (replans whose optimizer raised;
+the warm start's control was applied).
 
 Outputs (all written atomically) in ``OUT``: ``validation.json`` and ``validation.csv``
 (one row per plan, controller and pad), ``trials/<run id>__<controller>__<pad>.npz`` (yaw
@@ -44,16 +58,20 @@ from bilevel.executors import (
     Task,
     atomic_write_text,
     require,
+    task_seed,
 )
 from bilevel.executors import run_tasks as _run_tasks
 from bilevel.io import write_npz
 from bilevel.validate.execute import CONTROLLERS, execute_plan
+from bilevel.validate.feedback import MPCController, MPCSettings
 from bilevel.validate.model import SimConfig, import_mujoco
 from bilevel.validate.perturb import Perturbations, PerturbationSample
 from bilevel.validate.plans import Plan, PlanError, load_results
 
 __all__ = [
     "CONTROLLER_CHOICES",
+    "MPC_CONTROLLERS",
+    "MPC_FIELDS",
     "PAD_CHOICES",
     "POINT_COUNTS",
     "POSITION_FIELDS",
@@ -68,8 +86,10 @@ __all__ = [
     "validate_plans",
 ]
 
-#: ``--controller`` values ("both" = admittance and position).
-CONTROLLER_CHOICES = (*CONTROLLERS, "both")
+#: closed-loop controllers -> the interface (actuation) they command through
+MPC_CONTROLLERS = {"mpc": "admittance", "mpc-position": "position"}
+#: ``--controller`` values ("both" = admittance and position, open loop).
+CONTROLLER_CHOICES = (*CONTROLLERS, "both", *MPC_CONTROLLERS)
 #: ``--pad`` values: "matched" executes point plans on the point pad and FDLC plans on the
 #: flat pad; "all" executes every plan on both.
 PAD_CHOICES = ("matched", "point", "flat", "all")
@@ -86,6 +106,12 @@ ROW_FIELDS = (
     "mean_final_deg", "std_final_deg", "nominal_final_deg", "nominal_error_deg",
     "planned_final_deg",
 )
+#: extra columns of closed-loop rows (and the effort of every row when MPC rows exist)
+MPC_FIELDS = (
+    "mean_effort", "replan_median_ms", "replan_p95_ms", "replan_max_ms",
+    "real_time_factor_median", "real_time_factor_p95", "real_time_factor_max",
+    "replan_iterations_mean", "replan_solves_median", "replans", "replan_failures",
+)
 #: extra columns of plans whose box translates (planar pushing)
 POSITION_FIELDS = (
     "goal_x_mm", "goal_y_mm", "mean_position_error_mm", "std_position_error_mm",
@@ -95,7 +121,12 @@ POSITION_FIELDS = (
 
 @dataclass(frozen=True)
 class TrialSpec:
-    """Payload of one trial task: what to execute and how; ``nominal`` ignores ``perturb``."""
+    """Payload of one trial task: what to execute and how; ``nominal`` ignores ``perturb``.
+
+    ``mpc`` holds the closed-loop settings of an MPC controller. ``sample_key`` (with
+    ``root_seed``), when given, seeds the perturbation instead of the task's own seed: the
+    key of the open-loop trial that this one is compared with.
+    """
 
     plan: Plan
     controller: str
@@ -103,21 +134,40 @@ class TrialSpec:
     sim: SimConfig
     perturb: Perturbations
     nominal: bool = False
+    mpc: MPCSettings | None = None
+    sample_key: str | None = None
+    root_seed: int = 0
+
+
+def actuation_of(controller: str) -> str:
+    """The interface a controller commands through: ``admittance`` or ``position``."""
+    return MPC_CONTROLLERS.get(controller, controller)
 
 
 def run_trial(spec: TrialSpec, seed: np.random.SeedSequence) -> dict[str, Any]:
-    """Task function: draw the trial's perturbation from ``seed`` and execute the plan.
+    """Task function: draw the trial's perturbation from ``seed`` (or from ``sample_key``)
+    and execute the plan, open loop or with the MPC controller.
 
     Returns a dict with ``final_yaw_deg``, ``horizon_yaw_deg``, ``time``, ``yaw_deg``,
-    ``pusher``, ``force`` and the executed ``params``.
+    ``pusher``, ``force``, the executed ``params``, ``effort`` and, for MPC, ``mpc`` (the
+    controller's summary, :meth:`~bilevel.validate.feedback.MPCController.summary`).
     """
+    if spec.sample_key is not None:
+        seed = task_seed(spec.root_seed, spec.sample_key)
     rng = np.random.default_rng(seed)
     if spec.nominal:
         sample = PerturbationSample.nominal()
     else:
         sample = spec.perturb.sample(rng, spec.plan.horizon)
-    ex = execute_plan(spec.plan, spec.controller, spec.pad, spec.sim, sample)
+    policy = None
+    if spec.controller in MPC_CONTROLLERS:
+        policy = MPCController(spec.mpc or MPCSettings())
+    ex = execute_plan(spec.plan, actuation_of(spec.controller), spec.pad, spec.sim, sample,
+                      policy=policy)
+    controls = spec.plan.controls if ex.controller is None else ex.controller["controls"]
     return {
+        "effort": float(np.sum(controls * controls)),
+        "mpc": ex.controller,
         "final_yaw_deg": math.degrees(ex.final_yaw),
         "horizon_yaw_deg": math.degrees(ex.horizon_yaw),
         "time": ex.time.astype(np.float64),
@@ -161,8 +211,19 @@ def _pads_for(plan: Plan, pad: str) -> list[str]:
     return [pad]
 
 
-def _controllers(controller: str) -> list[str]:
-    return list(CONTROLLERS) if controller == "both" else [controller]
+def _controllers(controller: str | Sequence[str]) -> list[str]:
+    """The controllers to run, in order, with "both" expanded and duplicates dropped."""
+    names = [controller] if isinstance(controller, str) else list(controller)
+    if not names:
+        raise InvalidInputError("controller", f"no controller given; allowed: "
+                                f"{', '.join(CONTROLLER_CHOICES)}")
+    out: list[str] = []
+    for name in names:
+        _choice("controller", name, CONTROLLER_CHOICES)
+        for c in (CONTROLLERS if name == "both" else (name,)):
+            if c not in out:
+                out.append(c)
+    return out
 
 
 def _combo_key(plan: Plan, controller: str, pad: str) -> str:
@@ -212,6 +273,29 @@ def _position_errors_mm(plan: Plan, trials: list[dict[str, Any]]) -> np.ndarray:
     return 1e3 * np.linalg.norm(finals - plan.goal_position, axis=1)
 
 
+def _replan_fields(trials: list[dict[str, Any]], planner_step: float) -> dict[str, Any]:
+    """The :data:`MPC_FIELDS` timing columns over every replan of ``trials``."""
+    wall = np.concatenate([t["mpc"]["wall_time_s"] for t in trials])
+    iters = np.concatenate([t["mpc"]["iterations"] for t in trials])
+    solves = np.concatenate([t["mpc"]["lower_level_solves"] for t in trials])
+    failed = np.concatenate([t["mpc"]["failed"] for t in trials])
+    if wall.size == 0:
+        return {}
+    rtf = wall / planner_step
+    return {
+        "replan_median_ms": float(1e3 * np.median(wall)),
+        "replan_p95_ms": float(1e3 * np.percentile(wall, 95)),
+        "replan_max_ms": float(1e3 * np.max(wall)),
+        "real_time_factor_median": float(np.median(rtf)),
+        "real_time_factor_p95": float(np.percentile(rtf, 95)),
+        "real_time_factor_max": float(np.max(rtf)),
+        "replan_iterations_mean": float(np.mean(iters)),
+        "replan_solves_median": float(np.median(solves)),
+        "replans": int(wall.size),
+        "replan_failures": int(np.sum(failed)),
+    }
+
+
 def _summarise(plan: Plan, controller: str, pad: str, nominal: dict[str, Any],
                trials: list[dict[str, Any]]) -> dict[str, Any]:
     finals = np.array([t["final_yaw_deg"] for t in trials], dtype=float)
@@ -247,7 +331,10 @@ def _summarise(plan: Plan, controller: str, pad: str, nominal: dict[str, Any],
         "nominal_final_deg": float(nominal["final_yaw_deg"]),
         "nominal_error_deg": float(nominal["final_yaw_deg"] - plan.goal_deg),
         "planned_final_deg": float(np.degrees(plan.yaw[-1])),
+        "mean_effort": float(np.mean([t["effort"] for t in trials])) if n else float("nan"),
         **position,
+        **(_replan_fields(trials, plan.task.time_step)
+           if n and controller in MPC_CONTROLLERS else {}),
     }
 
 
@@ -256,7 +343,7 @@ def validate_plans(
     out: str | os.PathLike[str],
     *,
     trials: int = 100,
-    controller: str = "admittance",
+    controller: str | Sequence[str] = "admittance",
     pad: str = "matched",
     perturb: Perturbations | None = None,
     sim: SimConfig | None = None,
@@ -267,6 +354,7 @@ def validate_plans(
     progress: Callable[[int, int], None] | None = None,
     name: str = "validation",
     extra_settings: dict[str, Any] | None = None,
+    mpc: MPCSettings | None = None,
 ) -> ValidationReport:
     """Execute ``plans`` (nominal plus ``trials`` perturbed runs each) and write the outputs.
 
@@ -278,8 +366,10 @@ def validate_plans(
         Output directory.
     trials : int
         Monte Carlo trials per plan, controller and pad (>= 1).
-    controller : {"admittance", "position", "both"}
-        Open-loop controller(s).
+    controller : str or sequence of str
+        Controller(s): ``"admittance"``, ``"position"`` (open loop), ``"both"`` (the two),
+        ``"mpc"``, ``"mpc-position"`` (closed loop through the admittance or position
+        interface, :mod:`bilevel.validate.feedback`).
     pad : {"matched", "point", "flat", "all"}
         Executed pad(s); "matched" = point pad for point plans, flat pad for FDLC plans.
     perturb : Perturbations, optional
@@ -300,6 +390,8 @@ def validate_plans(
         Stem of the summary files (``validation`` -> ``validation.json/.csv/.png``).
     extra_settings : dict, optional
         Added to the ``settings`` object of the JSON file.
+    mpc : MPCSettings, optional
+        Settings of the MPC controllers (default :class:`MPCSettings`).
 
     Returns
     -------
@@ -307,8 +399,12 @@ def validate_plans(
     """
     if isinstance(trials, bool) or not isinstance(trials, int) or trials < 1:
         raise InvalidInputError("trials", f"must be an integer >= 1, got {trials!r}")
-    _choice("controller", controller, CONTROLLER_CHOICES)
+    controllers = _controllers(controller)
     _choice("pad", pad, PAD_CHOICES)
+    if mpc is not None and not isinstance(mpc, MPCSettings):
+        raise InvalidInputError("mpc", f"must be MPCSettings, got {type(mpc).__name__}")
+    closed_loop = any(c in MPC_CONTROLLERS for c in controllers)
+    mpc = (mpc or MPCSettings()) if closed_loop else None
     perturb = perturb or Perturbations()
     sim = sim or SimConfig()
     plans = list(plans)
@@ -324,14 +420,19 @@ def validate_plans(
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)
 
-    combos = [(p, c, pd) for p in plans for c in _controllers(controller)
-              for pd in _pads_for(p, pad)]
+    combos = [(p, c, pd) for p in plans for c in controllers for pd in _pads_for(p, pad)]
     tasks: list[Task] = []
     for p, c, pd in combos:
         base = _combo_key(p, c, pd)
-        tasks.append(Task(f"{base}/nominal", TrialSpec(p, c, pd, sim, perturb, nominal=True)))
-        tasks.extend(Task(f"{base}/{i:04d}", TrialSpec(p, c, pd, sim, perturb))
-                     for i in range(trials))
+        settings_c = mpc if c in MPC_CONTROLLERS else None
+        # closed loop draws the perturbations of the open-loop trial with its interface
+        paired = _combo_key(p, actuation_of(c), pd) if c in MPC_CONTROLLERS else None
+        tasks.append(Task(f"{base}/nominal", TrialSpec(p, c, pd, sim, perturb, nominal=True,
+                                                       mpc=settings_c)))
+        tasks.extend(Task(f"{base}/{i:04d}", TrialSpec(
+            p, c, pd, sim, perturb, mpc=settings_c,
+            sample_key=None if paired is None else f"{paired}/{i:04d}", root_seed=seed))
+            for i in range(trials))
     results = _run_tasks(run_trial, tasks, executor=executor, root_seed=seed,
                          store=ResultStore(out / "tasks"), resume=resume, progress=progress)
 
@@ -358,6 +459,15 @@ def validate_plans(
                 "plan_position": p.position,
                 "goal_position": p.goal_position,
             }
+        closed = {}
+        if c in MPC_CONTROLLERS:  # per trial and replan
+            closed = {
+                f"replan_{k}": np.stack([t["mpc"][k] for t in trs])
+                for k in ("wall_time_s", "iterations", "lower_level_solves", "failed")
+            }
+            closed.update(mpc_controls=np.stack([t["mpc"]["controls"] for t in trs]),
+                          mpc_measured=np.stack([t["mpc"]["measured"] for t in trs]),
+                          mpc_predicted=np.stack([t["mpc"]["predicted"] for t in trs]))
         files.append(_save_npz(
             path,
             time=trs[0]["time"],
@@ -375,8 +485,10 @@ def validate_plans(
             meta=np.array(json.dumps({"run_id": p.run_id, "model": p.model,
                                       "n_points": p.n_points, "controller": c, "pad": pd,
                                       "seed": seed, "trials": trials})),
+            effort=np.array([t["effort"] for t in trs]),
             **{f"param_{k}": v for k, v in params.items()},
             **positions,
+            **closed,
         ))
         series.append({"row": row, "time": trs[0]["time"], "yaw_deg": yaw,
                        "plan_time": np.arange(p.horizon + 1) * p.task.time_step,
@@ -384,7 +496,9 @@ def validate_plans(
 
     translating = any(p.translating for p in plans)
     settings = {
-        "trials": trials, "seed": seed, "controller": controller, "pad": pad,
+        "trials": trials, "seed": seed,
+        "controller": controllers[0] if len(controllers) == 1 else controllers, "pad": pad,
+        **({"mpc": mpc.as_dict()} if mpc is not None else {}),
         "success_threshold_deg": SUCCESS_DEG, "perturbations": perturb.as_dict(),
         **({"success_threshold_mm": SUCCESS_MM} if translating else {}),
         "sim": asdict(sim),
@@ -393,6 +507,8 @@ def validate_plans(
     doc = {"runs": _json_safe(rows), "settings": _json_safe(settings)}
     files.append(atomic_write_text(out / f"{name}.json", json.dumps(doc, indent=2) + "\n"))
     fields = ROW_FIELDS + POSITION_FIELDS if translating else ROW_FIELDS
+    if closed_loop:
+        fields = fields + MPC_FIELDS
     files.append(atomic_write_text(out / f"{name}.csv", _csv_text(rows, fields)))
     if figure:
         from bilevel.validate.figure import experiment_figure, planar_figure

@@ -1,0 +1,597 @@
+r"""Closed-loop execution: model-predictive control (:class:`bilevel.mpc.MPC`) in MuJoCo.
+
+:class:`MPCController` plugs into the execution loop of
+:func:`bilevel.validate.execute.execute_plan` (``policy=``). At the first physics step of
+every planner step ``t`` (every ``h`` = 50 ms) it
+
+1. **measures** the planner's state :math:`\hat x_t` from the scene
+   (:func:`measured_state`): the box's pose (and velocity), the pusher points;
+2. **replans** the remaining problem from :math:`\hat x_t` with :class:`bilevel.mpc.MPC` on
+   the planner's own model and cost (rebuilt from the plan's ``meta.config``), warm-started
+   from the previous solution shifted by one step, with a bounded iteration budget;
+3. **applies** the first control :math:`u_t` through the same interface as open-loop
+   execution: the commands of the one-step plan ``(x_t, x_{t+1}^{pred}, u_t)`` computed
+   exactly as :func:`bilevel.validate.execute._commands` computes them for a whole plan
+   (admittance: force reference :math:`\sum_i u_i` and, with an actuated pad yaw, the
+   moment :math:`\sum_i (p_i - \bar p)\times u_i`; position: the predicted pusher path from
+   :math:`x_t` to :math:`x_{t+1}^{pred}`, shifted by the touch-off, with the force
+   feed-forward of the predicted contact force), held or interpolated over the step.
+
+Measurement (:func:`measured_state`)
+------------------------------------
+The planner's state is ``q = [box pose, p_1, ..., p_N]`` (and ``v`` in dynamic mode).
+The box's yaw and position are read from MuJoCo as they are. The pusher is one rigid body;
+its points are put where the planner's points sit on it. Its position minus the touch-off
+shift (the same shift the open-loop execution adds to the planned path, so both controllers
+work in the frame of the plan) is the body's point :math:`b`; the pad's line through it has
+the direction :math:`a = (-\sin\psi, \cos\psi)` at the measured pad yaw :math:`\psi`. FDLC's
+``N`` points lie on it at the planned spacing (``contact_model.width``; the controller does
+not know a perturbed pad width):
+
+.. math:: p_i = b + y_i\,a,\qquad y_i \in \mathrm{linspace}(-w/2, w/2, N).
+
+A point plan's single point on a flat pad is the pad's contact point, :math:`y_1` = the
+pressure centre of the pad's samples that are pressed into the box (weights: their depth),
+or the sample nearest to the box when none touches: on a pad that is not parallel to the
+face only an end touches, and the body's centre would read as a gap. Position commands keep
+the body's offset :math:`b - \bar p` from the points' centroid. Point velocities are
+:math:`\dot b + y_i \dot\psi\,(-\cos\psi, -\sin\psi)`. A point
+that the compliant pad has pressed into the box (signed distance :math:`\phi_i < 0`, about
+``f_n / K`` = 0.2 mm at 10 N) is moved back onto the surface along the outward normal
+:math:`\partial\phi_i/\partial p_i`: the planner's contact is rigid, and a penetrating
+state would make its next step push the point out with a spurious impulse.
+
+Replan settings (:class:`MPCSettings`)
+--------------------------------------
+Each replan is one iLQR stage at ``kappa`` on the exact forward model. The defaults come
+from ``experiments/mpc_validate.py`` (README, "Closed-loop execution (MPC)"); the
+phase-1 finding (:mod:`bilevel.mpc`) is that replans at the study's last kappa (1e-7)
+accept no step from a sticking state, while 1e-5 corrects a friction error.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+from dataclasses import dataclass
+from typing import Any
+
+import numpy as np
+
+from bilevel.errors import InvalidInputError, SolverError
+from bilevel.mpc import MPC, timing_summary
+from bilevel.validate.controllers import ControlInput, ExecutionContext
+from bilevel.validate.execute import _commands, _pad_width
+from bilevel.validate.plans import Plan
+from bilevel.validate.scenes import BoxState
+
+__all__ = ["MPCController", "MPCSettings", "Measurement", "measured_state", "planner_model",
+           "touch_off_shift", "tracking_cost"]
+
+
+@dataclass(frozen=True)
+class MPCSettings:
+    """Settings of the closed-loop controller (``bilevel validate --mpc-*``).
+
+    Attributes
+    ----------
+    iterations : int
+        iLQR iterations per replan (``MPC.max_iterations``), >= 1.
+    horizon : int or None
+        Receding window of this many planner steps; None: shrinking window to the plan's
+        end ``T`` (module :mod:`bilevel.mpc`).
+    kappa : float
+        Complementarity of the replan's Jacobians (one iLQR stage), > 0 recommended.
+    friction_smoothing : float
+        Support-friction smoothing of the replan's forward model (``eps`` of
+        ``dynamics.smoothed``, m/s; 0 = the exact model): below ``eps`` the support
+        friction is viscous, so that a push under the friction limit predicts a small
+        motion instead of none.
+    line_search_steps : int
+        Step lengths tried per iteration (the study's iLQR tries 10).
+    time_limit : float or None
+        Wall-time budget of a replan [s] (``MPC.time_limit``): lowers the iteration limit
+        by prediction. Results then depend on the machine's speed.
+    warm_start : bool
+        Start each replan from the previous solution shifted by one step (else from the
+        open-loop plan's rows).
+    estimate_friction : bool
+        Estimate the support friction online (:class:`FrictionEstimator`) and replan on
+        the model with the estimate: the controller's integral action.
+    track_pusher : float
+        Weight [1/m^2] of a plan-tracking term :math:`w \\sum_t \\|p_t - \\bar p_t\\|^2` on the
+        pusher points (``\\bar p`` the open-loop plan's) added to every stage of the
+        controller's cost (:func:`tracking_cost`); 0: none.
+    model_set : tuple of str
+        ``KEY=VALUE`` overrides (TOML values, as ``bilevel run --set``) of the plan's
+        configuration for the controller's model and cost, e.g. ``cost.yaw_reference=true``
+        or ``task.mu_pusher=0.35``; empty: the planner's own.
+    """
+
+    iterations: int = 2
+    horizon: int | None = None
+    kappa: float = 1e-5
+    friction_smoothing: float = 0.0
+    line_search_steps: int = 4
+    time_limit: float | None = None
+    warm_start: bool = True
+    estimate_friction: bool = False
+    track_pusher: float = 0.0
+    model_set: tuple[str, ...] = ()
+
+    def __post_init__(self) -> None:
+        def integer(name: str, value: Any, low: int) -> None:
+            if isinstance(value, bool) or not isinstance(value, (int, np.integer)) \
+                    or value < low:
+                raise InvalidInputError(f"mpc.{name}", f"must be an integer >= {low}, "
+                                        f"got {value!r}")
+
+        integer("iterations", self.iterations, 1)
+        eps = self.friction_smoothing
+        if isinstance(eps, bool) or not isinstance(eps, (int, float)) or not math.isfinite(eps) \
+                or not 0 <= eps <= 1:
+            raise InvalidInputError("mpc.friction_smoothing", f"must be a number in [0, 1] "
+                                    f"(m/s), got {eps!r}")
+        integer("line_search_steps", self.line_search_steps, 1)
+        if self.horizon is not None:
+            integer("horizon", self.horizon, 1)
+        if isinstance(self.kappa, bool) or not isinstance(self.kappa, (int, float)) \
+                or not math.isfinite(self.kappa) or not 0 <= self.kappa <= 1:
+            raise InvalidInputError("mpc.kappa", f"must be a number in [0, 1], got "
+                                    f"{self.kappa!r}")
+        if self.time_limit is not None and (
+                isinstance(self.time_limit, bool) or not isinstance(self.time_limit, (int, float))
+                or not math.isfinite(self.time_limit) or self.time_limit <= 0):
+            raise InvalidInputError("mpc.time_limit", f"must be None or a number > 0 (s), "
+                                    f"got {self.time_limit!r}")
+        w = self.track_pusher
+        if isinstance(w, bool) or not isinstance(w, (int, float)) or not math.isfinite(w) \
+                or w < 0:
+            raise InvalidInputError("mpc.track_pusher", f"must be a number >= 0, got {w!r}")
+        if isinstance(self.model_set, str) or not all(
+                isinstance(item, str) and "=" in item for item in self.model_set):
+            raise InvalidInputError("mpc.model_set", f"must be a tuple of KEY=VALUE strings, "
+                                    f"got {self.model_set!r}")
+        object.__setattr__(self, "model_set", tuple(self.model_set))
+
+    def as_dict(self) -> dict[str, Any]:
+        return dataclasses.asdict(self)
+
+
+def planner_model(plan: Plan, overrides: tuple[str, ...] = ()) -> tuple[Any, Any, Any]:
+    """The planner's dynamics, cost and config of ``plan``, from its ``meta.config`` with
+    ``overrides`` (``KEY=VALUE``, :func:`bilevel.config.apply_overrides`).
+
+    Raises
+    ------
+    InvalidInputError
+        The plan carries no configuration (e.g. a synthetic plan), or its model does not
+        match its arrays.
+    ConfigError
+        A bad override.
+    """
+    from bilevel.config import apply_overrides, resolve
+    from bilevel.dynamics import make_dynamics
+
+    raw = plan.meta.get("config")
+    if not isinstance(raw, dict):
+        raise InvalidInputError(f"{plan.source}:meta.config", "missing: MPC rebuilds the "
+                                "planner's model from the plan's configuration, which plans "
+                                "written by `bilevel run` carry")
+    if "goal" not in plan.meta:
+        raise InvalidInputError(f"{plan.source}:meta.goal", "missing: MPC needs the goal "
+                                "of the planner's cost")
+    cfg = resolve(apply_overrides(raw, list(overrides)))
+    dynamics = make_dynamics(cfg)
+    if dynamics.nx != plan.states.shape[1] or dynamics.nu != plan.controls.shape[1]:
+        raise InvalidInputError(f"{plan.source}:meta.config", f"its model has nx = "
+                                f"{dynamics.nx}, nu = {dynamics.nu}; the plan's arrays have "
+                                f"{plan.states.shape[1]}, {plan.controls.shape[1]}")
+    cost = dynamics.task.make_cost(dynamics, plan.meta["goal"], cfg.cost, plan.horizon)
+    return dynamics, cost, cfg
+
+
+class FrictionEstimator:
+    r"""Online estimate of the support friction :math:`\mu_s = s\,\mu_s^{0}` from the box's
+    measured motion.
+
+    After each planner step the model is asked which scale ``s`` explains what the box did:
+    with :math:`\Delta(s)` the box's motion that the model with friction :math:`s \mu_s^0`
+    predicts for the measured state and the applied control of the step, and
+    :math:`\Delta^{obs}` the measured one (yaw, and for a translating box the position over
+    the half side, so both are angles),
+
+    .. math:: \hat s = \arg\min_{s \in [s_{lo}, s_{hi}]} \|\Delta(s) - \Delta^{obs}\|,
+
+    searched on a geometric grid and refined by golden sections in :math:`\log s`; where
+    several ``s`` explain the step equally well (the box stuck in the model and in reality
+    for every ``s`` above some :math:`s_0`) the one nearest the current estimate is kept, so
+    a push that did not move the box raises the estimate just to :math:`s_0`. A step in which
+    neither the box moved nor the current model predicted motion carries no information and
+    is skipped. Models are built once per scale rounded to ``resolution``.
+    """
+
+    def __init__(self, dynamics: Any, low: float = 0.5, high: float = 2.0,
+                 resolution: float = 0.01, grid: int = 7, refinements: int = 6,
+                 tolerance: float = 1e-4):
+        self.base = dynamics
+        self.mu0 = float(dynamics.task.table.mu_surface)
+        self.low, self.high, self.resolution = float(low), float(high), float(resolution)
+        self.grid, self.refinements, self.tolerance = int(grid), int(refinements), tolerance
+        self.scale = 1.0
+        self.models: dict[float, Any] = {1.0: dynamics}
+        self.evaluations = 0
+
+    def _key(self, scale: float) -> float:
+        r = self.resolution
+        return round(max(self.low, min(self.high, scale)) / r) * r
+
+    def model(self, scale: float) -> Any:
+        """The dynamics with support friction ``scale * mu_s0`` (cached)."""
+        key = round(self._key(scale), 10)
+        if key not in self.models:
+            from bilevel.dynamics import OptimizationDynamics
+            from bilevel.tasks import make_task
+
+            task = self.base.task
+            table = task.table.model_copy(update={"mu_surface": key * self.mu0})
+            self.models[key] = OptimizationDynamics(make_task(table, task.contact_model),
+                                                    self.base.options)
+        return self.models[key]
+
+    def _motion(self, x_prev: np.ndarray, x_next: np.ndarray) -> np.ndarray:
+        layout = self.base.layout
+        out = [x_next[layout.yaw] - x_prev[layout.yaw]]
+        if layout.position is not None:
+            a, b = layout.position
+            half = self.base.task.table.box_side / 2
+            out.extend((x_next[a:b] - x_prev[a:b]) / half)
+        return np.asarray(out)
+
+    def _error(self, scale: float, x: np.ndarray, u: np.ndarray, t: int,
+               observed: np.ndarray) -> float:
+        self.evaluations += 1
+        try:
+            predicted = self.model(scale).step(x, u, t)
+        except SolverError:
+            return math.inf
+        return float(np.linalg.norm(self._motion(x, predicted) - observed))
+
+    def update(self, x: np.ndarray, u: np.ndarray, t: int, x_next: np.ndarray) -> float:
+        """Update the estimate from the step ``(x, u) -> x_next`` at time ``t``; returns it."""
+        observed = self._motion(x, x_next)
+        current = self._error(self.scale, x, u, t, observed)
+        moved = float(np.linalg.norm(observed)) > self.tolerance
+        predicted_motion = not math.isfinite(current) or current > self.tolerance
+        if not moved and not predicted_motion:
+            return self.scale  # stuck, and the model agrees: nothing to learn
+        logs = np.linspace(math.log(self.low), math.log(self.high), self.grid)
+        errors = np.array([self._error(math.exp(v), x, u, t, observed) for v in logs])
+        best = float(np.min(errors))
+        if not math.isfinite(best):
+            return self.scale
+        # among the (near-)best grid points, the one nearest the current estimate
+        near = np.flatnonzero(errors <= best + self.tolerance)
+        i = int(near[np.argmin(np.abs(logs[near] - math.log(self.scale)))])
+        lo = logs[max(i - 1, 0)]
+        hi = logs[min(i + 1, len(logs) - 1)]
+        golden = (math.sqrt(5.0) - 1.0) / 2.0
+        for _ in range(self.refinements):  # golden sections on log s
+            m1, m2 = hi - golden * (hi - lo), lo + golden * (hi - lo)
+            e1 = self._error(math.exp(m1), x, u, t, observed)
+            e2 = self._error(math.exp(m2), x, u, t, observed)
+            if e1 <= e2:
+                hi = m2
+            else:
+                lo = m1
+        candidate = math.exp(0.5 * (lo + hi))
+        if self._error(candidate, x, u, t, observed) > errors[i]:
+            candidate = math.exp(logs[i])
+        if abs(self._error(self.scale, x, u, t, observed) - best) <= self.tolerance \
+                and current <= best + self.tolerance:
+            return self.scale  # the current estimate explains the step as well as any
+        self.scale = self._key(candidate)
+        return self.scale
+
+
+def tracking_cost(cost: Any, plan: Plan, layout: Any, weight: float) -> Any:
+    r"""``cost`` plus :math:`w \sum_i \|p_{i,t} - \bar p_{i,t}\|^2` at every stage ``t``,
+    with :math:`\bar p` the plan's pusher points (:class:`bilevel.costs.QuadraticCost`
+    with the plan's states as the reference and weight ``w`` on the pusher coordinates
+    only; no terminal term)."""
+    from bilevel.costs import QuadraticCost, SumCost
+
+    nx = plan.states.shape[1]
+    q = np.zeros(nx)
+    a, b = layout.pusher
+    q[a:b] = weight
+    track = QuadraticCost(q, np.zeros(plan.controls.shape[1]), np.zeros(nx), plan.states[-1],
+                          x_ref=plan.states[:-1])
+    return SumCost(cost, track)
+
+
+def _pad_offsets(plan: Plan) -> np.ndarray:
+    """Planned positions ``y_i`` (N,) of the points along the pad's line (m)."""
+    n = plan.n_points
+    if n == 1:
+        return np.zeros(1)
+    width = plan.contact_model.width
+    return np.linspace(-width / 2, width / 2, n)
+
+
+#: Points along a flat pad at which a point plan's contact point is looked for.
+PAD_SAMPLES = 11
+
+
+def _configuration(dynamics: Any, state: ControlInput, points: np.ndarray) -> np.ndarray:
+    layout = dynamics.layout
+    q = np.zeros(dynamics.nq)
+    q[layout.yaw] = state.box.yaw
+    if layout.position is not None:
+        a, b = layout.position
+        q[a:b] = state.box.position
+    a, b = layout.pusher
+    q[a:b] = np.asarray(points, dtype=float).reshape(-1)
+    return q
+
+
+def _contact_offset(dynamics: Any, state: ControlInput, body: np.ndarray, along: np.ndarray,
+                    width: float) -> float:
+    """Where along a flat pad a single planned point is: the pressure centre of the pad's
+    samples pressed into the box (weights = depth), or the nearest sample without contact."""
+    ys = np.linspace(-width / 2, width / 2, PAD_SAMPLES)
+    phi = np.array([dynamics.signed_distance(_configuration(dynamics, state,
+                                                            (body + y * along)[None]))[0]
+                    for y in ys])
+    depth = np.maximum(-phi, 0.0)
+    if depth.sum() > 0:
+        return float(np.sum(depth * ys) / depth.sum())
+    return float(ys[int(np.argmin(phi))])
+
+
+def touch_off_shift(box: BoxState, point: np.ndarray, half: float, dx: float) -> np.ndarray:
+    """World vector ``w`` (2,) that moves a point near the executed box into the plan's
+    frame, ``p_plan = p + w``.
+
+    The executed box (half side ``half``) is larger than the planned one by ``-2 dx``
+    (``dx = (a_plan - a_exec) / 2``, as for the open-loop touch-off). A point beside a face
+    moves with the face, ``w = dx R(theta) n_b`` with the face's outward normal ``n_b`` (box
+    frame); beside a corner (both box-frame coordinates outside) with the corner,
+    ``n_b = (sign x_b, sign y_b)``.
+    """
+    c, s_ = math.cos(box.yaw), math.sin(box.yaw)
+    d = np.asarray(point, dtype=float) - box.position
+    pb = np.array([c * d[0] + s_ * d[1], -s_ * d[0] + c * d[1]])
+    outside = np.abs(pb) - half
+    if np.all(outside > 0):
+        nb = np.sign(pb)
+    else:
+        k = int(np.argmax(outside))
+        nb = np.zeros(2)
+        nb[k] = 1.0 if pb[k] >= 0 else -1.0
+    wb = dx * nb
+    return np.array([c * wb[0] - s_ * wb[1], s_ * wb[0] + c * wb[1]])
+
+
+@dataclass(frozen=True)
+class Measurement:
+    """The planner's state read from the scene (:func:`measured_state`).
+
+    Attributes
+    ----------
+    x : (nx,) array
+        The state in the plan's frame.
+    offset : (2,) array
+        The pusher body's point minus the points' centroid (plan frame, before the points
+        are moved onto the surface): position commands keep it.
+    shift : (2,) array
+        Touch-off: plan frame = world + ``shift`` near the pusher.
+    """
+
+    x: np.ndarray
+    offset: np.ndarray
+    shift: np.ndarray
+
+
+def measured_state(plan: Plan, dynamics: Any, state: ControlInput, dx: float = 0.0,
+                   pad: str = "point", pad_width: float = 0.0,
+                   box_half: float | None = None) -> Measurement:
+    """The planner's state measured from the scene (module docstring).
+
+    Parameters
+    ----------
+    plan : Plan
+        Its layout and planned pad (point spacing).
+    dynamics : OptimizationDynamics
+        The planner's model: ``layout``, ``nq``, ``nx`` and ``signed_distance(_jacobian)``
+        for moving pressed-in points back onto the surface.
+    state : ControlInput
+        What the loop read before this physics step.
+    dx : float
+        Touch-off, ``(a_plan - a_exec) / 2`` (:func:`touch_off_shift`).
+    pad : {"point", "flat"}
+        The executed pad. A single planned point on a flat pad of nominal width
+        ``pad_width`` is the pad's contact point (:func:`_contact_offset`): the pressure
+        centre of the pad's part pressed into the box, else its point nearest to the box.
+    box_half : float, optional
+        Half side of the executed box (default the plan's minus ``dx``).
+    """
+    layout = dynamics.layout
+    nq = dynamics.nq
+    psi = state.pad_yaw
+    along = np.array([-math.sin(psi), math.cos(psi)])
+    half = plan.task.box_side / 2 - dx if box_half is None else box_half
+    world = np.asarray(state.pusher, dtype=float)
+    shift = touch_off_shift(state.box, world, half, dx)
+    body = world + shift
+    if plan.n_points == 1 and pad == "flat" and pad_width > 0:
+        y = np.array([_contact_offset(dynamics, state, body, along, pad_width)])
+    else:
+        y = _pad_offsets(plan)
+    points = body + y[:, None] * along
+    offset = body - points.mean(axis=0)
+    q = _configuration(dynamics, state, points)
+    a = layout.pusher[0]
+    phi = dynamics.signed_distance(q)
+    if np.any(phi < 0):
+        dphi = dynamics.signed_distance_jacobian(q)[:, :nq]
+        for i in np.flatnonzero(phi < 0):
+            cols = slice(a + 2 * i, a + 2 * i + 2)
+            normal = dphi[i, cols]
+            norm = float(np.linalg.norm(normal))
+            if norm > 0:
+                q[cols] += -phi[i] * normal / norm
+    if not layout.velocity:
+        return Measurement(q, offset, shift)
+    v = np.zeros(nq)
+    v[layout.yaw] = state.box.yaw_rate
+    if layout.position is not None:
+        a_p, b_p = layout.position
+        v[a_p:b_p] = state.box.velocity
+    across = np.array([-math.cos(psi), -math.sin(psi)])
+    point_v = (np.asarray(state.pusher_velocity, dtype=float)
+               + y[:, None] * state.pad_yaw_rate * across)
+    a, b = layout.pusher
+    v[a:b] = point_v.reshape(-1)
+    return Measurement(np.concatenate([q, v]), offset, shift)
+
+
+class MPCController:
+    """Model-predictive pusher controller of the MuJoCo execution loop (module docstring).
+
+    Parameters
+    ----------
+    settings : MPCSettings, optional
+    model : (dynamics, cost), optional
+        The planner's model and cost; default rebuilt from the plan (:func:`planner_model`).
+
+    After a run, :attr:`mpc` holds the replans' records; :meth:`summary` returns the
+    timing summary and per-step arrays; :attr:`measured` the measured states.
+    """
+
+    def __init__(self, settings: MPCSettings | None = None,
+                 model: tuple[Any, Any] | None = None):
+        self.settings = settings or MPCSettings()
+        self.model = model
+        self.context: ExecutionContext | None = None
+        self.mpc: MPC | None = None
+        self.dynamics: Any = None
+        self.measured: list[np.ndarray] = []
+        self.applied: list[np.ndarray] = []
+        self.predicted: list[np.ndarray] = []
+        self._commands: np.ndarray | None = None
+        self._hold: np.ndarray | None = None
+
+    # ------------------------------------------------------------------ loop hooks
+    def start(self, context: ExecutionContext) -> None:
+        """Bind to a scene and reset the MPC with the plan's controls as the warm start."""
+        plan = context.plan
+        s = self.settings
+        options: dict[str, Any] = {"line_search_steps": s.line_search_steps}
+        if self.model is None:
+            dynamics, cost, cfg = planner_model(plan, s.model_set)
+            options = {**cfg.optimizer.options(), **options}
+        else:
+            dynamics, cost = self.model
+        if s.track_pusher > 0:
+            cost = tracking_cost(cost, plan, dynamics.layout, s.track_pusher)
+        from bilevel.optimizers import ContinuationStage
+
+        stage = ContinuationStage(kappa=s.kappa, friction_smoothing=s.friction_smoothing)
+        self.mpc = MPC(dynamics, cost, horizon=s.horizon, max_iterations=s.iterations,
+                       time_limit=s.time_limit, schedule=[stage],
+                       options=options, warm_start=s.warm_start,
+                       planner_step=plan.task.time_step)
+        self.mpc.reset(plan.states[0], plan.controls)
+        self.estimator = FrictionEstimator(dynamics) if s.estimate_friction else None
+        self.friction_scale: list[float] = []
+        self._last: tuple[np.ndarray, np.ndarray, int] | None = None
+        self.dynamics = dynamics
+        self.context = context
+        self._pad_width = _pad_width(plan, context.scene.sim)  # nominal: not the perturbed
+        self.measured, self.applied, self.predicted = [], [], []
+        self._commands = None
+        self._hold = None
+
+    def command(self, state: ControlInput) -> np.ndarray:
+        ctx = self.context
+        if ctx is None or self.mpc is None:
+            raise InvalidInputError("controller", "start(context) was not called")
+        if state.substep == 0:
+            self._replan(state)
+        assert self._commands is not None
+        return self._commands[state.substep]
+
+    def settle_command(self) -> np.ndarray:
+        if self._hold is None:
+            raise InvalidInputError("controller", "no planner step was executed")
+        return self._hold
+
+    # ------------------------------------------------------------------ pieces
+    def _replan(self, state: ControlInput) -> None:
+        ctx, mpc, dynamics = self.context, self.mpc, self.dynamics
+        assert ctx is not None and mpc is not None
+        t = state.step
+        plan = ctx.plan
+        dx = (plan.task.box_side - ctx.scene.box.side) / 2
+        m = measured_state(plan, dynamics, state, dx, ctx.scene.pad.kind, self._pad_width,
+                           ctx.scene.box.side / 2)
+        x = m.x
+        if self.estimator is not None:
+            if self._last is not None:
+                scale = self.estimator.update(*self._last, x)
+                mpc.dynamics = dynamics = self.estimator.model(scale)
+            self.friction_scale.append(self.estimator.scale)
+        u = mpc.control(x, t)
+        window = mpc.plan
+        if window is not None and window.states is not None:
+            x_next = window.states[1]
+        else:  # the replan failed: predict with the model, or hold the state
+            try:
+                x_next = dynamics.step(x, u, t)
+            except SolverError:
+                x_next = x
+        try:
+            forces = np.asarray(dynamics.readouts(x, u, t)["contact_forces"], dtype=float)
+        except SolverError:
+            forces = np.zeros((ctx.plan.n_points, 2))
+        step_plan = dataclasses.replace(
+            ctx.plan, states=np.stack([x, x_next]), controls=u[None, :],
+            contact_forces=forces.reshape(1, ctx.plan.n_points, 2))
+        # back to the world: the touch-off of the measured state, held over the step
+        self._commands = _commands(step_plan, ctx.actuation, ctx.scene, ctx.n_sub,
+                                   np.tile(-m.shift, (2, 1)))
+        if ctx.actuation == "position":  # the body keeps its offset from the contact point
+            self._commands[:, :2] += m.offset
+        if ctx.actuation == "admittance":
+            self._hold = np.zeros(self._commands.shape[1])
+        else:
+            self._hold = self._commands[-1].copy()
+        self._last = (x, u, t)
+        self.measured.append(x)
+        self.applied.append(u)
+        self.predicted.append(np.asarray(x_next, dtype=float))
+
+    def summary(self) -> dict[str, Any]:
+        """The replans' timing summary (:func:`bilevel.mpc.timing_summary`) and per-step
+        arrays: ``wall_time_s``, ``iterations``, ``lower_level_solves``, ``failed`` (T,),
+        ``controls`` (T, nu) applied, ``measured`` and ``predicted`` (T, nx) states,
+        ``effort`` :math:`\\sum_t u_t^\\top u_t` [N^2]."""
+        if self.mpc is None:
+            raise InvalidInputError("controller", "start(context) was not called")
+        records = self.mpc.records
+        controls = np.array(self.applied, dtype=float)
+        return {
+            "timing": timing_summary(records, self.mpc.planner_step),
+            "wall_time_s": np.array([r.wall_time_s for r in records], dtype=float),
+            "iterations": np.array([r.iterations for r in records], dtype=np.int64),
+            "lower_level_solves": np.array([r.lower_level_solves for r in records],
+                                           dtype=np.int64),
+            "failed": np.array([r.failure is not None for r in records], dtype=bool),
+            "controls": controls,
+            "measured": np.array(self.measured, dtype=float),
+            "predicted": np.array(self.predicted, dtype=float),
+            "effort": float(np.sum(controls * controls)),
+            "friction_scale": np.array(self.friction_scale, dtype=float),
+        }
+
