@@ -95,21 +95,29 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                      help="time simulated after the plan before reading the yaw (0.25 s)")
     mpc = parser.add_argument_group("closed loop (--controller mpc, mpc-position)")
     mpc.add_argument("--mpc-iterations", type=int, default=None, metavar="K",
-                     help="iLQR iterations per replan (default 2)")
+                     help="iLQR iterations per replan (default 4)")
     mpc.add_argument("--mpc-horizon", type=int, default=None, metavar="N",
                      help="receding window of N planner steps; 0 = shrinking to the plan's "
                      "end (default 0)")
     mpc.add_argument("--mpc-kappa", type=float, default=None, metavar="KAPPA",
                      help="complementarity of the replans' Jacobians (default 1e-5)")
+    mpc.add_argument("--mpc-stage", action="append", default=None, metavar="KAPPA[:EPS]",
+                     help="a stage of every replan: Jacobians at KAPPA on the forward model "
+                     "with support-friction smoothing EPS m/s (default 0, exact); repeatable, "
+                     "in order; overrides --mpc-kappa")
     mpc.add_argument("--mpc-line-search-steps", type=int, default=None, metavar="L",
-                     help="step lengths tried per replan iteration (default 4)")
+                     help="step lengths tried per replan iteration (default 10)")
     mpc.add_argument("--mpc-time-limit", type=float, default=None, metavar="S",
                      help="wall-time budget of a replan in seconds, enforced by predicting "
                      "the iterations that fit (default none; results then depend on the "
                      "machine's speed)")
-    mpc.add_argument("--mpc-estimate-friction", action="store_true",
-                     help="estimate the support friction online from the box's motion and "
-                     "replan on the model with the estimate")
+    mpc.add_argument("--mpc-friction-smoothing", type=float, default=None, metavar="EPS",
+                     help="the controller's model: support friction viscous below EPS m/s "
+                     "(default 1e-3; 0 = the planner's exact model)")
+    mpc.add_argument("--mpc-no-estimate", action="store_true",
+                     help="do not estimate the support friction online (by default the "
+                     "controller replans on the model with the friction that explains the "
+                     "box's measured motion)")
     mpc.add_argument("--mpc-track", type=float, default=None, metavar="W",
                      help="weight [1/m^2] of tracking the open-loop plan's pusher points in "
                      "the replans' cost (default 0)")
@@ -170,7 +178,8 @@ def _mpc_settings(args: argparse.Namespace) -> Any:
     changes: dict[str, Any] = {}
     for opt, name in (("mpc_iterations", "iterations"), ("mpc_kappa", "kappa"),
                       ("mpc_line_search_steps", "line_search_steps"),
-                      ("mpc_time_limit", "time_limit"), ("mpc_track", "track_pusher")):
+                      ("mpc_time_limit", "time_limit"), ("mpc_track", "track_pusher"),
+                      ("mpc_friction_smoothing", "friction_smoothing")):
         v = getattr(args, opt, None)
         if v is not None:
             changes[name] = v
@@ -180,8 +189,19 @@ def _mpc_settings(args: argparse.Namespace) -> Any:
             raise InvalidInputError("mpc.horizon", f"must be 0 (shrinking) or an integer >= 1, "
                                     f"got {horizon}")
         changes["horizon"] = horizon or None
-    if getattr(args, "mpc_estimate_friction", False):
-        changes["estimate_friction"] = True
+    stages = getattr(args, "mpc_stage", None)
+    if stages:
+        parsed = []
+        for item in stages:
+            kappa, _, eps = str(item).partition(":")
+            try:
+                parsed.append((float(kappa), float(eps or 0.0)))
+            except ValueError:
+                raise InvalidInputError("mpc.stages", f"expected KAPPA[:EPS], got {item!r}") \
+                    from None
+        changes["stages"] = tuple(parsed)
+    if getattr(args, "mpc_no_estimate", False):
+        changes["estimate_friction"] = False
     if getattr(args, "mpc_cold_start", False):
         changes["warm_start"] = False
     if getattr(args, "mpc_set", None):

@@ -65,8 +65,8 @@ from bilevel.validate.execute import _commands, _pad_width
 from bilevel.validate.plans import Plan
 from bilevel.validate.scenes import BoxState
 
-__all__ = ["MPCController", "MPCSettings", "Measurement", "measured_state", "planner_model",
-           "touch_off_shift", "tracking_cost"]
+__all__ = ["FrictionEstimator", "MPCController", "MPCSettings", "Measurement", "check_plan",
+           "measured_state", "planner_model", "touch_off_shift", "tracking_cost"]
 
 
 @dataclass(frozen=True)
@@ -83,10 +83,14 @@ class MPCSettings:
     kappa : float
         Complementarity of the replan's Jacobians (one iLQR stage), > 0 recommended.
     friction_smoothing : float
-        Support-friction smoothing of the replan's forward model (``eps`` of
-        ``dynamics.smoothed``, m/s; 0 = the exact model): below ``eps`` the support
-        friction is viscous, so that a push under the friction limit predicts a small
-        motion instead of none.
+        Support-friction smoothing of the controller's model (``eps`` of
+        ``dynamics.smoothed``, m/s; 0 = the planner's exact model): below ``eps`` the
+        support friction is viscous, so that a push under the friction limit predicts a
+        small motion instead of none, and a replan from a sticking box sees that pushing
+        harder helps.
+    stages : tuple of (kappa, eps)
+        Replan stages (Jacobians at ``kappa``, forward model smoothed by ``eps`` on top of
+        the controller's model); empty: one stage at ``kappa``.
     line_search_steps : int
         Step lengths tried per iteration (the study's iLQR tries 10).
     time_limit : float or None
@@ -108,14 +112,15 @@ class MPCSettings:
         or ``task.mu_pusher=0.35``; empty: the planner's own.
     """
 
-    iterations: int = 2
+    iterations: int = 4
     horizon: int | None = None
     kappa: float = 1e-5
-    friction_smoothing: float = 0.0
-    line_search_steps: int = 4
+    friction_smoothing: float = 1e-3
+    stages: tuple[tuple[float, float], ...] = ()
+    line_search_steps: int = 10
     time_limit: float | None = None
     warm_start: bool = True
-    estimate_friction: bool = False
+    estimate_friction: bool = True
     track_pusher: float = 0.0
     model_set: tuple[str, ...] = ()
 
@@ -144,6 +149,20 @@ class MPCSettings:
                 or not math.isfinite(self.time_limit) or self.time_limit <= 0):
             raise InvalidInputError("mpc.time_limit", f"must be None or a number > 0 (s), "
                                     f"got {self.time_limit!r}")
+        if isinstance(self.stages, str) or not all(
+                isinstance(st, (tuple, list)) and len(st) == 2 for st in self.stages):
+            raise InvalidInputError("mpc.stages", f"must be a tuple of (kappa, eps) pairs, got "
+                                    f"{self.stages!r}")
+        for k, e in self.stages:
+            for name, v in (("kappa", k), ("eps", e)):
+                if isinstance(v, bool) or not isinstance(v, (int, float)) \
+                        or not math.isfinite(v) or not 0 <= v <= 1:
+                    raise InvalidInputError(f"mpc.stages.{name}", f"must be a number in "
+                                            f"[0, 1], got {v!r}")
+        object.__setattr__(self, "stages", tuple((float(k), float(e)) for k, e in self.stages))
+        if self.stages and self.iterations < len(self.stages):
+            raise InvalidInputError("mpc.iterations", f"must be >= the number of stages "
+                                    f"({len(self.stages)}), got {self.iterations}")
         w = self.track_pusher
         if isinstance(w, bool) or not isinstance(w, (int, float)) or not math.isfinite(w) \
                 or w < 0:
@@ -156,6 +175,18 @@ class MPCSettings:
 
     def as_dict(self) -> dict[str, Any]:
         return dataclasses.asdict(self)
+
+
+def check_plan(plan: Plan) -> None:
+    """Raise :class:`InvalidInputError` unless ``plan`` carries what MPC needs: the planner's
+    configuration (``meta.config``) and goal (``meta.goal``)."""
+    if not isinstance(plan.meta.get("config"), dict):
+        raise InvalidInputError(f"{plan.source}:meta.config", "missing: MPC rebuilds the "
+                                "planner's model from the plan's configuration, which plans "
+                                "written by `bilevel run` carry")
+    if "goal" not in plan.meta:
+        raise InvalidInputError(f"{plan.source}:meta.goal", "missing: MPC needs the goal "
+                                "of the planner's cost")
 
 
 def planner_model(plan: Plan, overrides: tuple[str, ...] = ()) -> tuple[Any, Any, Any]:
@@ -173,15 +204,8 @@ def planner_model(plan: Plan, overrides: tuple[str, ...] = ()) -> tuple[Any, Any
     from bilevel.config import apply_overrides, resolve
     from bilevel.dynamics import make_dynamics
 
-    raw = plan.meta.get("config")
-    if not isinstance(raw, dict):
-        raise InvalidInputError(f"{plan.source}:meta.config", "missing: MPC rebuilds the "
-                                "planner's model from the plan's configuration, which plans "
-                                "written by `bilevel run` carry")
-    if "goal" not in plan.meta:
-        raise InvalidInputError(f"{plan.source}:meta.goal", "missing: MPC needs the goal "
-                                "of the planner's cost")
-    cfg = resolve(apply_overrides(raw, list(overrides)))
+    check_plan(plan)
+    cfg = resolve(apply_overrides(plan.meta["config"], list(overrides)))
     dynamics = make_dynamics(cfg)
     if dynamics.nx != plan.states.shape[1] or dynamics.nu != plan.controls.shape[1]:
         raise InvalidInputError(f"{plan.source}:meta.config", f"its model has nx = "
@@ -203,12 +227,12 @@ class FrictionEstimator:
 
     .. math:: \hat s = \arg\min_{s \in [s_{lo}, s_{hi}]} \|\Delta(s) - \Delta^{obs}\|,
 
-    searched on a geometric grid and refined by golden sections in :math:`\log s`; where
-    several ``s`` explain the step equally well (the box stuck in the model and in reality
-    for every ``s`` above some :math:`s_0`) the one nearest the current estimate is kept, so
-    a push that did not move the box raises the estimate just to :math:`s_0`. A step in which
-    neither the box moved nor the current model predicted motion carries no information and
-    is skipped. Models are built once per scale rounded to ``resolution``.
+    searched on a geometric grid and refined by golden sections in :math:`\log s`. When the
+    box did not move, every ``s`` above the scale :math:`s_0` at which the model starts to
+    stick explains the step: the estimate becomes :math:`s_0` (bisection, rounded up). A
+    step that the current estimate explains (within ``tolerance`` rad), e.g. one in which
+    nothing moved and nothing was predicted to, leaves it unchanged. Models are built once
+    per scale rounded to ``resolution``.
     """
 
     def __init__(self, dynamics: Any, low: float = 0.5, high: float = 2.0,
@@ -222,13 +246,14 @@ class FrictionEstimator:
         self.models: dict[float, Any] = {1.0: dynamics}
         self.evaluations = 0
 
-    def _key(self, scale: float) -> float:
+    def key(self, scale: float) -> float:
+        """``scale`` clipped to the bounds and rounded to the resolution."""
         r = self.resolution
-        return round(max(self.low, min(self.high, scale)) / r) * r
+        return round(round(max(self.low, min(self.high, scale)) / r) * r, 10)
 
     def model(self, scale: float) -> Any:
         """The dynamics with support friction ``scale * mu_s0`` (cached)."""
-        key = round(self._key(scale), 10)
+        key = self.key(scale)
         if key not in self.models:
             from bilevel.dynamics import OptimizationDynamics
             from bilevel.tasks import make_task
@@ -260,37 +285,48 @@ class FrictionEstimator:
     def update(self, x: np.ndarray, u: np.ndarray, t: int, x_next: np.ndarray) -> float:
         """Update the estimate from the step ``(x, u) -> x_next`` at time ``t``; returns it."""
         observed = self._motion(x, x_next)
-        current = self._error(self.scale, x, u, t, observed)
-        moved = float(np.linalg.norm(observed)) > self.tolerance
-        predicted_motion = not math.isfinite(current) or current > self.tolerance
-        if not moved and not predicted_motion:
-            return self.scale  # stuck, and the model agrees: nothing to learn
+        if self._error(self.scale, x, u, t, observed) <= self.tolerance:
+            return self.scale  # the current estimate explains the step (or nothing moved)
         logs = np.linspace(math.log(self.low), math.log(self.high), self.grid)
         errors = np.array([self._error(math.exp(v), x, u, t, observed) for v in logs])
+        if float(np.linalg.norm(observed)) <= self.tolerance:
+            # the box stuck: the smallest scale at which the model sticks too
+            sticks = np.flatnonzero(errors <= self.tolerance)
+            if sticks.size == 0:
+                return self.scale
+            j = int(sticks[0])
+            if j == 0:
+                self.scale = self.key(self.low)
+                return self.scale
+            lo, hi = logs[j - 1], logs[j]
+            for _ in range(self.refinements):
+                mid = 0.5 * (lo + hi)
+                if self._error(math.exp(mid), x, u, t, observed) <= self.tolerance:
+                    hi = mid
+                else:
+                    lo = mid
+            self.scale = self.key(math.exp(hi) + 0.5 * self.resolution)  # round up: sticks
+            return self.scale
         best = float(np.min(errors))
         if not math.isfinite(best):
             return self.scale
-        # among the (near-)best grid points, the one nearest the current estimate
+        # the box moved: the best grid point (nearest the estimate among ties), refined by
+        # golden sections on log s
         near = np.flatnonzero(errors <= best + self.tolerance)
         i = int(near[np.argmin(np.abs(logs[near] - math.log(self.scale)))])
-        lo = logs[max(i - 1, 0)]
-        hi = logs[min(i + 1, len(logs) - 1)]
+        lo, hi = logs[max(i - 1, 0)], logs[min(i + 1, len(logs) - 1)]
         golden = (math.sqrt(5.0) - 1.0) / 2.0
-        for _ in range(self.refinements):  # golden sections on log s
+        for _ in range(self.refinements):
             m1, m2 = hi - golden * (hi - lo), lo + golden * (hi - lo)
-            e1 = self._error(math.exp(m1), x, u, t, observed)
-            e2 = self._error(math.exp(m2), x, u, t, observed)
-            if e1 <= e2:
+            if self._error(math.exp(m1), x, u, t, observed) <= \
+                    self._error(math.exp(m2), x, u, t, observed):
                 hi = m2
             else:
                 lo = m1
         candidate = math.exp(0.5 * (lo + hi))
         if self._error(candidate, x, u, t, observed) > errors[i]:
             candidate = math.exp(logs[i])
-        if abs(self._error(self.scale, x, u, t, observed) - best) <= self.tolerance \
-                and current <= best + self.tolerance:
-            return self.scale  # the current estimate explains the step as well as any
-        self.scale = self._key(candidate)
+        self.scale = self.key(candidate)
         return self.scale
 
 
@@ -493,17 +529,24 @@ class MPCController:
             options = {**cfg.optimizer.options(), **options}
         else:
             dynamics, cost = self.model
+        # the estimator identifies the exact model; the controller plans on its smoothed copy
+        self.estimator = FrictionEstimator(dynamics) if s.estimate_friction else None
+        self._smoothed: dict[float, Any] = {}
+        exact = dynamics
+        if s.friction_smoothing > 0:
+            dynamics = self._smoothed.setdefault(1.0, exact.smoothed(s.friction_smoothing))
         if s.track_pusher > 0:
             cost = tracking_cost(cost, plan, dynamics.layout, s.track_pusher)
         from bilevel.optimizers import ContinuationStage
 
-        stage = ContinuationStage(kappa=s.kappa, friction_smoothing=s.friction_smoothing)
+        schedule = ([ContinuationStage(kappa=float(k), friction_smoothing=float(e))
+                     for k, e in s.stages] if s.stages else
+                    [ContinuationStage(kappa=s.kappa)])
         self.mpc = MPC(dynamics, cost, horizon=s.horizon, max_iterations=s.iterations,
-                       time_limit=s.time_limit, schedule=[stage],
+                       time_limit=s.time_limit, schedule=schedule,
                        options=options, warm_start=s.warm_start,
                        planner_step=plan.task.time_step)
         self.mpc.reset(plan.states[0], plan.controls)
-        self.estimator = FrictionEstimator(dynamics) if s.estimate_friction else None
         self.friction_scale: list[float] = []
         self._last: tuple[np.ndarray, np.ndarray, int] | None = None
         self.dynamics = dynamics
@@ -528,6 +571,18 @@ class MPCController:
         return self._hold
 
     # ------------------------------------------------------------------ pieces
+    def _model(self, scale: float) -> Any:
+        """The controller's model at the estimated friction scale (smoothed if asked)."""
+        assert self.estimator is not None
+        exact = self.estimator.model(scale)
+        eps = self.settings.friction_smoothing
+        if eps <= 0:
+            return exact
+        key = self.estimator.key(scale)
+        if key not in self._smoothed:
+            self._smoothed[key] = exact.smoothed(eps)
+        return self._smoothed[key]
+
     def _replan(self, state: ControlInput) -> None:
         ctx, mpc, dynamics = self.context, self.mpc, self.dynamics
         assert ctx is not None and mpc is not None
@@ -540,7 +595,7 @@ class MPCController:
         if self.estimator is not None:
             if self._last is not None:
                 scale = self.estimator.update(*self._last, x)
-                mpc.dynamics = dynamics = self.estimator.model(scale)
+                mpc.dynamics = dynamics = self._model(scale)
             self.friction_scale.append(self.estimator.scale)
         u = mpc.control(x, t)
         window = mpc.plan

@@ -63,7 +63,7 @@ from bilevel.executors import (
 from bilevel.executors import run_tasks as _run_tasks
 from bilevel.io import write_npz
 from bilevel.validate.execute import CONTROLLERS, execute_plan
-from bilevel.validate.feedback import MPCController, MPCSettings
+from bilevel.validate.feedback import MPCController, MPCSettings, check_plan
 from bilevel.validate.model import SimConfig, import_mujoco
 from bilevel.validate.perturb import Perturbations, PerturbationSample
 from bilevel.validate.plans import Plan, PlanError, load_results
@@ -414,6 +414,9 @@ def validate_plans(
     dup = sorted({i for i in ids if ids.count(i) > 1})
     if dup:
         raise InvalidInputError("plans", f"duplicate run ids: {', '.join(dup)}")
+    if closed_loop:
+        for p in plans:  # fail early: MPC rebuilds the planner's model from the plan
+            check_plan(p)
     import_mujoco()  # fail early, with the pip extra named, rather than in every task
     if figure:
         require("matplotlib", "mujoco", "the validation figure")

@@ -1,0 +1,330 @@
+"""Closed-loop execution in MuJoCo (bilevel.validate.feedback): measurement, friction
+estimation, the MPC controller in the loop, the study's MPC rows and executors."""
+
+from __future__ import annotations
+
+import json
+import math
+from functools import cache
+
+import numpy as np
+import pytest
+
+from bilevel.config import resolve
+from bilevel.dynamics import make_dynamics
+from bilevel.errors import InvalidInputError
+from bilevel.validate import (
+    ControlInput,
+    MPCController,
+    MPCSettings,
+    Perturbations,
+    PerturbationSample,
+    constant_push_plan,
+    plan_from_arrays,
+)
+from bilevel.validate.feedback import FrictionEstimator, measured_state, touch_off_shift
+from bilevel.validate.scenes import BoxState
+
+HALF = 0.01  # the default box's half side [m]
+RADIUS = 0.001  # the default pusher radius [m]
+
+
+def rollout_plan(controls, model: str = "point", run_id: str = "roll", mode="quasi_dynamic"):
+    """A plan whose states are the planner's model rolled out under ``controls`` and whose
+    goal is where that rollout ends, with the meta ``bilevel run`` writes (config, goal)."""
+    controls = np.asarray(controls, dtype=float)
+    cfg = resolve({"task": {"horizon": len(controls), "mode": mode},
+                   "contact_model": {"name": model}})
+    dyn = make_dynamics(cfg)
+    xs, forces = [dyn.x0], []
+    for t, u in enumerate(controls):
+        forces.append(dyn.readouts(xs[-1], u, t)["contact_forces"])
+        xs.append(dyn.step(xs[-1], u, t))
+    goal = math.degrees(xs[-1][0])
+    meta = {"model": model, "n_points": dyn.n_points, "mode": mode, "goal_deg": goal,
+            "goal": goal, "task": cfg.task.model_dump(),
+            "contact_model": cfg.contact_model.model_dump(), "config": cfg.to_dict(),
+            "task_name": "box_rotation", "layout": dyn.layout.to_dict()}
+    return plan_from_arrays(np.array(xs), controls, np.array(forces), meta, run_id=run_id)
+
+
+@cache
+def turning_plan():
+    """Slide the point 7 mm down the face in 5 steps, push once (the box turns 3.6 deg),
+    hold: T = 12, so that a controller has six steps to correct what the push did."""
+    controls = [[0.5, -6.0]] * 5 + [[22.0, -2.0]] + [[0.3, 0.0]] * 6
+    return rollout_plan(controls)
+
+
+def _input(yaw=0.0, pusher=(-0.011, 0.0), pad_yaw=0.0, position=(0.0, 0.0),
+           pusher_velocity=(0.0, 0.0), pad_yaw_rate=0.0, yaw_rate=0.0):
+    box = BoxState(np.array(position, float), float(yaw), np.zeros(2), float(yaw_rate))
+    return ControlInput(time=0.0, step=0, substep=0, index=0, box=box,
+                        pusher=np.array(pusher, float), pad_yaw=float(pad_yaw),
+                        pusher_velocity=np.array(pusher_velocity, float),
+                        pad_yaw_rate=float(pad_yaw_rate))
+
+
+# ----------------------------------------------------------------------------- measurement
+
+
+def test_touch_off_moves_points_with_the_executed_face_and_corner():
+    # executed box 1 mm larger (dx = -0.5 mm): a point on its left face maps onto the plan's
+    box = BoxState(np.zeros(2), 0.0, np.zeros(2), 0.0)
+    w = touch_off_shift(box, np.array([-0.0115, 0.002]), HALF + 5e-4, -5e-4)
+    np.testing.assert_allclose(w, [5e-4, 0.0], atol=1e-15)
+    # the box turned by 30 deg: the shift follows the face's normal, not the world x axis
+    th = math.radians(30.0)
+    box = BoxState(np.array([0.1, 0.2]), th, np.zeros(2), 0.0)
+    n = np.array([math.cos(th), math.sin(th)])
+    t_ = np.array([-math.sin(th), math.cos(th)])
+    p = box.position - 0.0115 * n + 0.003 * t_
+    np.testing.assert_allclose(touch_off_shift(box, p, HALF + 5e-4, -5e-4), 5e-4 * n,
+                               atol=1e-15)
+    # beside a corner both coordinates move
+    p = box.position - 0.0112 * n - 0.0112 * t_
+    np.testing.assert_allclose(touch_off_shift(box, p, HALF + 5e-4, -5e-4),
+                               5e-4 * (n + t_), atol=1e-15)
+
+
+def test_measured_state_puts_pressed_points_on_the_surface():
+    plan = constant_push_plan("point", 1, 10.0, horizon=3)
+    dyn = make_dynamics(resolve({"task": {"horizon": 3}, "contact_model": {"name": "point"}}))
+    # the compliant pad pressed 0.2 mm into the face, 3 mm below the centre
+    m = measured_state(plan, dyn, _input(pusher=(-HALF - RADIUS + 2e-4, -0.003)))
+    np.testing.assert_allclose(m.x, [0.0, -HALF - RADIUS, -0.003], atol=1e-15)
+    assert abs(dyn.signed_distance(m.x)[0]) < 1e-15
+    # a gap is kept as it is
+    m = measured_state(plan, dyn, _input(pusher=(-HALF - RADIUS - 5e-4, 0.001), yaw=0.1))
+    np.testing.assert_allclose(m.x, [0.1, -HALF - RADIUS - 5e-4, 0.001], atol=1e-15)
+
+
+def test_measured_state_places_fdlc_points_on_the_pad_line():
+    plan = constant_push_plan("fdlc", 2, 10.0, horizon=3, width=0.005)
+    dyn = make_dynamics(resolve({"task": {"horizon": 3}, "contact_model": {"name": "fdlc"}}))
+    psi = 0.2
+    body = np.array([-0.02, 0.001])  # away from the box: no projection
+    m = measured_state(plan, dyn, _input(pusher=body, pad_yaw=psi), pad="flat",
+                       pad_width=0.005)
+    along = np.array([-math.sin(psi), math.cos(psi)])
+    np.testing.assert_allclose(m.x[1:3], body - 0.0025 * along, atol=1e-15)
+    np.testing.assert_allclose(m.x[3:5], body + 0.0025 * along, atol=1e-15)
+    np.testing.assert_allclose(m.offset, 0.0, atol=1e-15)
+    # dynamic mode: point velocities from the body's and the pad yaw's rates
+    dyn_d = make_dynamics(resolve({"task": {"horizon": 3, "mode": "dynamic"},
+                                   "contact_model": {"name": "fdlc"}}))
+    m = measured_state(plan, dyn_d, _input(pusher=body, pad_yaw=psi, yaw_rate=0.5,
+                                           pusher_velocity=(0.01, 0.02), pad_yaw_rate=2.0))
+    across = np.array([-math.cos(psi), -math.sin(psi)])
+    v = m.x[5:]
+    assert v[0] == 0.5
+    np.testing.assert_allclose(v[1:3], [0.01, 0.02] - 0.0025 * 2.0 * across, atol=1e-15)
+    np.testing.assert_allclose(v[3:5], [0.01, 0.02] + 0.0025 * 2.0 * across, atol=1e-15)
+
+
+def test_point_plan_on_a_flat_pad_reads_the_touching_end():
+    plan = constant_push_plan("point", 1, 10.0, horizon=3)
+    dyn = make_dynamics(resolve({"task": {"horizon": 3}, "contact_model": {"name": "point"}}))
+    # the box turned 10 deg, the pad did not: only the pad's upper end touches the face
+    th = math.radians(10.0)
+    n, t_ = np.array([math.cos(th), math.sin(th)]), np.array([-math.sin(th), math.cos(th)])
+    end = -(HALF + RADIUS - 1e-4) * n - 0.003 * t_  # 0.1 mm into the face
+    body = end - np.array([0.0, 0.0025])  # the end is 2.5 mm above the body on the pad
+    m = measured_state(plan, dyn, _input(yaw=th, pusher=body), pad="flat", pad_width=0.005)
+    on_face = -(HALF + RADIUS) * n - 0.003 * t_
+    # the pressure centre of the pressed samples (0.5 mm apart), put on the face
+    assert np.linalg.norm(m.x[1:] - on_face) < 2e-4
+    # position commands keep the body where it is relative to that point: along the pad
+    assert m.offset[0] == 0.0 and -0.0025 <= m.offset[1] < -0.002
+    # the body's centre would have read as a 0.3 mm gap
+    assert dyn.signed_distance(np.concatenate([[th], body]))[0] > 2e-4
+
+
+def test_mpc_settings_reject_bad_values():
+    for kwargs, name in [({"iterations": 0}, "mpc.iterations"), ({"kappa": -1.0}, "mpc.kappa"),
+                         ({"horizon": 0}, "mpc.horizon"),
+                         ({"line_search_steps": 0}, "mpc.line_search_steps"),
+                         ({"friction_smoothing": 2.0}, "mpc.friction_smoothing"),
+                         ({"time_limit": 0.0}, "mpc.time_limit"),
+                         ({"track_pusher": -1.0}, "mpc.track_pusher"),
+                         ({"model_set": ("noequals",)}, "mpc.model_set"),
+                         ({"stages": ((1e-3,),)}, "mpc.stages"),
+                         ({"stages": ((1e-3, 0.0), (1e-5, 0.0)), "iterations": 1},
+                          "mpc.iterations")]:
+        with pytest.raises(InvalidInputError) as err:
+            MPCSettings(**kwargs)
+        assert err.value.field == name
+
+
+# ----------------------------------------------------------------------------- estimation
+
+
+def test_friction_estimator_recovers_the_plants_friction():
+    plan = turning_plan()
+    dyn = make_dynamics(resolve(plan.meta["config"]))
+    est = FrictionEstimator(dyn)
+    plant = est.model(1.3)
+    x, u = plan.states[5], plan.controls[5]  # the push
+    assert plant.step(x, u, 5)[0] < 1e-9 < dyn.step(x, u, 5)[0]  # 1.3x sticks, 1x turns
+    # a push that did not move the box raises the estimate to where the model sticks too
+    s = est.update(x, u, 5, plant.step(x, u, 5))
+    assert 1.0 < s <= 1.3 and est.model(s).step(x, u, 5)[0] < 1e-6
+    # a harder push that turned the box less than the model says identifies the scale
+    u2 = np.array([30.0, -2.0])
+    moved = plant.step(x, u2, 5)
+    assert moved[0] > 0.01
+    assert est.update(x, u2, 5, moved) == pytest.approx(1.3, abs=0.011)
+    # a step in which nothing moved and nothing was predicted leaves it alone
+    rest = plan.states[0]
+    assert est.update(rest, np.zeros(2), 0, rest) == pytest.approx(1.3, abs=0.011)
+
+
+# ----------------------------------------------------------------------------- MuJoCo
+
+
+@pytest.fixture(scope="module")
+def mujoco():
+    import mujoco  # part of the test dependencies: a missing install fails, never skips
+
+    return mujoco
+
+
+#: the settings of the MuJoCo tests: the defaults with a short iteration budget
+SETTINGS = MPCSettings(iterations=2)
+
+
+def test_mpc_corrects_a_wrong_friction_that_open_loop_does_not(mujoco):
+    from bilevel.validate import execute_plan
+
+    plan = turning_plan()
+    goal = plan.goal_deg
+    assert goal > 3.0
+    stiff = PerturbationSample(mu_surface_scale=1.3)  # the box sticks 30 % harder
+    nominal = execute_plan(plan, "admittance", "point")
+    assert abs(math.degrees(nominal.final_yaw) - goal) < 0.5  # the plan transfers
+    open_loop = execute_plan(plan, "admittance", "point", sample=stiff)
+    assert math.degrees(open_loop.final_yaw) - goal < -3.0  # the push does not turn it
+    controller = MPCController(SETTINGS)
+    closed = execute_plan(plan, "admittance", "point", sample=stiff, policy=controller)
+    assert abs(math.degrees(closed.final_yaw) - goal) < 1.0
+    summary = closed.controller
+    assert summary["friction_scale"][-1] == pytest.approx(1.3, abs=0.1)
+    assert summary["timing"]["replans"] == plan.horizon
+    assert summary["effort"] > float(np.sum(plan.controls**2))  # it pushed harder
+
+
+class Spy(MPCController):
+    """Records the state handed to the MPC at every replan."""
+
+    def start(self, context):
+        super().start(context)
+        self.seen: list[tuple[int, np.ndarray]] = []
+        control = self.mpc.control
+
+        def spy(x, t):
+            self.seen.append((t, np.array(x)))
+            return control(x, t)
+
+        self.mpc.control = spy
+
+
+def test_the_controller_receives_the_measured_state_every_planner_step(mujoco):
+    from bilevel.validate import SimConfig, execute_plan
+
+    plan = turning_plan()
+    sim = SimConfig()
+    sample = PerturbationSample(mu_surface_scale=0.8, box_size_scale=1.04)
+    spy = Spy(SETTINGS)
+    ex = execute_plan(plan, "admittance", "point", sim, sample, policy=spy)
+    steps = [t for t, _ in spy.seen]
+    assert steps == list(range(plan.horizon))
+    per_step = round(plan.task.time_step / sim.physics_dt) // sim.record_stride
+    yaw = np.array([x[0] for _, x in spy.seen])
+    # the recorded yaw at the start of every planner step, read by the loop
+    np.testing.assert_allclose(yaw, ex.yaw[: plan.horizon * per_step : per_step], atol=1e-12)
+    # ... which is not the plan's: the softer box turns further
+    assert np.max(np.abs(yaw - plan.yaw[:-1])) > math.radians(0.5)
+    # the pusher: the loop's record moved by the touch-off of the larger box (0.4 mm)
+    dx = (plan.task.box_side - plan.task.box_side * 1.04) / 2
+    points = np.array([x[1:3] for _, x in spy.seen])
+    recorded = ex.pusher[: plan.horizon * per_step : per_step]
+    n = np.stack([np.cos(yaw), np.sin(yaw)], axis=1)
+    tangent = np.stack([-np.sin(yaw), np.cos(yaw)], axis=1)
+    np.testing.assert_allclose(np.sum(points * tangent, axis=1),
+                               np.sum(recorded * tangent, axis=1), atol=1e-12)
+    # along the face normal: the touch-off dx, plus the depth of a pad pressed into the face
+    # (the measured point is put back on the surface)
+    depth = np.sum((recorded - points) * n, axis=1) - dx
+    assert np.all(depth > -1e-9) and np.all(depth < 4e-4) and np.any(depth > 1e-5)
+    # and what the MPC was given is what the controller recorded as measured
+    np.testing.assert_array_equal(np.array([x for _, x in spy.seen]), ex.controller["measured"])
+
+
+def _numbers(report, out):
+    timing = {"replan_median_ms", "replan_p95_ms", "replan_max_ms", "real_time_factor_median",
+              "real_time_factor_p95", "real_time_factor_max"}
+    rows = [{k: v for k, v in r.items() if k not in timing} for r in report.rows]
+    arrays = {}
+    for path in sorted((out / "trials").glob("*.npz")):
+        with np.load(path) as data:
+            arrays[path.name] = {k: data[k] for k in data.files if k != "replan_wall_time_s"}
+    return rows, arrays
+
+
+def test_local_and_dask_executors_give_identical_mpc_sweeps(mujoco, tmp_path):
+    from bilevel.executors import LocalExecutor, make_executor
+    from bilevel.validate import validate_plans
+
+    plan = turning_plan()
+    common = dict(trials=2, controller=["admittance", "mpc"], pad="point", figure=False,
+                  seed=5, mpc=SETTINGS, perturb=Perturbations())
+    with LocalExecutor(workers=2) as ex:
+        local = validate_plans([plan], tmp_path / "local", executor=ex, **common)
+    with make_executor("dask", workers=2) as ex:
+        dasked = validate_plans([plan], tmp_path / "dask", executor=ex, **common)
+    rows, arrays = _numbers(local, tmp_path / "local")
+    assert (rows, arrays.keys()) == _numbers(dasked, tmp_path / "dask")[:1] + (
+        _numbers(dasked, tmp_path / "dask")[1].keys(),)
+    for name, want in arrays.items():
+        got = _numbers(dasked, tmp_path / "dask")[1][name]
+        for key in want:
+            np.testing.assert_array_equal(got[key], want[key], err_msg=f"{name}:{key}")
+    mpc_row = local.row(plan.run_id, "mpc", "point")
+    for key in ("replan_median_ms", "replan_p95_ms", "replan_max_ms", "real_time_factor_median",
+                "real_time_factor_p95", "real_time_factor_max"):
+        assert mpc_row[key] > 0
+    assert mpc_row["replans"] == 2 * plan.horizon
+    assert mpc_row["replan_median_ms"] <= mpc_row["replan_p95_ms"] <= mpc_row["replan_max_ms"]
+    # the closed loop ran on the open loop's perturbations
+    ol = arrays[f"{plan.run_id}__admittance__point.npz"]
+    cl = arrays[f"{plan.run_id}__mpc__point.npz"]
+    for key in ("param_mu_surface", "param_mu_pusher", "param_box_side", "param_max_noise"):
+        np.testing.assert_array_equal(cl[key], ol[key])
+    assert cl["replan_iterations"].shape == (2, plan.horizon)
+    doc = json.loads((tmp_path / "local" / "validation.json").read_text())
+    assert doc["settings"]["mpc"]["iterations"] == SETTINGS.iterations
+    assert "replan_p95_ms" in (tmp_path / "local" / "validation.csv").read_text()
+
+
+def test_cli_mpc_options_and_errors(mujoco, tmp_path, capsys):
+    from bilevel.validate import write_results_dir
+    from bilevel.validate.command import main
+
+    results = write_results_dir(tmp_path / "res", [turning_plan()])
+    assert main([str(results), "--controller", "mpc", "--mpc-iterations", "0", "--quiet"]) == 2
+    assert "mpc.iterations" in capsys.readouterr().err
+    assert main([str(results), "--controller", "mpc", "--mpc-stage", "x", "--quiet"]) == 2
+    assert "mpc.stages" in capsys.readouterr().err
+    synthetic = write_results_dir(tmp_path / "syn", [constant_push_plan("point", 1, 10.0,
+                                                                        horizon=3)])
+    assert main([str(synthetic), "--controller", "mpc", "--quiet"]) == 2
+    assert "meta.config" in capsys.readouterr().err
+    out = tmp_path / "out"
+    assert main([str(results), "--controller", "admittance", "--controller", "mpc",
+                 "--mpc-iterations", "2", "--mpc-horizon", "4", "--trials", "1", "--workers",
+                 "1", "--pad", "point", "--no-figure", "--quiet", "--out", str(out)]) == 0
+    table = capsys.readouterr().out
+    assert "replan ms" in table and "mpc" in table
+    doc = json.loads((out / "validation.json").read_text())
+    assert doc["settings"]["mpc"]["horizon"] == 4
+    assert {r["controller"] for r in doc["runs"]} == {"admittance", "mpc"}
