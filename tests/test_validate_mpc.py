@@ -48,6 +48,26 @@ def rollout_plan(controls, model: str = "point", run_id: str = "roll", mode="qua
     return plan_from_arrays(np.array(xs), controls, np.array(forces), meta, run_id=run_id)
 
 
+def planar_rollout_plan(u, steps):
+    """A planar-push plan: the planner's model rolled out under a constant push ``u``, its
+    goal where the rollout ends."""
+    cfg = resolve({"task": {"name": "planar_push", "horizon": steps},
+                   "contact_model": {"name": "point"}})
+    dyn = make_dynamics(cfg)
+    u = np.asarray(u, dtype=float)
+    xs, forces = [dyn.x0], []
+    for t in range(steps):
+        forces.append(dyn.readouts(xs[-1], u, t)["contact_forces"])
+        xs.append(dyn.step(xs[-1], u, t))
+    goal = [float(xs[-1][0]), float(xs[-1][1]), math.degrees(xs[-1][2])]
+    meta = {"model": "point", "n_points": 1, "mode": "quasi_dynamic", "goal": goal,
+            "task_name": "planar_push", "layout": dyn.layout.to_dict(),
+            "task": cfg.task.model_dump(), "contact_model": cfg.contact_model.model_dump(),
+            "config": cfg.to_dict()}
+    return plan_from_arrays(np.array(xs), np.tile(u, (steps, 1)), np.array(forces), meta,
+                            run_id="planar")
+
+
 @cache
 def turning_plan():
     """Slide the point 7 mm down the face in 5 steps, push once (the box turns 3.6 deg),
@@ -211,6 +231,26 @@ def test_mpc_corrects_a_wrong_friction_that_open_loop_does_not(mujoco):
     assert summary["friction_scale"][-1] == pytest.approx(1.3, abs=0.1)
     assert summary["timing"]["replans"] == plan.horizon
     assert summary["effort"] > float(np.sum(plan.controls**2))  # it pushed harder
+
+
+def test_planar_mpc_corrects_a_wrong_support_friction(mujoco):
+    from bilevel.validate import execute_plan
+
+    plan = planar_rollout_plan([8.0, 0.0], 10)  # 10 mm along +x
+    goal = plan.goal_position
+    assert goal[0] > 0.009
+    stiff = PerturbationSample(mu_surface_scale=1.3)
+    open_loop = execute_plan(plan, "admittance", "point", sample=stiff)
+    assert np.linalg.norm(open_loop.final_position - goal) > 2e-3  # 2.7 mm short
+    closed = execute_plan(plan, "admittance", "point", sample=stiff,
+                          policy=MPCController(SETTINGS))
+    assert np.linalg.norm(closed.final_position - goal) < 5e-4
+    assert abs(closed.final_yaw) < math.radians(0.5)
+    assert closed.controller["friction_scale"][-1] == pytest.approx(1.3, abs=0.1)
+    # the box's measured position is the planner's state
+    x = closed.controller["measured"]
+    assert x.shape == (plan.horizon, plan.states.shape[1])
+    assert x[-1, 0] > 0.5 * goal[0]
 
 
 class Spy(MPCController):

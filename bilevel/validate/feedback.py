@@ -21,32 +21,55 @@ Measurement (:func:`measured_state`)
 ------------------------------------
 The planner's state is ``q = [box pose, p_1, ..., p_N]`` (and ``v`` in dynamic mode).
 The box's yaw and position are read from MuJoCo as they are. The pusher is one rigid body;
-its points are put where the planner's points sit on it. Its position minus the touch-off
-shift (the same shift the open-loop execution adds to the planned path, so both controllers
-work in the frame of the plan) is the body's point :math:`b`; the pad's line through it has
-the direction :math:`a = (-\sin\psi, \cos\psi)` at the measured pad yaw :math:`\psi`. FDLC's
-``N`` points lie on it at the planned spacing (``contact_model.width``; the controller does
-not know a perturbed pad width):
+its points are put where the planner's points sit on it.
 
-.. math:: p_i = b + y_i\,a,\qquad y_i \in \mathrm{linspace}(-w/2, w/2, N).
+- *Touch-off.* The executed box may be larger or smaller than the planned one (the
+  ``box_size`` perturbation); open loop shifts the planned path so that the pusher starts
+  on the real face. The measurement maps the pusher into the plan's frame the same way,
+  along the normal of the face it is at, at the measured yaw (:func:`touch_off_shift`;
+  the open loop's constant world-x shift read a 0.5 mm box error as a growing gap once the
+  box had turned, and the MPC then pushed a box it thought it was not touching).
+- *Points on the pad.* The body's point :math:`b` and the pad's line through it, direction
+  :math:`a = (-\sin\psi, \cos\psi)` at the measured pad yaw :math:`\psi`. FDLC's ``N``
+  points lie on it at the planned spacing (``contact_model.width``; the controller does not
+  know a perturbed pad width): :math:`p_i = b + y_i\,a`,
+  :math:`y_i \in \mathrm{linspace}(-w/2, w/2, N)`, with velocities
+  :math:`\dot b + y_i \dot\psi\,(-\cos\psi, -\sin\psi)`. A point plan's single point on a
+  flat pad is the pad's contact point: the pressure centre of the pad's samples pressed
+  into the box (weights: their depth), or the sample nearest to the box when none touches
+  (on a pad that is not parallel to the face only an end touches, and the body's centre
+  would read as a gap). Position commands keep the body's offset from the points'
+  centroid.
+- *Rigid contact.* A point that the compliant pad has pressed into the box (signed distance
+  :math:`\phi_i < 0`, about ``f_n / K`` = 0.2 mm at 10 N) is moved back onto the surface
+  along the outward normal :math:`\partial\phi_i/\partial p_i`: the planner's contact is
+  rigid, and a penetrating state would make its next step push the point out with a
+  spurious impulse.
 
-A point plan's single point on a flat pad is the pad's contact point, :math:`y_1` = the
-pressure centre of the pad's samples that are pressed into the box (weights: their depth),
-or the sample nearest to the box when none touches: on a pad that is not parallel to the
-face only an end touches, and the body's centre would read as a gap. Position commands keep
-the body's offset :math:`b - \bar p` from the points' centroid. Point velocities are
-:math:`\dot b + y_i \dot\psi\,(-\cos\psi, -\sin\psi)`. A point
-that the compliant pad has pressed into the box (signed distance :math:`\phi_i < 0`, about
-``f_n / K`` = 0.2 mm at 10 N) is moved back onto the surface along the outward normal
-:math:`\partial\phi_i/\partial p_i`: the planner's contact is rigid, and a penetrating
-state would make its next step push the point out with a spurious impulse.
+The controller's model (:class:`MPCSettings`)
+---------------------------------------------
+The plan's own model and cost (``meta.config``, optionally changed by ``model_set``), with
+two changes that the measurements on the box task asked for
+(``bilevel validate --controller mpc``, README "Closed-loop execution (MPC)"):
 
-Replan settings (:class:`MPCSettings`)
---------------------------------------
-Each replan is one iLQR stage at ``kappa`` on the exact forward model. The defaults come
-from ``experiments/mpc_validate.py`` (README, "Closed-loop execution (MPC)"); the
-phase-1 finding (:mod:`bilevel.mpc`) is that replans at the study's last kappa (1e-7)
-accept no step from a sticking state, while 1e-5 corrects a friction error.
+- *Friction estimate* (``estimate_friction``, :class:`FrictionEstimator`): the box's
+  support friction is re-identified after every step from the measured motion, and the
+  replans use the model with the estimate. Without it a replan from a box that a push did
+  not turn repeats the push that its model says is enough: MPC has no integral action
+  against a friction error. Through the admittance interface only: under position commands
+  the servo applies whatever force the path needs, the motion does not identify friction
+  (the estimate drifted to the bound in a nominal planar push). With it, a 30 % friction
+  error is identified to a few percent in one step (tests/test_validate_mpc.py).
+- *Smoothed support friction* (``friction_smoothing`` = 1e-3 m/s, the study's first
+  continuation stage): in the exact model a box below the friction limit does not move and
+  the exact Jacobians vanish; a replan from a sticking box then stalls short of the goal.
+  With viscous friction below 1 mm/s of corner speed, pushing harder always helps in the
+  model, and the shortfall of the predicted creep is made up in the following replans.
+
+Each replan is one iLQR stage at ``kappa`` = 1e-5 with 10 step lengths (the study's): with 4
+step lengths (the phase-1 default) a replan from a sticking box finds no acceptable step,
+while the study's shortest steps accept a fraction of the huge Newton step that crosses
+the friction limit.
 """
 
 from __future__ import annotations
@@ -101,7 +124,8 @@ class MPCSettings:
         open-loop plan's rows).
     estimate_friction : bool
         Estimate the support friction online (:class:`FrictionEstimator`) and replan on
-        the model with the estimate: the controller's integral action.
+        the model with the estimate: the controller's integral action. Admittance only:
+        under position commands the applied force is the servo's, not ``u``.
     track_pusher : float
         Weight [1/m^2] of a plan-tracking term :math:`w \\sum_t \\|p_t - \\bar p_t\\|^2` on the
         pusher points (``\\bar p`` the open-loop plan's) added to every stage of the
@@ -530,7 +554,10 @@ class MPCController:
         else:
             dynamics, cost = self.model
         # the estimator identifies the exact model; the controller plans on its smoothed copy
-        self.estimator = FrictionEstimator(dynamics) if s.estimate_friction else None
+        # only forces identify friction: under position commands the servo makes whatever
+        # force the path needs, so the step (x, u) -> x' is not the model's
+        estimate = s.estimate_friction and context.actuation == "admittance"
+        self.estimator = FrictionEstimator(dynamics) if estimate else None
         self._smoothed: dict[float, Any] = {}
         exact = dynamics
         if s.friction_smoothing > 0:
