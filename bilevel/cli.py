@@ -380,7 +380,9 @@ def _cmd_identify(args: argparse.Namespace) -> int:
     b, a = result.before_one_step, result.after_one_step
     print(f"one-step prediction error (weighted RMS): {b['weighted_rms']:.4g} -> "
           f"{a['weighted_rms']:.4g}; yaw {b['yaw_rms_deg']:.3g} -> {a['yaw_rms_deg']:.3g} "
-          f"deg, positions {b['position_rms_mm']:.3g} -> {a['position_rms_mm']:.3g} mm")
+          f"deg, positions {b['position_rms_mm']:.3g} -> {a['position_rms_mm']:.3g} mm"
+          + (f", box centre {b['box_position_rms_mm']:.3g} -> {a['box_position_rms_mm']:.3g} mm"
+             if "box_position_rms_mm" in b else ""))
     if args.multi_step > 1:
         print(f"{args.multi_step}-step prediction error (weighted RMS): "
               f"{result.before['weighted_rms']:.4g} -> {result.after['weighted_rms']:.4g}")
@@ -482,8 +484,8 @@ def build_parser() -> argparse.ArgumentParser:
                        ".csv files (formats below)")
     ident.add_argument("--params", required=True, metavar="A,B,...",
                        help="parameters to fit, e.g. mu_surface,mu_pusher,stiffness,damping "
-                       "(box_rotation: mu_surface, mu_pusher, box_mass, pusher_mass, "
-                       "pusher_radius; fdlc: stiffness, damping)")
+                       "(box_rotation and planar_push: mu_surface, mu_pusher, box_mass, "
+                       "pusher_mass, pusher_radius; fdlc: stiffness, damping)")
     ident.add_argument("--task", default=None, help="task of the model (default: the data's, "
                        "else box_rotation)")
     ident.add_argument("--contact-model", default=None,

@@ -65,14 +65,16 @@ Every file gives whole trajectories; several files can be fitted together if the
 from the same model (task, mode, contact model, point count).
 
 ``bilevel validate`` trial files (``OUT/trials/<run id>__<controller>__<pad>.npz``): the
-recorded box yaw ``yaw_deg`` (trials, K) and pusher position ``pusher`` (trials, K, 2) at
-the times ``time`` (K,) are sampled at the planner steps ``t h``; the controls are the
-plan's (open loop; the force noise of the trial is not recorded and stays in the
-residual). The plan is read from ``RESULTS/runs/<run id>.npz`` (``RESULTS`` is found as
-``OUT/..`` or given by ``plans=``/``--plans``). States: ``[yaw, points]`` with the points
-at the pusher position plus the planner's point offsets along the pad, turned by the pad
-yaw (``pad_yaw_deg`` if the file has it, else the planned line angle); ``dynamic`` mode
-velocities are ``(q_t - q_{t-1}) / h`` (the model's own definition), ``v_0`` the plan's.
+recorded box yaw ``yaw_deg`` (trials, K), pusher position ``pusher`` (trials, K, 2) and,
+for a box that translates (planar pushing), box centre ``position`` (trials, K, 2) at the
+times ``time`` (K,) are sampled at the planner steps ``t h``; the controls are the plan's
+(open loop; the force noise of the trial is not recorded and stays in the residual). The
+plan is read from ``RESULTS/runs/<run id>.npz`` (``RESULTS`` is found as ``OUT/..`` or
+given by ``plans=``/``--plans``), and the states take its task's layout: the box yaw and
+(planar pushing) centre as recorded, the points at the pusher position plus the planner's
+point offsets along the pad, turned by the pad yaw (``pad_yaw_deg`` if the file has it,
+else the planned line angle); ``dynamic`` mode velocities are ``(q_t - q_{t-1}) / h`` (the
+model's own definition), ``v_0`` the plan's.
 
 Plain NPZ (a plan file ``runs/<id>.npz`` is one):
 
@@ -91,9 +93,10 @@ with the same value, in file order, form one trajectory; without it the file is 
 trajectory), the state ``x0 .. x{nx-1}`` and the control ``u0 .. u{nu-1}`` applied from
 this step to the next (left empty on a trajectory's last row).
 
-Layouts (box_rotation with N points): ``x = [theta, x_1, y_1, ..., x_N, y_N]`` (rad, m),
-followed by the velocities of the same coordinates in ``dynamic`` mode;
-``u = [u_x1, u_y1, ..., u_xN, u_yN]`` (N, world frame). The model comes from the files'
+Layouts (N points): box_rotation ``x = [theta, x_1, y_1, ..., x_N, y_N]`` (rad, m),
+planar_push ``x = [x_box, y_box, theta, x_1, y_1, ..., x_N, y_N]`` (m, rad, m), followed
+by the velocities of the same coordinates in ``dynamic`` mode; ``u = [u_x1, u_y1, ...,
+u_xN, u_yN]`` (N, world frame). The model comes from the files'
 meta (trial files: the plan's config), else the defaults; a ``config`` mapping (``bilevel
 identify --config FILE --set KEY=VALUE``, ``--task``, ``--contact-model``) overrides it.
 
@@ -145,9 +148,10 @@ __all__ = [
 FORMAT_HELP = """\
 data formats:
   bilevel validate trial files (RESULTS/validation/trials/*.npz): yaw_deg (trials, K),
-    pusher (trials, K, 2), time (K,) [, pad_yaw_deg (trials, K)], meta (run_id); sampled at
-    the planner steps; the controls are the plan's, read from RESULTS/runs/<run_id>.npz
-    (--plans RESULTS when the trials are not under RESULTS/validation).
+    pusher (trials, K, 2), time (K,) [, pad_yaw_deg (trials, K)], meta (run_id), and for
+    planar_push plans the box centre position (trials, K, 2); sampled at the planner steps;
+    the controls are the plan's, read from RESULTS/runs/<run_id>.npz (--plans RESULTS when
+    the trials are not under RESULTS/validation).
   plain .npz: states (T+1, nx) or (B, T+1, nx); controls (T, nu) or (B, T, nu);
     optional meta: 0-d string with a JSON object {"config": {"task": {...},
     "contact_model": {...}}} or {"task": {...}, "contact_model": {...}}. A plan file
@@ -155,8 +159,9 @@ data formats:
   .csv: header, one row per planner step: [trajectory,] x0..x{nx-1}, u0..u{nu-1}; rows
     with the same trajectory value form one trajectory; the controls of a trajectory's last
     row are left empty.
-  layout (box_rotation, N points): x = [theta, x_1, y_1, ..., x_N, y_N] (rad, m), then
-    the same coordinates' velocities in dynamic mode; u = [u_x1, u_y1, ...] (N).
+  layout (N points): box_rotation x = [theta, x_1, y_1, ..., x_N, y_N] (rad, m);
+    planar_push x = [x_box, y_box, theta, x_1, y_1, ..., x_N, y_N] (m, rad, m); then the
+    same coordinates' velocities in dynamic mode; u = [u_x1, u_y1, ...] (N).
 
 outputs in --out: identified.toml (the fitted [task] and [contact_model] tables:
   `bilevel run identified.toml` re-plans with them), identify.json (values, standard
@@ -338,8 +343,25 @@ def _load_trials(path: Path, npz: Any, plans: Path | None
         raise DataError(f"{src}:time", f"has no sample at the planner step t = {k * h:g} s "
                         f"(nearest {t[idx[k]]:g} s); the recording must include every "
                         "planner step")
+    layout = plan.state_layout
+    position = None
+    if layout.position is not None:  # a box that translates: its recorded centre
+        if "position" not in npz.files:
+            raise DataError(f"{src}:position", f"missing; the plan's task "
+                            f"{plan.task_name!r} moves the box, whose centre (trials, K, 2) "
+                            "a trial file of it records")
+        position = _check_array(npz["position"], src, "position", (3,))
+        if position.shape != (n_trials, K, 2):
+            raise DataError(f"{src}:position", f"has shape {position.shape}, expected "
+                            f"{(n_trials, K, 2)} like pusher")
+    known = {layout.yaw} | (set(range(*layout.position)) if layout.position else set())
+    if set(range(*layout.object)) - known:
+        raise DataError(f"{src}:meta.run_id", f"the plan's task {plan.task_name!r} has object "
+                        f"coordinates {list(range(*layout.object))} beyond the yaw and the "
+                        "position a trial file records")
     # the planner's point offsets along the pad (pad frame), turned by the pad yaw
     offsets = plan.points[0] - plan.centroid[0]
+    line0 = planned_line_angle(plan)[0]
     notes = []
     if N > 1:
         if pad_yaw is None:
@@ -348,25 +370,29 @@ def _load_trials(path: Path, npz: Any, plans: Path | None
                          "along the planned line angle")
         else:
             psi = np.radians(pad_yaw[:, idx])
-            psi = psi - psi[:, :1] + planned_line_angle(plan)[0]
+            psi = psi - psi[:, :1] + line0
     trajectories = []
-    nq = 1 + 2 * N
+    nq = layout.nq
+    a, b = layout.pusher
     for i in range(n_trials):
         q = np.empty((T + 1, nq))
-        q[:, 0] = np.radians(yaw[i, idx])
+        q[:, layout.yaw] = np.radians(yaw[i, idx])
+        if position is not None:
+            q[:, layout.position[0] : layout.position[1]] = position[i, idx]
         c = pusher[i, idx]
         if N == 1:
-            q[:, 1:] = c
+            q[:, a:b] = c
         else:
-            cs, sn = np.cos(psi[i] - planned_line_angle(plan)[0]), \
-                np.sin(psi[i] - planned_line_angle(plan)[0])
+            cs, sn = np.cos(psi[i] - line0), np.sin(psi[i] - line0)
             rx = cs[:, None] * offsets[None, :, 0] - sn[:, None] * offsets[None, :, 1]
             ry = sn[:, None] * offsets[None, :, 0] + cs[:, None] * offsets[None, :, 1]
             pts = np.stack([c[:, None, 0] + rx, c[:, None, 1] + ry], axis=-1)
-            q[:, 1:] = pts.reshape(T + 1, 2 * N)
-        if not np.all(np.isfinite(q)):
-            raise DataError(f"{src}:yaw_deg", f"trial {i} has non-finite samples at the "
-                            "planner steps")
+            q[:, a:b] = pts.reshape(T + 1, 2 * N)
+        for name, arr in (("yaw_deg", yaw), ("pusher", pusher), ("position", position),
+                          ("pad_yaw_deg", pad_yaw if N > 1 else None)):
+            if arr is not None and not np.all(np.isfinite(arr[i, idx])):
+                raise DataError(f"{src}:{name}", f"trial {i} has non-finite samples at the "
+                                "planner steps")
         if plan.dynamic:
             v = np.empty_like(q)
             v[0] = plan.states[0, nq:]
@@ -854,7 +880,9 @@ class PredictionProblem:
         return out
 
     def error_summary(self, ev: Evaluation) -> dict[str, Any]:
-        """Prediction error of an evaluation: weighted RMS and per-coordinate RMS (SI)."""
+        """Prediction error of an evaluation: weighted RMS, RMS of the yaw [deg], of the
+        other configuration coordinates [mm] (``position_rms_mm``), of the box centre [mm]
+        (``box_position_rms_mm``, a box that translates) and per coordinate (SI)."""
         res = ev.residuals.reshape(-1, self.nx)
         w = np.where(self.weights > 0, self.weights, 1.0)
         raw = res / w  # x_hat - x in physical units
@@ -869,6 +897,9 @@ class PredictionProblem:
             "yaw_rms_deg": float(np.degrees(np.sqrt(np.mean(raw[:, self.layout.yaw] ** 2)))),
             "position_rms_mm": float(1e3 * np.sqrt(np.mean(raw[:, others] ** 2)))
             if others else 0.0,
+            **({"box_position_rms_mm": float(1e3 * np.sqrt(np.mean(
+                raw[:, self.layout.position[0] : self.layout.position[1]] ** 2)))}
+               if self.layout.position is not None else {}),
             "per_coordinate_rms": {n: float(np.sqrt(np.mean(raw[:, j] ** 2)))
                                    for j, n in enumerate(names)},
         }
@@ -1274,9 +1305,17 @@ def _figure(result: IdentifyResult, path: Path) -> Path:
     ds = result.dataset
     show = list(range(min(3, len(ds.trajectories))))
     layout = make_dynamics(resolve(model_config(ds.config))).layout
-    a = layout.pusher[0]
-    rows = [(layout.yaw, "yaw [deg]", np.degrees), (a, "pusher x_1 [mm]", lambda v: 1e3 * v),
-            (a + 1, "pusher y_1 [mm]", lambda v: 1e3 * v)]
+    def mm(v: np.ndarray) -> np.ndarray:
+        return 1e3 * v
+
+    if layout.position is not None:  # a box that translates: its pose
+        a = layout.position[0]
+        rows = [(a, "box x [mm]", mm), (a + 1, "box y [mm]", mm),
+                (layout.yaw, "yaw [deg]", np.degrees)]
+    else:
+        a = layout.pusher[0]
+        rows = [(layout.yaw, "yaw [deg]", np.degrees), (a, "pusher x_1 [mm]", mm),
+                (a + 1, "pusher y_1 [mm]", mm)]
     fig = Figure(figsize=(4.2 * len(show), 7.5))
     FigureCanvasAgg(fig)
     axes = fig.subplots(len(rows), len(show), squeeze=False, sharex="col")

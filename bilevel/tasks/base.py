@@ -423,6 +423,42 @@ class Task:
         raise InvalidInputError("params", f"task {self.name!r} declares no differentiable "
                                 f"parameters of its own, asked for {list(names)}")
 
+    def pusher_parameter_derivative(self, data: StepData, name: str) -> SparseDirections:
+        r"""The one direction of a pusher parameter every pusher task shares.
+
+        By the conventions (pusher coordinates at ``layout.pusher``, point ``i`` of mass
+        ``M w_i``, ``w`` the contact model's mass fractions, contact rows at
+        ``contact_rows``, ``phi = sd - r``):
+
+        - ``pusher_mass``: ``dP_jj = w_i``, ``dq_j = -w_i v_prev,j`` on point i's
+          coordinates;
+        - ``pusher_radius``: ``db = -dg/dphi`` on the contact rows (the rows' ``G`` do not
+          depend on it: ``J_n, J_t`` use the point's centre);
+        - ``mu_pusher``: the contact model's ``dG/dmu, dg/dmu`` on the contact rows.
+        """
+        n, m, h, mu = self.n, self.m, self.h, self.table.mu_pusher
+        if name == "pusher_mass":
+            a, b = self.layout.pusher
+            j = np.arange(a, b)
+            w = np.repeat(self.contact_model.mass_fractions(), 2)
+            dq = np.zeros((n, 1))
+            dq[j, 0] = -w * np.asarray(data.v_prev)[a:b]
+            dP = (j, j, np.zeros(j.size, np.intp), w.astype(float))
+            return SparseDirections(1, dP=dP, dq=dq, db=np.zeros((m, 1)))
+        geometry = self.contact_geometry(data.q)
+        if name == "pusher_radius":
+            db = np.zeros((m, 1))
+            db[self.contact_rows, 0] = -self.contact_model.cone_gap_derivative(geometry, h, mu)
+            return SparseDirections(1, dq=np.zeros((n, 1)), db=db)
+        if name == "mu_pusher":
+            dG, dg = self.contact_model.cone_mu_derivative(geometry, h, mu)
+            cols = self.contact_model.contact_cones(geometry, h, mu).cols
+            return self.piece_directions(PieceDerivatives(
+                1, np.zeros((0, 4), dtype=np.intp), None, None, cols, dG[..., None],
+                dg[:, None]))
+        raise InvalidInputError("params", f"{name!r} is not a pusher parameter; allowed: "
+                                "mu_pusher, pusher_mass, pusher_radius")
+
     def contact_parameter_derivatives(self, data: StepData, names: Sequence[str]
                                       ) -> SparseDirections:
         """The contact model's parameters, scattered by the task conventions (class doc)."""

@@ -42,7 +42,7 @@ from pydantic import Field
 
 from bilevel.cone_program import Cone, ConeProgram, NonnegativeCone
 from bilevel.errors import ConfigError, InvalidInputError
-from bilevel.parameters import Parameter, PieceDerivatives, concatenate_directions
+from bilevel.parameters import Parameter, concatenate_directions
 from bilevel.sensitivity import SparseDirections, compiled_enabled
 from bilevel.tasks import kernels
 from bilevel.tasks.base import CostTable, StateLayout, StepData, Task, TaskTable, check_sequence
@@ -356,11 +356,10 @@ class BoxRotation(Task):
         - ``mu_surface``: ``dq_sigma = h tau_max / mu_s`` (and ``dP_aa``);
         - ``box_mass``: ``dP_00 = a^2/6``, ``dq_0 = -(a^2/6) omega_prev``,
           ``dq_sigma = h tau_max / m`` (and ``dP_aa``);
-        - ``pusher_mass``: ``dP_jj = w_i``, ``dq_j = -w_i v_prev,j`` on point i's coordinates;
-        - ``pusher_radius``: ``db = -dg/dphi`` on the contact rows (``phi = sd - r``);
-        - ``mu_pusher``: the contact model's ``dG/dmu`` on the contact rows (``dA = -dG``).
+        - ``pusher_mass``, ``pusher_radius``, ``mu_pusher``: shared by every pusher task
+          (:meth:`~bilevel.tasks.base.Task.pusher_parameter_derivative`).
         """
-        nq, h, n, m = self.nq, self.h, self.n, self.m
+        h, n, m = self.h, self.n, self.m
         par = self.params
         unit_mu = BoxParameters(box_side=par.box_side, box_mass=par.box_mass, mu_surface=1.0,
                                 gravity=par.gravity).friction_torque_limit  # tau_max / mu_s
@@ -382,23 +381,8 @@ class BoxRotation(Task):
                     d_inertia = par.box_side**2 / 6.0
                     dP.append((0, 0, d_inertia))
                     dq[0, 0] = -d_inertia * data.v_prev[0]
-            elif name == "pusher_mass":
-                w = np.repeat(self.contact_model.mass_fractions(), 2)
-                j = np.arange(1, nq)
-                dP.extend(zip(j.tolist(), j.tolist(), w.tolist()))
-                dq[j, 0] = -w * data.v_prev[1:]
-            elif name == "pusher_radius":
-                geometry = self.contact_geometry(data.q)
-                gap = self.contact_model.cone_gap_derivative(geometry, h, self.table.mu_pusher)
-                db[self.contact_rows, 0] = -gap
-            elif name == "mu_pusher":
-                geometry = self.contact_geometry(data.q)
-                mu = self.table.mu_pusher
-                dG, dg = self.contact_model.cone_mu_derivative(geometry, h, mu)
-                cols = self.contact_model.contact_cones(geometry, h, mu).cols
-                parts.append(self.piece_directions(PieceDerivatives(
-                    1, np.zeros((0, 4), dtype=np.intp), None, None, cols, dG[..., None],
-                    dg[:, None])))
+            elif name in ("pusher_mass", "pusher_radius", "mu_pusher"):
+                parts.append(self.pusher_parameter_derivative(data, name))
                 continue
             else:
                 raise InvalidInputError("params", f"{name!r} is not a differentiable parameter "

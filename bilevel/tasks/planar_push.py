@@ -80,6 +80,7 @@ from pydantic import Field
 
 from bilevel.cone_program import Cone, ConeProgram, SecondOrderCone
 from bilevel.errors import ConfigError, InvalidInputError
+from bilevel.parameters import Parameter, concatenate_directions
 from bilevel.sensitivity import SparseDirections, compiled_enabled
 from bilevel.tasks import kernels
 from bilevel.tasks.base import CostTable, StateLayout, StepData, Task, TaskTable, check_sequence
@@ -374,6 +375,64 @@ class PlanarPush(Task):
         r_idx = self.friction_rows.stop + np.arange(rows.n_rows)
         np.add.at(db, (np.broadcast_to(r_idx[:, None], rows.cols.shape), rows.cols), rows.dg)
         return SparseDirections(p, dP=dP, dq=dq, dA=dA, db=db)
+
+    # ------------------------------------------------------------------ parameters
+    #: ``box_side`` is not declared: it moves the contact geometry (``phi`` and the
+    #: ``omega`` column of ``J_t`` at every point), whose derivative the contact model's
+    #: interface gives only along ``phi`` (``cone_gap_derivative``); it is measured, not
+    #: fitted. ``gravity`` enters only as the support load ``m g`` next to ``mu_s``, so
+    #: only ``mu_s g`` would be determined.
+    differentiable = (
+        Parameter("mu_surface", "task", 0.0, math.inf, "",
+                  "box-table friction (support friction limit mu_s m g)"),
+        Parameter("mu_pusher", "task", 0.0, math.inf, "", "pusher-box friction"),
+        Parameter("box_mass", "task", 1e-9, math.inf, "kg",
+                  "box mass (M = diag(m, m, m a^2 / 6) and the support load m g)"),
+        Parameter("pusher_mass", "task", 1e-9, math.inf, "kg",
+                  "total pusher mass, split over the points"),
+        Parameter("pusher_radius", "task", 0.0, math.inf, "m",
+                  "pusher radius: the contact's stand-off, phi = sd - r"),
+    )
+
+    def task_parameter_derivatives(self, data: StepData, names) -> SparseDirections:
+        r"""Derivatives of the step's program with respect to the task's parameters.
+
+        Both support-friction models are linear in ``mu_s`` and ``m`` through the cost of
+        their epigraph variables ``t`` (``h mu_s m g / 4`` per corner, or ``h f_max = h
+        mu_s m g``); their rows do not depend on either (the smoothing entry ``eps`` is a
+        constant of ``b``). With ``M = diag(m, m, m a^2/6, ...)``:
+
+        - ``mu_surface``: ``dq_t = h m g / 4`` per corner, or ``h m g``;
+        - ``box_mass``: ``dP = diag(1, 1, a^2/6)`` on ``(v_x, v_y, omega)``,
+          ``dq = -diag(1, 1, a^2/6) v_prev`` there, ``dq_t = h mu_s g / 4`` per corner,
+          or ``h mu_s g``;
+        - ``pusher_mass``, ``pusher_radius``, ``mu_pusher``: shared by every pusher task
+          (:meth:`~bilevel.tasks.base.Task.pusher_parameter_derivative`).
+        """
+        nq, h, n, m = self.nq, self.h, self.n, self.m
+        g, a = self.table.gravity, self.table.box_side
+        share = 0.25 if self.corner_model else 1.0  # of the load m g per epigraph variable
+        parts = []
+        for name in names:
+            if name in ("pusher_mass", "pusher_radius", "mu_pusher"):
+                parts.append(self.pusher_parameter_derivative(data, name))
+                continue
+            dq = np.zeros((n, 1))
+            dP = None
+            if name == "mu_surface":
+                dq[nq:, 0] = h * share * self.table.box_mass * g
+            elif name == "box_mass":
+                dq[nq:, 0] = h * share * self.table.mu_surface * g
+                d_mass = np.array([1.0, 1.0, a * a / 6.0])
+                dq[:3, 0] = -d_mass * np.asarray(data.v_prev)[:3]
+                j = np.arange(3)
+                dP = (j, j, np.zeros(3, np.intp), d_mass)
+            else:
+                raise InvalidInputError("params", f"{name!r} is not a differentiable parameter "
+                                        f"of {self.name!r}; declared: "
+                                        f"{', '.join(p.name for p in self.differentiable)}")
+            parts.append(SparseDirections(1, dP=dP, dq=dq, db=np.zeros((m, 1))))
+        return concatenate_directions(parts, n, m)
 
     # ------------------------------------------------------------------ readouts
     def support_wrench(self, q: np.ndarray, z: np.ndarray) -> np.ndarray:
