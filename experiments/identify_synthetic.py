@@ -4,11 +4,15 @@
     bilevel identify results/identify_synthetic/fdlc.npz \\
         --params mu_surface,mu_pusher,pusher_mass,box_mass,pusher_radius,stiffness,damping \\
         --out results/identify_synthetic/fdlc
+    python experiments/identify_synthetic.py --task planar_push --out results/identify_planar
 
-writes ``fdlc.npz`` and ``point.npz`` (plain NPZ data files: 6 trajectories of 8 steps,
-random pushes from random spots of the face, Gaussian noise of 1 um on positions and 10
-urad on the yaw; the same data as ``tests/test_identify.py``) and, unless ``--no-fit``,
-fits them and prints the recovered values against the true ones.
+box_rotation (default) writes ``fdlc.npz`` and ``point.npz`` (plain NPZ data files: 6
+trajectories of 8 steps, random pushes from random spots of the face, Gaussian noise of 1 um
+on positions and 10 urad on the yaw; the same data as ``tests/test_identify.py``);
+planar_push writes ``<model>_<support>_<mode>.npz`` for the four cases of
+``tests/test_identify_planar.py::test_recovers_every_parameter_within_2_percent`` (6
+trajectories of 8 steps each, the same data). Unless ``--no-fit``, each file is fitted and
+the recovered values are printed against the true ones.
 """
 
 from __future__ import annotations
@@ -52,25 +56,85 @@ def simulate(model: str, true: dict[str, float], B: int = 6, T: int = 8, noise: 
     return Dataset(trajectories, cfg)
 
 
+#: the planar data's true values (mu_surface differs from the box's: the planar default is
+#: 0.35, Hogan and Rodriguez's)
+PLANAR_TRUE = {**TRUE, "mu_surface": 0.45}
+#: (contact model, support friction, mode) of the planar recovery test
+PLANAR_CASES = (("point", "ellipsoid", "quasi_dynamic"), ("point", "corners", "dynamic"),
+                ("fdlc", "ellipsoid", "quasi_dynamic"), ("fdlc", "corners", "quasi_dynamic"))
+
+
+def simulate_planar(model: str, support: str, mode: str, true: dict[str, float], B: int = 6,
+                    T: int = 8, noise: float = 1e-6, seed: int = 1) -> Dataset:
+    """The data of ``tests/test_identify_planar.py::simulate`` with its defaults (same seeds,
+    same numbers): the points start at a random spot of the left face and are pushed by
+    random forces, normal 5..25 N and tangential up to 8 N per step plus 3 N per point."""
+    cfg = {"task": {"name": "planar_push", "mode": mode, "support_friction": support},
+           "contact_model": {"name": model}}
+    base = make_dynamics(cfg)
+    dyn = OptimizationDynamics(base.task.with_parameters(true), base.options)
+    rng = np.random.default_rng(seed)
+    N, nq = dyn.n_points, dyn.nq
+    trajectories = []
+    for b in range(B):
+        x = dyn.x0.copy()
+        x[4:nq:2] += rng.uniform(-0.02, 0.02)
+        xs, us = [x], []
+        for _ in range(T):
+            u = np.tile([rng.uniform(5.0, 25.0), rng.uniform(-8.0, 8.0)], N)
+            u += rng.normal(0, 3.0, 2 * N)
+            x = dyn.step(x, u)
+            xs.append(x)
+            us.append(u)
+        X = np.array(xs)
+        scale = np.full(X.shape[1], noise)
+        scale[2] *= 10.0
+        trajectories.append(Trajectory(X + rng.normal(0, 1, X.shape) * scale, np.array(us),
+                                       f"sim{b}"))
+    return Dataset(trajectories, cfg)
+
+
+def cases(task: str) -> list[tuple[str, Dataset, dict[str, float]]]:
+    """``(label, data, true values of the fitted parameters)`` of every case of ``task``."""
+    out = []
+    if task == "box_rotation":
+        for model in ("fdlc", "point"):
+            names = [n for n in TRUE if model == "fdlc" or n not in ("stiffness", "damping")]
+            true = {n: TRUE[n] for n in names}
+            out.append((model, simulate(model, true), true))
+    else:
+        for model, support, mode in PLANAR_CASES:
+            names = ["mu_surface", "mu_pusher", "box_mass", "pusher_mass", "pusher_radius"]
+            names += ["stiffness", "damping"] if model == "fdlc" else []
+            true = {n: PLANAR_TRUE[n] for n in names}
+            out.append((f"{model}_{support}_{mode}",
+                        simulate_planar(model, support, mode, true), true))
+    return out
+
+
 def main() -> int:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    parser.add_argument("--out", type=Path, default=Path("results/identify_synthetic"))
+    parser.add_argument("--task", choices=["box_rotation", "planar_push"],
+                        default="box_rotation")
+    parser.add_argument("--out", type=Path, default=None,
+                        help="default results/identify_synthetic (box_rotation), "
+                        "results/identify_planar (planar_push)")
     parser.add_argument("--no-fit", action="store_true")
     args = parser.parse_args()
-    for model in ("fdlc", "point"):
-        names = [n for n in TRUE if model == "fdlc" or n not in ("stiffness", "damping")]
-        true = {n: TRUE[n] for n in names}
-        ds = simulate(model, true)
-        args.out.mkdir(parents=True, exist_ok=True)
-        np.savez(args.out / f"{model}.npz",
+    out = args.out or Path("results/identify_synthetic" if args.task == "box_rotation"
+                           else "results/identify_planar")
+    for label, ds, true in cases(args.task):
+        names = list(true)
+        out.mkdir(parents=True, exist_ok=True)
+        np.savez(out / f"{label}.npz",
                  states=np.stack([t.states for t in ds.trajectories]),
                  controls=np.stack([t.controls for t in ds.trajectories]),
                  meta=np.array(json.dumps({"config": ds.config})))
         if args.no_fit:
             continue
         result = identify(ds, names)
-        write_outputs(result, args.out / model)
-        print(f"\n{model}: {ds.n_transitions} steps, {result.iterations} iterations, "
+        write_outputs(result, out / label)
+        print(f"\n{label}: {ds.n_transitions} steps, {result.iterations} iterations, "
               f"{result.solves} lower-level solves, {result.wall_time_s:.1f} s; one-step "
               f"weighted RMS {result.before_one_step['weighted_rms']:.3g} -> "
               f"{result.after_one_step['weighted_rms']:.3g}")

@@ -164,7 +164,7 @@ def test_adjoint_gradient_equals_the_forward_jacobian_gradient(gradient_case):
 def test_recovers_every_parameter_within_2_percent(model, support, mode):
     names = TASK_PARAMETERS + (["stiffness", "damping"] if model == "fdlc" else [])
     true = {k: TRUE[k] for k in names}
-    ds = simulate(model, support, true, B=4, T=6, noise=1e-6, seed=1, mode=mode)
+    ds = simulate(model, support, true, B=6, T=8, noise=1e-6, seed=1, mode=mode)
     result = identify(ds, names)
     for name, value in zip(result.names, result.values):
         assert value == pytest.approx(true[name], rel=0.02), name
