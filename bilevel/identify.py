@@ -1305,6 +1305,7 @@ def _figure(result: IdentifyResult, path: Path) -> Path:
     ds = result.dataset
     show = list(range(min(3, len(ds.trajectories))))
     layout = make_dynamics(resolve(model_config(ds.config))).layout
+
     def mm(v: np.ndarray) -> np.ndarray:
         return 1e3 * v
 
