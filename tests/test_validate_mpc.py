@@ -169,6 +169,8 @@ def test_mpc_settings_reject_bad_values():
                          ({"track_pusher": -1.0}, "mpc.track_pusher"),
                          ({"model_set": ("noequals",)}, "mpc.model_set"),
                          ({"stages": ((1e-3,),)}, "mpc.stages"),
+                         ({"stages": ((1e-3, 0.0, "yes"),)}, "mpc.stages.relaxed"),
+                         ({"stages": ((1e-3, -1.0),)}, "mpc.stages.eps"),
                          ({"stages": ((1e-3, 0.0), (1e-5, 0.0)), "iterations": 1},
                           "mpc.iterations")]:
         with pytest.raises(InvalidInputError) as err:
@@ -224,7 +226,9 @@ def test_mpc_corrects_a_wrong_friction_that_open_loop_does_not(mujoco):
     assert abs(math.degrees(nominal.final_yaw) - goal) < 0.5  # the plan transfers
     open_loop = execute_plan(plan, "admittance", "point", sample=stiff)
     assert math.degrees(open_loop.final_yaw) - goal < -3.0  # the push does not turn it
-    controller = MPCController(SETTINGS)
+    # two iterations per replan leave the box short under Coulomb's law (+0.1 of 3.6 deg);
+    # eight correct it
+    controller = MPCController(MPCSettings(iterations=8))
     closed = execute_plan(plan, "admittance", "point", sample=stiff, policy=controller)
     assert abs(math.degrees(closed.final_yaw) - goal) < 1.0
     summary = closed.controller
@@ -251,6 +255,30 @@ def test_planar_mpc_corrects_a_wrong_support_friction(mujoco):
     x = closed.controller["measured"]
     assert x.shape == (plan.horizon, plan.states.shape[1])
     assert x[-1, 0] > 0.5 * goal[0]
+
+
+def test_replan_stages_follow_the_friction_estimate(mujoco):
+    """Stages (kappa, eps, relaxed) build their forward models on the controller's model at
+    the current friction estimate: smoothed and on the relaxed cone where asked."""
+    from bilevel.validate import execute_plan
+
+    plan = turning_plan()
+    settings = MPCSettings(iterations=2, stages=((1e-3, 5e-3, True), (1e-5, 0.0)))
+    assert settings.stages == ((1e-3, 5e-3, True), (1e-5, 0.0, False))
+    controller = MPCController(settings)
+    execute_plan(plan, "admittance", "point", sample=PerturbationSample(mu_surface_scale=1.3),
+                 policy=controller)
+    first, last = controller.mpc.schedule
+    assert (first.kappa, last.kappa) == (1e-3, 1e-5) and last.dynamics is None
+    model = controller.mpc.dynamics
+    assert controller.friction_scale[-1] > 1.05  # the estimate moved ...
+    # ... and the stage models with it: the support friction of the estimate, smoothed by
+    # the stage's eps (in place of the controller's), on Anitescu's cone
+    mu = first.dynamics.task.table.mu_surface
+    assert mu == pytest.approx(model.task.table.mu_surface) and mu > 1.05 * plan.task.mu_surface
+    assert first.dynamics.task.table.friction_smoothing == pytest.approx(5e-3)
+    assert first.dynamics.options.contact_friction == "anitescu"
+    assert model.options.contact_friction == "coulomb"
 
 
 class Spy(MPCController):

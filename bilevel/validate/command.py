@@ -101,9 +101,10 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                      "end (default 0)")
     mpc.add_argument("--mpc-kappa", type=float, default=None, metavar="KAPPA",
                      help="complementarity of the replans' Jacobians (default 1e-5)")
-    mpc.add_argument("--mpc-stage", action="append", default=None, metavar="KAPPA[:EPS]",
+    mpc.add_argument("--mpc-stage", action="append", default=None, metavar="KAPPA[:EPS[:relaxed]]",
                      help="a stage of every replan: Jacobians at KAPPA on the forward model "
-                     "with support-friction smoothing EPS m/s (default 0, exact); repeatable, "
+                     "with support-friction smoothing EPS m/s (default 0, exact), on the "
+                     "relaxed (Anitescu) contact cone if ':relaxed' is given; repeatable, "
                      "in order; overrides --mpc-kappa")
     mpc.add_argument("--mpc-line-search-steps", type=int, default=None, metavar="L",
                      help="step lengths tried per replan iteration (default 10)")
@@ -193,12 +194,15 @@ def _mpc_settings(args: argparse.Namespace) -> Any:
     if stages:
         parsed = []
         for item in stages:
-            kappa, _, eps = str(item).partition(":")
+            kappa, _, rest = str(item).partition(":")
+            eps, _, relaxed = rest.partition(":")
             try:
-                parsed.append((float(kappa), float(eps or 0.0)))
+                if relaxed not in ("", "relaxed"):
+                    raise ValueError(relaxed)
+                parsed.append((float(kappa), float(eps or 0.0), relaxed == "relaxed"))
             except ValueError:
-                raise InvalidInputError("mpc.stages", f"expected KAPPA[:EPS], got {item!r}") \
-                    from None
+                raise InvalidInputError("mpc.stages", f"expected KAPPA[:EPS[:relaxed]], got "
+                                        f"{item!r}") from None
         changes["stages"] = tuple(parsed)
     if getattr(args, "mpc_no_estimate", False):
         changes["estimate_friction"] = False

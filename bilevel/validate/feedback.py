@@ -111,9 +111,11 @@ class MPCSettings:
         support friction is viscous, so that a push under the friction limit predicts a
         small motion instead of none, and a replan from a sticking box sees that pushing
         harder helps.
-    stages : tuple of (kappa, eps)
-        Replan stages (Jacobians at ``kappa``, forward model smoothed by ``eps`` on top of
-        the controller's model); empty: one stage at ``kappa``.
+    stages : tuple of (kappa, eps) or (kappa, eps, relaxed)
+        Replan stages: Jacobians at ``kappa`` on the controller's model, smoothed by
+        ``eps > 0`` instead of ``friction_smoothing`` and, with ``relaxed``, on Anitescu's relaxed
+        contact cone (``dynamics.relaxed()``; the planner's continuation); the stages follow
+        the friction estimate. Empty: one stage at ``kappa`` on the controller's model.
     line_search_steps : int
         Step lengths tried per iteration (the study's iLQR tries 10).
     time_limit : float or None
@@ -140,7 +142,7 @@ class MPCSettings:
     horizon: int | None = None
     kappa: float = 1e-5
     friction_smoothing: float = 1e-3
-    stages: tuple[tuple[float, float], ...] = ()
+    stages: tuple[tuple[float, float, bool], ...] = ()
     line_search_steps: int = 10
     time_limit: float | None = None
     warm_start: bool = True
@@ -174,16 +176,21 @@ class MPCSettings:
             raise InvalidInputError("mpc.time_limit", f"must be None or a number > 0 (s), "
                                     f"got {self.time_limit!r}")
         if isinstance(self.stages, str) or not all(
-                isinstance(st, (tuple, list)) and len(st) == 2 for st in self.stages):
-            raise InvalidInputError("mpc.stages", f"must be a tuple of (kappa, eps) pairs, got "
-                                    f"{self.stages!r}")
-        for k, e in self.stages:
-            for name, v in (("kappa", k), ("eps", e)):
+                isinstance(st, (tuple, list)) and len(st) in (2, 3) for st in self.stages):
+            raise InvalidInputError("mpc.stages", f"must be a tuple of (kappa, eps) pairs or "
+                                    f"(kappa, eps, relaxed) triples, got {self.stages!r}")
+        for st in self.stages:
+            for name, v in (("kappa", st[0]), ("eps", st[1])):
                 if isinstance(v, bool) or not isinstance(v, (int, float)) \
                         or not math.isfinite(v) or not 0 <= v <= 1:
                     raise InvalidInputError(f"mpc.stages.{name}", f"must be a number in "
                                             f"[0, 1], got {v!r}")
-        object.__setattr__(self, "stages", tuple((float(k), float(e)) for k, e in self.stages))
+            if len(st) == 3 and not isinstance(st[2], (bool, np.bool_)):
+                raise InvalidInputError("mpc.stages.relaxed", f"must be true or false, got "
+                                        f"{st[2]!r}")
+        object.__setattr__(self, "stages", tuple(
+            (float(st[0]), float(st[1]), bool(st[2]) if len(st) == 3 else False)
+            for st in self.stages))
         if self.stages and self.iterations < len(self.stages):
             raise InvalidInputError("mpc.iterations", f"must be >= the number of stages "
                                     f"({len(self.stages)}), got {self.iterations}")
@@ -564,11 +571,8 @@ class MPCController:
             dynamics = self._smoothed.setdefault(1.0, exact.smoothed(s.friction_smoothing))
         if s.track_pusher > 0:
             cost = tracking_cost(cost, plan, dynamics.layout, s.track_pusher)
-        from bilevel.optimizers import ContinuationStage
-
-        schedule = ([ContinuationStage(kappa=float(k), friction_smoothing=float(e))
-                     for k, e in s.stages] if s.stages else
-                    [ContinuationStage(kappa=s.kappa)])
+        self._stage_models: dict[tuple[int, float, bool], Any] = {}
+        schedule = self._schedule(dynamics)
         self.mpc = MPC(dynamics, cost, horizon=s.horizon, max_iterations=s.iterations,
                        time_limit=s.time_limit, schedule=schedule,
                        options=options, warm_start=s.warm_start,
@@ -610,6 +614,29 @@ class MPCController:
             self._smoothed[key] = exact.smoothed(eps)
         return self._smoothed[key]
 
+    def _schedule(self, model: Any) -> list[Any]:
+        """The replan stages of :attr:`MPCSettings.stages` on ``model`` (the controller's
+        model at the current friction estimate); one forward model per distinct stage."""
+        from bilevel.optimizers import ContinuationStage
+
+        s = self.settings
+        if not s.stages:
+            return [ContinuationStage(kappa=s.kappa)]
+        stages = []
+        for kappa, eps, relax in s.stages:
+            key = (id(model), eps, relax)
+            if (eps, relax) == (0.0, False):
+                stage_model = None
+            elif key in self._stage_models:
+                stage_model = self._stage_models[key]
+            else:
+                stage_model = model.smoothed(eps) if eps > 0 else model
+                stage_model = self._stage_models[key] = (stage_model.relaxed() if relax
+                                                         else stage_model)
+            label = f"friction_smoothing={eps:g}" + (", relaxed contact" if relax else "")
+            stages.append(ContinuationStage(kappa=kappa, dynamics=stage_model, label=label))
+        return stages
+
     def _replan(self, state: ControlInput) -> None:
         ctx, mpc, dynamics = self.context, self.mpc, self.dynamics
         assert ctx is not None and mpc is not None
@@ -622,7 +649,10 @@ class MPCController:
         if self.estimator is not None:
             if self._last is not None:
                 scale = self.estimator.update(*self._last, x)
-                mpc.dynamics = dynamics = self._model(scale)
+                model = self._model(scale)
+                if model is not dynamics:
+                    mpc.dynamics = dynamics = model
+                    mpc.schedule = self._schedule(model)
             self.friction_scale.append(self.estimator.scale)
         u = mpc.control(x, t)
         window = mpc.plan
