@@ -85,10 +85,12 @@ def figure(doc: dict[str, Any], path: Path) -> Path:
         success = [100 * np.mean([r["success_rate"] for r in by_level[a]]) for a in amps]
         error = [np.mean([r["mean_abs_error_deg"] for r in by_level[a]]) for a in amps]
         color = colors.get(label, "tab:blue")
-        style = "-" if controller.startswith("mpc") else "--"
-        name = f"{label}, {'MPC' if controller.startswith('mpc') else 'open loop'}"
-        ax_s.plot(amps, success, style, marker="o", color=color, ms=4, label=name)
-        ax_e.plot(amps, error, style, marker="o", color=color, ms=4, label=name)
+        closed = controller.startswith("mpc")
+        style = dict(ls="-" if closed else "--", marker="o" if closed else "s",
+                     fillstyle="full" if closed else "none", color=color, ms=4,
+                     label=f"{label}, {'MPC' if closed else 'open loop'}")
+        ax_s.plot(amps, success, **style)
+        ax_e.plot(amps, error, **style)
     ax_s.axhline(50, color="k", lw=0.6, ls=":")
     ax_s.set_xlabel("perturbation amplitude s of mu_p, mu_s, pad width")
     ax_s.set_ylabel("success (|final yaw error| < 2 deg) [%]")

@@ -160,6 +160,42 @@ def test_point_plan_on_a_flat_pad_reads_the_touching_end():
     assert dyn.signed_distance(np.concatenate([[th], body]))[0] > 2e-4
 
 
+@pytest.mark.parametrize("task", ["box_rotation", "planar_push"])
+@pytest.mark.parametrize("model", ["point", "fdlc"])
+def test_face_margin_cost_penalizes_a_pad_past_the_face_end(task, model):
+    from bilevel.validate.feedback import FaceMarginCost
+
+    dyn = make_dynamics(resolve({"task": {"name": task}, "contact_model": {"name": model}}))
+    lay = dyn.layout
+    cost = FaceMarginCost(lay, HALF, 0.0025, 1e6, dyn.nu)
+    u = np.zeros(dyn.nu)
+    x0 = np.array(dyn.x0, dtype=float)
+    assert cost.stage(x0, u, 0) == 0.0  # at the face centre the pad is on the face
+    # turn the box and slide the points along the face towards its end (and for the planar
+    # box move it): the pad, 2.5 mm past each point, now hangs over the corner
+    x = x0.copy()
+    th = 0.4
+    x[lay.yaw] = th
+    a, b = lay.pusher
+    centre = np.array([0.003, -0.002]) if lay.position is not None else np.zeros(2)
+    if lay.position is not None:
+        x[lay.position[0]:lay.position[1]] = centre
+    rot = np.array([[math.cos(th), -math.sin(th)], [math.sin(th), math.cos(th)]])
+    for i in range(lay.n_points):
+        along = -0.0086 + 0.001 * i  # box-frame coordinate along the left face
+        x[a + 2 * i: a + 2 * i + 2] = centre + rot @ np.array([-HALF - RADIUS, along])
+    worst = 0.0086 + 0.0025 - HALF
+    assert cost.stage(x, u, 0) >= 1e6 * worst**2 * (1 - 1e-9)
+    d = cost.stage_derivatives(x, u, 0)
+    e = 1e-7
+    fd = np.array([(cost.stage(x + e * v, u, 0) - cost.stage(x - e * v, u, 0)) / (2 * e)
+                   for v in np.eye(x.size)])
+    np.testing.assert_allclose(d.lx, fd, rtol=1e-6, atol=1e-6 * np.max(np.abs(fd)))
+    # moving the point back towards the face centre lowers the cost
+    assert d.lx[a:a + 2] @ (rot @ np.array([0.0, 1.0])) < 0
+    assert np.all(np.linalg.eigvalsh(d.lxx) > -1e-9) and np.all(d.lu == 0)
+
+
 def test_mpc_settings_reject_bad_values():
     for kwargs, name in [({"iterations": 0}, "mpc.iterations"), ({"kappa": -1.0}, "mpc.kappa"),
                          ({"horizon": 0}, "mpc.horizon"),
@@ -167,6 +203,8 @@ def test_mpc_settings_reject_bad_values():
                          ({"friction_smoothing": 2.0}, "mpc.friction_smoothing"),
                          ({"time_limit": 0.0}, "mpc.time_limit"),
                          ({"track_pusher": -1.0}, "mpc.track_pusher"),
+                         ({"face_margin": float("nan")}, "mpc.face_margin"),
+                         ({"face_clearance": -1e-3}, "mpc.face_clearance"),
                          ({"model_set": ("noequals",)}, "mpc.model_set"),
                          ({"stages": ((1e-3,),)}, "mpc.stages"),
                          ({"stages": ((1e-3, 0.0, "yes"),)}, "mpc.stages.relaxed"),

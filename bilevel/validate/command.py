@@ -122,6 +122,12 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     mpc.add_argument("--mpc-track", type=float, default=None, metavar="W",
                      help="weight [1/m^2] of tracking the open-loop plan's pusher points in "
                      "the replans' cost (default 0)")
+    mpc.add_argument("--mpc-face-margin", type=float, default=None, metavar="W",
+                     help="weight [1/m^2] of keeping the executed pad (nominal width) on the "
+                     "box's face in the controller's cost (default 0: none)")
+    mpc.add_argument("--mpc-face-clearance", type=float, default=None, metavar="M",
+                     help="extra distance [m] from the face's end that --mpc-face-margin keeps "
+                     "(default 0)")
     mpc.add_argument("--mpc-set", action="append", default=None, metavar="KEY=VALUE",
                      help="override a key of the plan's configuration for the controller's "
                      "model and cost (TOML value, as bilevel run --set), repeatable, e.g. "
@@ -180,7 +186,9 @@ def _mpc_settings(args: argparse.Namespace) -> Any:
     for opt, name in (("mpc_iterations", "iterations"), ("mpc_kappa", "kappa"),
                       ("mpc_line_search_steps", "line_search_steps"),
                       ("mpc_time_limit", "time_limit"), ("mpc_track", "track_pusher"),
-                      ("mpc_friction_smoothing", "friction_smoothing")):
+                      ("mpc_friction_smoothing", "friction_smoothing"),
+                      ("mpc_face_margin", "face_margin"),
+                      ("mpc_face_clearance", "face_clearance")):
         v = getattr(args, opt, None)
         if v is not None:
             changes[name] = v

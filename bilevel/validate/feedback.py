@@ -66,6 +66,13 @@ two changes that the measurements on the box task asked for
   With viscous friction below 1 mm/s of corner speed, pushing harder always helps in the
   model, and the shortfall of the predicted creep is made up in the following replans.
 
+- *Face margin* (``face_margin``, :class:`FaceMarginCost`): the planner's point may push
+  anywhere on the face, and a replan that is short of the goal drives it towards the face's
+  end, where the moment arm is largest. The executed flat pad is wider than the point and
+  then hangs over the corner, slides off and the box stops turning (most failed MPC trials
+  of the point plans on the box task did this). A penalty on the pad's reach past the face's
+  end keeps it on the face.
+
 Each replan is one iLQR stage at ``kappa`` = 1e-5 with 10 step lengths (the study's): with 4
 step lengths (the phase-1 default) a replan from a sticking box finds no acceptable step,
 while the study's shortest steps accept a fraction of the huge Newton step that crosses
@@ -88,8 +95,9 @@ from bilevel.validate.execute import _commands, _pad_width
 from bilevel.validate.plans import Plan
 from bilevel.validate.scenes import BoxState
 
-__all__ = ["FrictionEstimator", "MPCController", "MPCSettings", "Measurement", "check_plan",
-           "measured_state", "planner_model", "touch_off_shift", "tracking_cost"]
+__all__ = ["FaceMarginCost", "FrictionEstimator", "MPCController", "MPCSettings",
+           "Measurement", "check_plan", "face_margin_cost", "measured_state", "planner_model",
+           "touch_off_shift", "tracking_cost"]
 
 
 @dataclass(frozen=True)
@@ -132,6 +140,12 @@ class MPCSettings:
         Weight [1/m^2] of a plan-tracking term :math:`w \\sum_t \\|p_t - \\bar p_t\\|^2` on the
         pusher points (``\\bar p`` the open-loop plan's) added to every stage of the
         controller's cost (:func:`tracking_cost`); 0: none.
+    face_margin : float
+        Weight [1/m^2] of :class:`FaceMarginCost`, which keeps the executed pad (its nominal
+        width) on the face, added to every stage of the controller's cost; 0: none.
+    face_clearance : float
+        Extra distance [m] from the face's end that the face margin keeps, for a pad wider
+        than its nominal width or a measured point that is off by the pad's compliance.
     model_set : tuple of str
         ``KEY=VALUE`` overrides (TOML values, as ``bilevel run --set``) of the plan's
         configuration for the controller's model and cost, e.g. ``cost.yaw_reference=true``
@@ -148,6 +162,8 @@ class MPCSettings:
     warm_start: bool = True
     estimate_friction: bool = True
     track_pusher: float = 0.0
+    face_margin: float = 0.0
+    face_clearance: float = 0.0
     model_set: tuple[str, ...] = ()
 
     def __post_init__(self) -> None:
@@ -198,6 +214,15 @@ class MPCSettings:
         if isinstance(w, bool) or not isinstance(w, (int, float)) or not math.isfinite(w) \
                 or w < 0:
             raise InvalidInputError("mpc.track_pusher", f"must be a number >= 0, got {w!r}")
+        w = self.face_margin
+        if isinstance(w, bool) or not isinstance(w, (int, float)) or not math.isfinite(w) \
+                or w < 0:
+            raise InvalidInputError("mpc.face_margin", f"must be a number >= 0, got {w!r}")
+        w = self.face_clearance
+        if isinstance(w, bool) or not isinstance(w, (int, float)) or not math.isfinite(w) \
+                or not 0 <= w <= 0.1:
+            raise InvalidInputError("mpc.face_clearance", f"must be a number in [0, 0.1] (m), "
+                                    f"got {w!r}")
         if isinstance(self.model_set, str) or not all(
                 isinstance(item, str) and "=" in item for item in self.model_set):
             raise InvalidInputError("mpc.model_set", f"must be a tuple of KEY=VALUE strings, "
@@ -375,6 +400,88 @@ def tracking_cost(cost: Any, plan: Plan, layout: Any, weight: float) -> Any:
     track = QuadraticCost(q, np.zeros(plan.controls.shape[1]), np.zeros(nx), plan.states[-1],
                           x_ref=plan.states[:-1])
     return SumCost(cost, track)
+
+
+class FaceMarginCost:
+    r"""Keep the executed pad on the face: :math:`w \sum_i \max(0, |b_i| + e - a/2)^2` at
+    every stage.
+
+    :math:`b_i` is point ``i``'s coordinate along the face it is at (the box-frame coordinate
+    of smaller magnitude of :math:`R(\theta)^\top (p_i - c)`, ``c`` the box centre, the
+    origin for a box that only yaws), ``a`` the box side and ``e`` how far the executed pad
+    reaches past the point along the face: half the pad width for a point plan (its pad is
+    centred on the point), half the pad width beyond the outermost planned point for a
+    line contact. The planner's point or points stay on the face by themselves; a wider pad
+    centred on them does not, and a replan that drives the point to the face's end slides
+    the pad off the corner. No terminal term; Gauss-Newton Hessian
+    :math:`2 w\, g g^\top` with ``g`` the gradient of the margin violation.
+    """
+
+    nonnegative = True
+
+    def __init__(self, layout: Any, half_side: float, reach: float, weight: float,
+                 nu: int):
+        self.layout, self.half, self.reach = layout, float(half_side), float(reach)
+        self.weight, self.nu = float(weight), int(nu)
+
+    def _violations(self, x: np.ndarray) -> list[tuple[float, np.ndarray]]:
+        lay = self.layout
+        th = x[lay.yaw]
+        c, s = math.cos(th), math.sin(th)
+        centre = x[lay.position[0]:lay.position[1]] if lay.position is not None else np.zeros(2)
+        a, _ = lay.pusher
+        out = []
+        for i in range(lay.n_points):
+            d = x[a + 2 * i: a + 2 * i + 2] - centre
+            pb = np.array([c * d[0] + s * d[1], -s * d[0] + c * d[1]])
+            j = int(abs(pb[0]) < abs(pb[1])) ^ 1  # along the face: the smaller coordinate
+            v = abs(pb[j]) + self.reach - self.half
+            if v <= 0:
+                continue
+            sign = 1.0 if pb[j] >= 0 else -1.0
+            row = np.array([c, s]) if j == 0 else np.array([-s, c])  # d pb_j / d p
+            g = np.zeros(x.shape[0])
+            g[lay.yaw] = sign * (pb[1] if j == 0 else -pb[0])
+            g[a + 2 * i: a + 2 * i + 2] = sign * row
+            if lay.position is not None:
+                g[lay.position[0]:lay.position[1]] -= sign * row
+            out.append((v, g))
+        return out
+
+    def stage(self, x: np.ndarray, u: np.ndarray, t: int) -> float:
+        return self.weight * float(sum(v * v for v, _ in self._violations(x)))
+
+    def stage_derivatives(self, x: np.ndarray, u: np.ndarray, t: int) -> Any:
+        from bilevel.optimizers.base import StageDerivatives
+
+        n = x.shape[0]
+        lx, lxx = np.zeros(n), np.zeros((n, n))
+        for v, g in self._violations(x):
+            lx += 2 * self.weight * v * g
+            lxx += 2 * self.weight * np.outer(g, g)
+        return StageDerivatives(lx=lx, lu=np.zeros(self.nu), lxx=lxx,
+                                luu=np.zeros((self.nu, self.nu)), lux=np.zeros((self.nu, n)))
+
+    def terminal(self, x: np.ndarray) -> float:
+        return 0.0
+
+    def terminal_derivatives(self, x: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        n = x.shape[0]
+        return np.zeros(n), np.zeros((n, n))
+
+
+def face_margin_cost(cost: Any, plan: Plan, layout: Any, pad_width: float,
+                     weight: float, clearance: float = 0.0) -> Any:
+    """``cost`` plus :class:`FaceMarginCost` for the plan's pusher on a pad of ``pad_width``
+    (the nominal executed width: the controller does not know a perturbed one), kept
+    ``clearance`` [m] further from the face's end."""
+    from bilevel.costs import SumCost
+
+    offsets = _pad_offsets(plan)
+    reach = max(0.0, pad_width / 2 - float(np.max(np.abs(offsets)))) + clearance
+    margin = FaceMarginCost(layout, plan.task.box_side / 2, reach, weight,
+                            plan.controls.shape[1])
+    return SumCost(cost, margin)
 
 
 def _pad_offsets(plan: Plan) -> np.ndarray:
@@ -571,6 +678,11 @@ class MPCController:
             dynamics = self._smoothed.setdefault(1.0, exact.smoothed(s.friction_smoothing))
         if s.track_pusher > 0:
             cost = tracking_cost(cost, plan, dynamics.layout, s.track_pusher)
+        self._pad_width = _pad_width(plan, context.scene.sim)  # nominal: not the perturbed
+        if s.face_margin > 0:  # a point pad (a sphere) reaches no further than the point
+            width = self._pad_width if context.scene.pad.kind == "flat" else 0.0
+            cost = face_margin_cost(cost, plan, dynamics.layout, width, s.face_margin,
+                                    s.face_clearance)
         self._stage_models: dict[tuple[int, float, bool], Any] = {}
         schedule = self._schedule(dynamics)
         self.mpc = MPC(dynamics, cost, horizon=s.horizon, max_iterations=s.iterations,
@@ -582,7 +694,6 @@ class MPCController:
         self._last: tuple[np.ndarray, np.ndarray, int] | None = None
         self.dynamics = dynamics
         self.context = context
-        self._pad_width = _pad_width(plan, context.scene.sim)  # nominal: not the perturbed
         self.measured, self.applied, self.predicted = [], [], []
         self._commands = None
         self._hold = None
