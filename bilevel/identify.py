@@ -969,7 +969,7 @@ class IdentifyResult:
                 "relative_standard_error": num(se / abs(value)) if value != 0 else None,
                 "range_95": [num(value - 1.96 * se), num(value + 1.96 * se)],
                 "bounds": [num(lo), num(hi)],
-                "at_bound": _at_bound(value, lo, hi),
+                "at_bound": _at_bound(value, lo, hi, self.initial[j] or 1.0),
                 "status": self.status[j], "reason": self.reasons[j],
             }
         lam = self.eigenvalues
@@ -1045,9 +1045,9 @@ def _identifiability(problem: PredictionProblem, ev: Evaluation, values: np.ndar
             reasons.append("only a combination with " + ", ".join(partners) + " is determined"
                            if partners else "it lies in a direction the data do not determine")
             se[j] = math.inf
-        elif _at_bound(values[j], lo[j], hi[j]):
+        elif _at_bound(values[j], lo[j], hi[j], scale[j]):
             status.append("at bound")
-            bound = lo[j] if np.isclose(values[j], lo[j], rtol=1e-9, atol=1e-12) else hi[j]
+            bound = lo[j] if _at_bound(values[j], lo[j], lo[j], scale[j]) else hi[j]
             reasons.append(f"the data push it past its bound {bound:g}: the value is the "
                            "bound, not an estimate")
         elif values[j] != 0 and se[j] / abs(values[j]) > POOR_RELATIVE_SE:
@@ -1059,9 +1059,12 @@ def _identifiability(problem: PredictionProblem, ev: Evaluation, values: np.ndar
     return se, status, reasons, H, lam, V
 
 
-def _at_bound(value: float, lo: float, hi: float) -> bool:
-    return bool(np.isclose(value, lo, rtol=1e-9, atol=1e-12)
-                or np.isclose(value, hi, rtol=1e-9, atol=1e-12))
+def _at_bound(value: float, lo: float, hi: float, scale: float = 1.0) -> bool:
+    """Whether ``value`` ends on a bound, to 1e-9 of the parameter's scale (its start value:
+    a damping fitted from 10 N s/m to 7e-11 is on its bound 0)."""
+    atol = 1e-9 * max(abs(float(scale)), 1e-3)
+    return bool(np.isclose(value, lo, rtol=1e-9, atol=atol)
+                or np.isclose(value, hi, rtol=1e-9, atol=atol))
 
 
 def _kappas(kappa: float | Sequence[float]) -> list[float]:

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import json
+import math
 
 import numpy as np
 import pytest
@@ -262,6 +263,15 @@ def test_other_outer_loops_recover_the_parameters(options):
     for name, value in zip(result.names, result.values):
         assert value == pytest.approx(true[name], rel=0.02), name
     assert len(result.stages) == len(options.get("kappa", [0.0]))
+
+
+def test_a_value_on_a_zero_bound_is_judged_on_the_parameters_scale():
+    from bilevel.identify import _at_bound
+
+    # the MuJoCo fit of the FDLC damping: from 10 N s/m to 7.4e-11, i.e. on its bound 0
+    assert _at_bound(7.4e-11, 0.0, math.inf, scale=10.0)
+    assert not _at_bound(1e-6, 0.0, math.inf, scale=10.0)
+    assert not _at_bound(7.4e-11, 0.0, math.inf, scale=1e-6)  # a radius of 1 um is not 0
 
 
 def test_bounds_and_initial_values_are_respected():
