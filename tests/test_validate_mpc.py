@@ -412,6 +412,18 @@ def test_local_and_dask_executors_give_identical_mpc_sweeps(mujoco, tmp_path):
     assert "replan_p95_ms" in (tmp_path / "local" / "validation.csv").read_text()
 
 
+def test_cli_parses_stages_and_face_options():
+    import argparse
+
+    from bilevel.validate.command import _mpc_settings
+
+    args = argparse.Namespace(mpc_stage=["1e-3:5e-3:relaxed", "1e-5"], mpc_iterations=3,
+                              mpc_face_margin=1e6, mpc_face_clearance=1e-3)
+    settings = _mpc_settings(args)
+    assert settings.stages == ((1e-3, 5e-3, True), (1e-5, 0.0, False))
+    assert (settings.face_margin, settings.face_clearance, settings.iterations) == (1e6, 1e-3, 3)
+
+
 def test_cli_mpc_options_and_errors(mujoco, tmp_path, capsys):
     from bilevel.validate import write_results_dir
     from bilevel.validate.command import main
@@ -421,6 +433,11 @@ def test_cli_mpc_options_and_errors(mujoco, tmp_path, capsys):
     assert "mpc.iterations" in capsys.readouterr().err
     assert main([str(results), "--controller", "mpc", "--mpc-stage", "x", "--quiet"]) == 2
     assert "mpc.stages" in capsys.readouterr().err
+    assert main([str(results), "--controller", "mpc", "--mpc-stage", "1e-3:0:loose",
+                 "--quiet"]) == 2
+    assert "mpc.stages" in capsys.readouterr().err
+    assert main([str(results), "--controller", "mpc", "--mpc-face-margin", "-1", "--quiet"]) == 2
+    assert "mpc.face_margin" in capsys.readouterr().err
     synthetic = write_results_dir(tmp_path / "syn", [constant_push_plan("point", 1, 10.0,
                                                                         horizon=3)])
     assert main([str(synthetic), "--controller", "mpc", "--quiet"]) == 2
