@@ -173,34 +173,33 @@ class MPCSettings:
                 raise InvalidInputError(f"mpc.{name}", f"must be an integer >= {low}, "
                                         f"got {value!r}")
 
+        def number(name: str, value: Any, low: float, high: float = math.inf,
+                   unit: str = "", above: bool = False) -> None:
+            """A finite number in [low, high] (in (low, high] with ``above``)."""
+            ok = not isinstance(value, bool) and isinstance(value, (int, float)) \
+                and math.isfinite(value) and (value > low if above else value >= low) \
+                and value <= high
+            if not ok:
+                allowed = (f"> {low:g}" if above else f">= {low:g}") if high == math.inf \
+                    else f"in [{low:g}, {high:g}]"
+                raise InvalidInputError(f"mpc.{name}", f"must be a number {allowed}"
+                                        f"{f' ({unit})' if unit else ''}, got {value!r}")
+
         integer("iterations", self.iterations, 1)
-        eps = self.friction_smoothing
-        if isinstance(eps, bool) or not isinstance(eps, (int, float)) or not math.isfinite(eps) \
-                or not 0 <= eps <= 1:
-            raise InvalidInputError("mpc.friction_smoothing", f"must be a number in [0, 1] "
-                                    f"(m/s), got {eps!r}")
+        number("friction_smoothing", self.friction_smoothing, 0.0, 1.0, "m/s")
         integer("line_search_steps", self.line_search_steps, 1)
         if self.horizon is not None:
             integer("horizon", self.horizon, 1)
-        if isinstance(self.kappa, bool) or not isinstance(self.kappa, (int, float)) \
-                or not math.isfinite(self.kappa) or not 0 <= self.kappa <= 1:
-            raise InvalidInputError("mpc.kappa", f"must be a number in [0, 1], got "
-                                    f"{self.kappa!r}")
-        if self.time_limit is not None and (
-                isinstance(self.time_limit, bool) or not isinstance(self.time_limit, (int, float))
-                or not math.isfinite(self.time_limit) or self.time_limit <= 0):
-            raise InvalidInputError("mpc.time_limit", f"must be None or a number > 0 (s), "
-                                    f"got {self.time_limit!r}")
+        number("kappa", self.kappa, 0.0, 1.0)
+        if self.time_limit is not None:
+            number("time_limit", self.time_limit, 0.0, unit="s; or None", above=True)
         if isinstance(self.stages, str) or not all(
                 isinstance(st, (tuple, list)) and len(st) in (2, 3) for st in self.stages):
             raise InvalidInputError("mpc.stages", f"must be a tuple of (kappa, eps) pairs or "
                                     f"(kappa, eps, relaxed) triples, got {self.stages!r}")
         for st in self.stages:
-            for name, v in (("kappa", st[0]), ("eps", st[1])):
-                if isinstance(v, bool) or not isinstance(v, (int, float)) \
-                        or not math.isfinite(v) or not 0 <= v <= 1:
-                    raise InvalidInputError(f"mpc.stages.{name}", f"must be a number in "
-                                            f"[0, 1], got {v!r}")
+            number("stages.kappa", st[0], 0.0, 1.0)
+            number("stages.eps", st[1], 0.0, 1.0, "m/s")
             if len(st) == 3 and not isinstance(st[2], (bool, np.bool_)):
                 raise InvalidInputError("mpc.stages.relaxed", f"must be true or false, got "
                                         f"{st[2]!r}")
@@ -210,19 +209,9 @@ class MPCSettings:
         if self.stages and self.iterations < len(self.stages):
             raise InvalidInputError("mpc.iterations", f"must be >= the number of stages "
                                     f"({len(self.stages)}), got {self.iterations}")
-        w = self.track_pusher
-        if isinstance(w, bool) or not isinstance(w, (int, float)) or not math.isfinite(w) \
-                or w < 0:
-            raise InvalidInputError("mpc.track_pusher", f"must be a number >= 0, got {w!r}")
-        w = self.face_margin
-        if isinstance(w, bool) or not isinstance(w, (int, float)) or not math.isfinite(w) \
-                or w < 0:
-            raise InvalidInputError("mpc.face_margin", f"must be a number >= 0, got {w!r}")
-        w = self.face_clearance
-        if isinstance(w, bool) or not isinstance(w, (int, float)) or not math.isfinite(w) \
-                or not 0 <= w <= 0.1:
-            raise InvalidInputError("mpc.face_clearance", f"must be a number in [0, 0.1] (m), "
-                                    f"got {w!r}")
+        number("track_pusher", self.track_pusher, 0.0, unit="1/m^2")
+        number("face_margin", self.face_margin, 0.0, unit="1/m^2")
+        number("face_clearance", self.face_clearance, 0.0, 0.1, "m")
         if isinstance(self.model_set, str) or not all(
                 isinstance(item, str) and "=" in item for item in self.model_set):
             raise InvalidInputError("mpc.model_set", f"must be a tuple of KEY=VALUE strings, "
