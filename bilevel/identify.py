@@ -463,6 +463,57 @@ def _merge(base: Mapping[str, Any], over: Mapping[str, Any]) -> dict[str, Any]:
     return out
 
 
+def simulated_dataset(
+    config: Mapping[str, Any],
+    true: Mapping[str, float],
+    *,
+    trajectories: int,
+    steps: int,
+    noise: float,
+    seed: int,
+    start_spread: float,
+    gap: float = 0.0,
+    normal: tuple[float, float] = (5.0, 25.0),
+    tangential: float = 8.0,
+    spread: float = 3.0,
+    yaw_noise_factor: float = 10.0,
+) -> Dataset:
+    r"""Synthetic data from the planner's own model at known parameters (tests, experiments).
+
+    The model of ``config`` (``[task]`` and ``[contact_model]``) with ``true`` parameter
+    values is rolled out ``trajectories`` times for ``steps`` steps from its ``x0`` with the
+    pusher points moved ``gap`` off the face and a random distance
+    :math:`U(-s, s)`, ``s = start_spread`` [m], along it; every step pushes with
+    :math:`u_i = (U(\text{normal}), U(-\text{tangential}, \text{tangential})) +
+    \mathcal N(0, \text{spread}^2)` per point [N]. The recorded states carry Gaussian noise
+    ``noise`` on every coordinate (m) and ``yaw_noise_factor * noise`` on the yaw (rad).
+    Seeded by ``seed``: the same arguments give the same data.
+    """
+    base = make_dynamics(dict(config))
+    dyn = OptimizationDynamics(base.task.with_parameters(dict(true)), base.options)
+    rng = np.random.default_rng(seed)
+    a, b = dyn.layout.pusher
+    n_points = dyn.n_points
+    out = []
+    for k in range(trajectories):
+        x = np.array(dyn.x0, dtype=float)
+        x[a:b:2] -= gap
+        x[a + 1:b:2] += rng.uniform(-start_spread, start_spread)
+        xs, us = [x], []
+        for _ in range(steps):
+            u = np.tile([rng.uniform(*normal), rng.uniform(-tangential, tangential)], n_points)
+            u += rng.normal(0, spread, 2 * n_points)
+            x = dyn.step(x, u)
+            xs.append(x)
+            us.append(u)
+        states = np.array(xs)
+        scale = np.full(states.shape[1], noise)
+        scale[dyn.layout.yaw] *= yaw_noise_factor
+        out.append(Trajectory(states + rng.normal(0, 1, states.shape) * scale, np.array(us),
+                              f"sim{k}"))
+    return Dataset(out, dict(config))
+
+
 def load_dataset(
     paths: Sequence[str | Path] | str | Path,
     *,

@@ -23,8 +23,7 @@ from pathlib import Path
 
 import numpy as np
 
-from bilevel.dynamics import OptimizationDynamics, make_dynamics
-from bilevel.identify import Dataset, Trajectory, identify, write_outputs
+from bilevel.identify import Dataset, identify, simulated_dataset, write_outputs
 
 TRUE = {"mu_surface": 0.8, "mu_pusher": 0.4, "pusher_mass": 8.0, "box_mass": 1.3,
         "pusher_radius": 0.0012, "stiffness": 1500.0, "damping": 6.0}
@@ -33,27 +32,9 @@ TRUE = {"mu_surface": 0.8, "mu_pusher": 0.4, "pusher_mass": 8.0, "box_mass": 1.3
 def simulate(model: str, true: dict[str, float], B: int = 6, T: int = 8, noise: float = 1e-6,
              seed: int = 1) -> Dataset:
     """The data of ``tests/test_identify.py::simulate`` (same seeds, same numbers)."""
-    cfg = {"task": {"mode": "quasi_dynamic"}, "contact_model": {"name": model}}
-    base = make_dynamics(cfg)
-    dyn = OptimizationDynamics(base.task.with_parameters(true), base.options)
-    rng = np.random.default_rng(seed)
-    trajectories = []
-    N, nq = dyn.n_points, dyn.nq
-    for b in range(B):
-        x = dyn.x0.copy()
-        x[2:nq:2] += rng.uniform(-0.007, 0.007)
-        xs, us = [x], []
-        for _ in range(T):
-            u = np.tile([rng.uniform(5, 25), rng.uniform(-8, 8)], N) + rng.normal(0, 3, 2 * N)
-            x = dyn.step(x, u)
-            xs.append(x)
-            us.append(u)
-        X = np.array(xs)
-        scale = np.full(X.shape[1], noise)
-        scale[0] *= 10.0
-        trajectories.append(Trajectory(X + rng.normal(0, 1, X.shape) * scale, np.array(us),
-                                       f"sim{b}"))
-    return Dataset(trajectories, cfg)
+    return simulated_dataset({"task": {"mode": "quasi_dynamic"},
+                              "contact_model": {"name": model}}, true, trajectories=B,
+                             steps=T, noise=noise, seed=seed, start_spread=0.007)
 
 
 #: the planar data's true values (mu_surface differs from the box's: the planar default is
@@ -71,27 +52,8 @@ def simulate_planar(model: str, support: str, mode: str, true: dict[str, float],
     random forces, normal 5..25 N and tangential up to 8 N per step plus 3 N per point."""
     cfg = {"task": {"name": "planar_push", "mode": mode, "support_friction": support},
            "contact_model": {"name": model}}
-    base = make_dynamics(cfg)
-    dyn = OptimizationDynamics(base.task.with_parameters(true), base.options)
-    rng = np.random.default_rng(seed)
-    N, nq = dyn.n_points, dyn.nq
-    trajectories = []
-    for b in range(B):
-        x = dyn.x0.copy()
-        x[4:nq:2] += rng.uniform(-0.02, 0.02)
-        xs, us = [x], []
-        for _ in range(T):
-            u = np.tile([rng.uniform(5.0, 25.0), rng.uniform(-8.0, 8.0)], N)
-            u += rng.normal(0, 3.0, 2 * N)
-            x = dyn.step(x, u)
-            xs.append(x)
-            us.append(u)
-        X = np.array(xs)
-        scale = np.full(X.shape[1], noise)
-        scale[2] *= 10.0
-        trajectories.append(Trajectory(X + rng.normal(0, 1, X.shape) * scale, np.array(us),
-                                       f"sim{b}"))
-    return Dataset(trajectories, cfg)
+    return simulated_dataset(cfg, true, trajectories=B, steps=T, noise=noise, seed=seed,
+                             start_spread=0.02)
 
 
 def cases(task: str) -> list[tuple[str, Dataset, dict[str, float]]]:

@@ -18,6 +18,7 @@ from bilevel.identify import (
     Trajectory,
     identify,
     load_dataset,
+    simulated_dataset,
 )
 from bilevel.sensitivity import use_compiled
 from contact_models import FDLC
@@ -30,29 +31,27 @@ TRUE = {"mu_surface": 0.8, "mu_pusher": 0.4, "pusher_mass": 8.0, "box_mass": 1.3
 def simulate(model: str, true: dict[str, float], *, B: int, T: int, noise: float, seed: int,
              mode: str = "quasi_dynamic") -> Dataset:
     """Trajectories of the planner's own model at ``true`` parameters, pushed by random
-    forces from a random spot of the face, with Gaussian state noise (``noise`` m on
-    positions, 10 x on the yaw in rad)."""
-    cfg = {"task": {"mode": mode}, "contact_model": {"name": model}}
-    base = make_dynamics(cfg)
-    dyn = OptimizationDynamics(base.task.with_parameters(true), base.options)
-    rng = np.random.default_rng(seed)
-    trajectories = []
-    N, nq = dyn.n_points, dyn.nq
-    for b in range(B):
-        x = dyn.x0.copy()
-        x[2:nq:2] += rng.uniform(-0.007, 0.007)
-        xs, us = [x], []
-        for _ in range(T):
-            u = np.tile([rng.uniform(5, 25), rng.uniform(-8, 8)], N) + rng.normal(0, 3, 2 * N)
-            x = dyn.step(x, u)
-            xs.append(x)
-            us.append(u)
-        X = np.array(xs)
-        scale = np.full(X.shape[1], noise)
-        scale[0] *= 10.0
-        trajectories.append(Trajectory(X + rng.normal(0, 1, X.shape) * scale, np.array(us),
-                                       f"sim{b}"))
-    return Dataset(trajectories, cfg)
+    forces from a random spot of the face (within 7 mm of its centre), with Gaussian state
+    noise (``noise`` m on positions, 10 x on the yaw in rad)."""
+    return simulated_dataset({"task": {"mode": mode}, "contact_model": {"name": model}}, true,
+                             trajectories=B, steps=T, noise=noise, seed=seed,
+                             start_spread=0.007)
+
+
+def test_simulated_data_are_seeded_rollouts_of_the_model_at_the_true_values():
+    clean = simulate("point", {"mu_pusher": 0.4}, B=2, T=3, noise=0.0, seed=7)
+    again = simulate("point", {"mu_pusher": 0.4}, B=2, T=3, noise=0.0, seed=7)
+    other = simulate("point", {"mu_pusher": 0.4}, B=2, T=3, noise=0.0, seed=8)
+    base = make_dynamics({"contact_model": {"name": "point"}})
+    dyn = OptimizationDynamics(base.task.with_parameters({"mu_pusher": 0.4}), base.options)
+    for tr, tr2, tr3 in zip(clean.trajectories, again.trajectories, other.trajectories):
+        np.testing.assert_array_equal(tr.states, tr2.states)
+        assert not np.array_equal(tr.controls, tr3.controls)
+        for t, u in enumerate(tr.controls):  # without noise, every state is the model's step
+            np.testing.assert_array_equal(tr.states[t + 1], dyn.step(tr.states[t], u))
+    noisy = simulate("point", {"mu_pusher": 0.4}, B=2, T=3, noise=1e-6, seed=7)
+    diff = noisy.trajectories[0].states - clean.trajectories[0].states
+    assert 0 < np.max(np.abs(diff[:, 1:])) < 1e-5 < np.max(np.abs(diff[:, 0])) * 10
 
 
 def dense(d, n: int, m: int):

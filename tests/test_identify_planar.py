@@ -8,9 +8,15 @@ import numpy as np
 import pytest
 
 from bilevel.config import load, resolve
-from bilevel.dynamics import OptimizationDynamics, make_dynamics
+from bilevel.dynamics import make_dynamics
 from bilevel.errors import InvalidInputError
-from bilevel.identify import Dataset, PredictionProblem, Trajectory, identify, load_dataset
+from bilevel.identify import (
+    Dataset,
+    PredictionProblem,
+    identify,
+    load_dataset,
+    simulated_dataset,
+)
 from bilevel.sensitivity import use_compiled
 
 #: non-default "true" parameters of the synthetic data
@@ -29,32 +35,13 @@ def simulate(model: str, support: str, true: dict[str, float], *, B: int, T: int
              normal: tuple[float, float] = (5.0, 25.0), tangential: float = 8.0,
              spread: float = 3.0, gap: float = 0.0) -> Dataset:
     """Trajectories of the planner's planar model at ``true`` parameters: the points start
-    ``gap`` off the left face at a random spot and are pushed by random forces (normal in
-    ``normal``, tangential up to ``tangential`` N, per step, plus a Gaussian ``spread`` N per
-    point), with Gaussian state noise (``noise`` m on positions, 10 x on the yaw in rad)."""
-    cfg = config(model, support, mode)
-    base = make_dynamics(cfg)
-    dyn = OptimizationDynamics(base.task.with_parameters(true), base.options)
-    rng = np.random.default_rng(seed)
-    N, nq = dyn.n_points, dyn.nq
-    trajectories = []
-    for b in range(B):
-        x = dyn.x0.copy()
-        x[3:nq:2] -= gap
-        x[4:nq:2] += rng.uniform(-0.02, 0.02)
-        xs, us = [x], []
-        for _ in range(T):
-            u = np.tile([rng.uniform(*normal), rng.uniform(-tangential, tangential)], N)
-            u += rng.normal(0, spread, 2 * N)
-            x = dyn.step(x, u)
-            xs.append(x)
-            us.append(u)
-        X = np.array(xs)
-        scale = np.full(X.shape[1], noise)
-        scale[2] *= 10.0
-        trajectories.append(Trajectory(X + rng.normal(0, 1, X.shape) * scale, np.array(us),
-                                       f"sim{b}"))
-    return Dataset(trajectories, cfg)
+    ``gap`` off the left face at a random spot (within 20 mm of its centre) and are pushed by
+    random forces (normal in ``normal``, tangential up to ``tangential`` N, per step, plus a
+    Gaussian ``spread`` N per point), with Gaussian state noise (``noise`` m on positions,
+    10 x on the yaw in rad)."""
+    return simulated_dataset(config(model, support, mode), true, trajectories=B, steps=T,
+                             noise=noise, seed=seed, start_spread=0.02, gap=gap,
+                             normal=normal, tangential=tangential, spread=spread)
 
 
 def dense(d, n: int, m: int):
