@@ -93,6 +93,17 @@ class CostTable(BaseModel):
     model_config = ConfigDict(extra="forbid", validate_assignment=True, allow_inf_nan=False)
 
 
+#: The pusher's differentiable parameters, the same for every pusher task (their program
+#: derivatives: :meth:`Task.pusher_parameter_derivative`).
+PUSHER_PARAMETERS = {
+    "mu_pusher": Parameter("mu_pusher", "task", 0.0, float("inf"), "", "pusher-box friction"),
+    "pusher_mass": Parameter("pusher_mass", "task", 1e-9, float("inf"), "kg",
+                             "total pusher mass, split over the points"),
+    "pusher_radius": Parameter("pusher_radius", "task", 0.0, float("inf"), "m",
+                               "pusher radius: the contact's stand-off, phi = sd - r"),
+}
+
+
 @dataclass(frozen=True)
 class StateLayout:
     """Where things are in a task's configuration ``q`` and state ``x``.

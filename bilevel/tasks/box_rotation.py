@@ -45,7 +45,15 @@ from bilevel.errors import ConfigError, InvalidInputError
 from bilevel.parameters import Parameter, concatenate_directions
 from bilevel.sensitivity import SparseDirections, compiled_enabled
 from bilevel.tasks import kernels
-from bilevel.tasks.base import CostTable, StateLayout, StepData, Task, TaskTable, check_sequence
+from bilevel.tasks.base import (
+    PUSHER_PARAMETERS,
+    CostTable,
+    StateLayout,
+    StepData,
+    Task,
+    TaskTable,
+    check_sequence,
+)
 from bilevel.tasks.geometry import square_geometry
 from contact_models.base import ConeRows, ContactModel, Coupling, PointGeometry
 from contact_models.fdlc import FDLC
@@ -337,13 +345,11 @@ class BoxRotation(Task):
     differentiable = (
         Parameter("mu_surface", "task", 0.0, math.inf, "",
                   "box-surface friction at the corners (torque limit mu_s m g a / sqrt 2)"),
-        Parameter("mu_pusher", "task", 0.0, math.inf, "", "pusher-box friction"),
+        PUSHER_PARAMETERS["mu_pusher"],
         Parameter("box_mass", "task", 1e-9, math.inf, "kg",
                   "box mass (yaw inertia m a^2 / 6 and corner loads m g / 4)"),
-        Parameter("pusher_mass", "task", 1e-9, math.inf, "kg",
-                  "total pusher mass, split over the points"),
-        Parameter("pusher_radius", "task", 0.0, math.inf, "m",
-                  "pusher radius: the contact's stand-off, phi = sd - r"),
+        PUSHER_PARAMETERS["pusher_mass"],
+        PUSHER_PARAMETERS["pusher_radius"],
     )
 
     def task_parameter_derivatives(self, data: StepData, names) -> SparseDirections:
