@@ -139,6 +139,34 @@ def _first_positive_roots(qa: np.ndarray, qb: np.ndarray, qc: np.ndarray) -> np.
     return out
 
 
+def soc_projection_blocks(wb: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Projections (k, d) and Jacobian blocks (k, d, d) of ``k`` points ``wb`` (k, d) onto
+    SOC(d), by the cases of :func:`project_with_jacobian`."""
+    d = wb.shape[1]
+    t, tail = wb[:, 0], wb[:, 1:]
+    nrm = np.sqrt(np.einsum("ij,ij->i", tail, tail))
+    inside = nrm <= t
+    polar = ~inside & (nrm <= -t)
+    mid = ~inside & ~polar
+    blocks = np.zeros((wb.shape[0], d, d))
+    blocks[inside] = np.eye(d)
+    pb = np.where(inside[:, None], wb, 0.0)
+    if np.any(mid):
+        u = tail[mid] / nrm[mid, None]
+        rho = t[mid] / nrm[mid]
+        scale = 0.5 * (nrm[mid] + t[mid])
+        pb[mid, 0] = scale
+        pb[mid, 1:] = scale[:, None] * u
+        bm = np.empty((u.shape[0], d, d))
+        bm[:, 0, 0] = 0.5
+        bm[:, 0, 1:] = 0.5 * u
+        bm[:, 1:, 0] = 0.5 * u
+        bm[:, 1:, 1:] = 0.5 * ((1 + rho)[:, None, None] * np.eye(d - 1)
+                               - rho[:, None, None] * np.einsum("bi,bj->bij", u, u))
+        blocks[mid] = bm
+    return pb, blocks
+
+
 def project_with_jacobian(layout: ConeLayout, w: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     r"""Projection :math:`\Pi_{\mathcal K}(w)` and an element of its (B-)Jacobian.
 
@@ -155,29 +183,7 @@ def project_with_jacobian(layout: ConeLayout, w: np.ndarray) -> tuple[np.ndarray
     pos = w[nn] > 0
     proj[nn] = np.where(pos, w[nn], 0.0)
     jac[nn, nn] = pos.astype(float)
-    for d, idx in layout.soc.items():
-        wb = w[idx]
-        t, tail = wb[:, 0], wb[:, 1:]
-        nrm = np.sqrt(np.einsum("ij,ij->i", tail, tail))
-        inside = nrm <= t
-        polar = ~inside & (nrm <= -t)
-        mid = ~inside & ~polar
-        blocks = np.zeros((idx.shape[0], d, d))
-        blocks[inside] = np.eye(d)
-        pb = np.where(inside[:, None], wb, 0.0)
-        if np.any(mid):
-            u = tail[mid] / nrm[mid, None]
-            rho = t[mid] / nrm[mid]
-            scale = 0.5 * (nrm[mid] + t[mid])
-            pb[mid, 0] = scale
-            pb[mid, 1:] = scale[:, None] * u
-            bm = np.empty((u.shape[0], d, d))
-            bm[:, 0, 0] = 0.5
-            bm[:, 0, 1:] = 0.5 * u
-            bm[:, 1:, 0] = 0.5 * u
-            bm[:, 1:, 1:] = 0.5 * ((1 + rho)[:, None, None] * np.eye(d - 1)
-                                   - rho[:, None, None] * np.einsum("bi,bj->bij", u, u))
-            blocks[mid] = bm
-        proj[idx] = pb
+    for idx in layout.soc.values():
+        proj[idx], blocks = soc_projection_blocks(w[idx])
         jac[idx[:, :, None], idx[:, None, :]] = blocks
     return proj, jac

@@ -961,32 +961,47 @@ def _refine(program, x, s, z, max_steps=10, tolerance=1e-13):
     n, m = program.n, program.m
     w = s - z
     w[layout.zero] = -z[layout.zero]
-
-    def residual(x_: np.ndarray, w_: np.ndarray):
-        # s = Pi(w), z = Pi(w) - w are exactly complementary and in their cones, so only
-        # the dual and primal rows of the KKT residual can be nonzero
-        proj, D = project_with_jacobian(layout, w_)
-        rd, dd, rp, pd, _ = _rows(P, q, A, b, x_, proj, proj - w_)
-        res = max(_scaled_max(rd, dd, RESIDUAL_FLOOR), _scaled_max(rp, pd, RESIDUAL_FLOOR))
-        return res, rd, rp, proj, D
-
-    best, rd, rp, proj, D = residual(x, w)
-    steps = 0
     J = np.empty((n + m, n + m))
     J[n:, :n] = A
-    for _ in range(max_steps):
-        if best <= tolerance:
-            break
+
+    def newton_step(D: np.ndarray, rd: np.ndarray, rp: np.ndarray) -> np.ndarray:
         J[:n, :n] = P
         J[:n, n:] = A.T @ (D - np.eye(m))
         J[n:, n:] = D
         F = -np.concatenate([rd, rp])
         lu, info, _ = _lu_factor(J)
         if info == 0:
-            step = _lu_solve(lu, F, False)
-        else:
-            with single_threaded_blas():
-                step = np.linalg.lstsq(J, F, rcond=None)[0]
+            return _lu_solve(lu, F, False)
+        with single_threaded_blas():
+            return np.linalg.lstsq(J, F, rcond=None)[0]
+
+    x, w, proj, best, steps = semismooth_newton(P, q, A, b, layout, x, w, newton_step,
+                                                project_with_jacobian, max_steps, tolerance)
+    return x, proj, proj - w, best, steps, None
+
+
+def semismooth_newton(P, q, A, b, layout, x, w, newton_step, project, max_steps, tolerance):
+    r"""The damped semismooth Newton loop of :func:`refine` on ``F(x, w) = 0``, shared by
+    the dense and the sparse path: ``newton_step(D, r_dual, r_primal) -> [dx; dw]`` solves
+    ``J [dx; dw] = -F`` and ``project(layout, w) -> (Pi(w), D)`` gives the projection and
+    its Jacobian. A step is kept only if it lowers the dual and primal parts of the KKT
+    residual (halving up to 4 times). Returns ``(x, w, Pi(w), residual, steps)``."""
+    n = x.shape[0]
+
+    def residual(x_: np.ndarray, w_: np.ndarray):
+        # s = Pi(w), z = Pi(w) - w are exactly complementary and in their cones, so only
+        # the dual and primal rows of the KKT residual can be nonzero
+        proj, D = project(layout, w_)
+        rd, dd, rp, pd, _ = _rows(P, q, A, b, x_, proj, proj - w_)
+        res = max(_scaled_max(rd, dd, RESIDUAL_FLOOR), _scaled_max(rp, pd, RESIDUAL_FLOOR))
+        return res, rd, rp, proj, D
+
+    best, rd, rp, proj, D = residual(x, w)
+    steps = 0
+    for _ in range(max_steps):
+        if best <= tolerance:
+            break
+        step = newton_step(D, rd, rp)
         for alpha in (1.0, 0.5, 0.25, 0.125, 0.0625):
             x_new, w_new = x + alpha * step[:n], w + alpha * step[n:]
             trial = residual(x_new, w_new)
@@ -997,7 +1012,7 @@ def _refine(program, x, s, z, max_steps=10, tolerance=1e-13):
         x, w = x_new, w_new
         best, rd, rp, proj, D = trial
         steps += 1
-    return x, proj, proj - w, best, steps, None
+    return x, w, proj, best, steps
 
 
 def central_point(

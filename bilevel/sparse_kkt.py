@@ -44,7 +44,7 @@ import qdldl
 import scipy.sparse as sp
 import scipy.sparse.linalg as spla
 
-from bilevel.cone_algebra import split_complementary
+from bilevel.cone_algebra import soc_projection_blocks, split_complementary
 from bilevel.cone_program import ConeLayout, ConeProgram
 
 #: Singular systems up to this size get a dense least-squares solve, larger ones LSMR.
@@ -82,30 +82,8 @@ def project_with_jacobian(layout: ConeLayout, w: np.ndarray) -> tuple[np.ndarray
     rows = [nn[pos]]
     cols = [nn[pos]]
     vals = [np.ones(int(pos.sum()))]
-    for d, idx in layout.soc.items():
-        wb = w[idx]
-        t, tail = wb[:, 0], wb[:, 1:]
-        nrm = np.sqrt(np.einsum("ij,ij->i", tail, tail))
-        inside = nrm <= t
-        polar = ~inside & (nrm <= -t)
-        mid = ~inside & ~polar
-        blocks = np.zeros((idx.shape[0], d, d))
-        blocks[inside] = np.eye(d)
-        pb = np.where(inside[:, None], wb, 0.0)
-        if np.any(mid):
-            u = tail[mid] / nrm[mid, None]
-            rho = t[mid] / nrm[mid]
-            scale = 0.5 * (nrm[mid] + t[mid])
-            pb[mid, 0] = scale
-            pb[mid, 1:] = scale[:, None] * u
-            bm = np.empty((u.shape[0], d, d))
-            bm[:, 0, 0] = 0.5
-            bm[:, 0, 1:] = 0.5 * u
-            bm[:, 1:, 0] = 0.5 * u
-            bm[:, 1:, 1:] = 0.5 * ((1 + rho)[:, None, None] * np.eye(d - 1)
-                                   - rho[:, None, None] * np.einsum("bi,bj->bij", u, u))
-            blocks[mid] = bm
-        proj[idx] = pb
+    for idx in layout.soc.values():
+        proj[idx], blocks = soc_projection_blocks(w[idx])
         rows.append(np.broadcast_to(idx[:, :, None], blocks.shape).ravel())
         cols.append(np.broadcast_to(idx[:, None, :], blocks.shape).ravel())
         vals.append(blocks.ravel())
@@ -440,7 +418,7 @@ def refine(
     tolerance: float = 1e-13,
 ) -> tuple[np.ndarray, np.ndarray, np.ndarray, float, int]:
     """:func:`bilevel.sensitivity.refine` with the symmetric sparse Newton system."""
-    from bilevel.sensitivity import RESIDUAL_FLOOR, _rows, _scaled_max
+    from bilevel.sensitivity import semismooth_newton
 
     layout = program.layout
     P, A = csc(program)
@@ -448,30 +426,15 @@ def refine(
     w = np.asarray(s, float) - np.asarray(z, float)
     w[layout.zero] = -np.asarray(z, float)[layout.zero]
     x = np.asarray(x, float)
+    system = None  # the last symmetric system, whose ordering the next step reuses
 
-    def residual(x_: np.ndarray, w_: np.ndarray):
-        proj, D = project_with_jacobian(layout, w_)
-        rd, dd, rp, pd, _ = _rows(P, q, A, b, x_, proj, proj - w_)
-        res = max(_scaled_max(rd, dd, RESIDUAL_FLOOR), _scaled_max(rp, pd, RESIDUAL_FLOOR))
-        return res, rd, rp, proj, D
-
-    best, rd, rp, proj, D = residual(x, w)
-    steps = 0
-    system = None
-    for _ in range(max_steps):
-        if best <= tolerance:
-            break
+    def newton_step(D, rd: np.ndarray, rp: np.ndarray) -> np.ndarray:
+        nonlocal system
         dx, dw, system = _newton_step(P, A, D, -rd, -rp, system)
-        for alpha in (1.0, 0.5, 0.25, 0.125, 0.0625):
-            x_new, w_new = x + alpha * dx, w + alpha * dw
-            trial = residual(x_new, w_new)
-            if trial[0] < best:
-                break
-        else:
-            break
-        x, w = x_new, w_new
-        best, rd, rp, proj, D = trial
-        steps += 1
+        return np.concatenate([dx, dw])
+
+    x, w, proj, best, steps = semismooth_newton(P, q, A, b, layout, x, w, newton_step,
+                                                project_with_jacobian, max_steps, tolerance)
     return x, proj, proj - w, best, steps
 
 

@@ -247,6 +247,36 @@ class Task:
         """``dP, dq, dA, db`` with respect to ``[q, v_prev (if velocity), u]``."""
         raise NotImplementedError
 
+    def pusher_data_directions(self, pieces: Any, velocity: bool,
+                               dA_head: np.ndarray | None = None) -> SparseDirections:
+        r"""The plain-numpy ``dP, dq, dA, db`` of a pusher task, by the conventions (pusher
+        coordinates at ``layout.pusher``, contact rows last at ``contact_rows``, every other
+        row constant): ``dP`` the springs' ``dH`` on the pusher block (``_dP_index``),
+        ``dq = -h df`` (springs) ``- M`` (``v_prev``) ``- h I`` (``u`` on the pusher),
+        ``dA = -dG`` on the contact rows (after ``dA_head``, the values of the task's own
+        configuration-dependent entries in ``_dA_index`` order) and ``db = dg`` there.
+        ``pieces`` carries the contact ``rows`` and spring ``coupling`` with derivatives.
+        """
+        nq, nu, h = self.nq, self.nu, self.h
+        p = (2 * nq if velocity else nq) + nu
+        rows, coupling = pieces.rows, pieces.coupling
+        a = self.layout.pusher[0]
+        dP = (*self._dP_index, coupling.dH.ravel())
+        dq = np.zeros((self.n, p))
+        cols = a + coupling.cols
+        for e in range(cols.shape[0]):
+            dq[np.ix_(cols[e], cols[e])] -= h * coupling.df[e]
+        if velocity:
+            dq[:nq, nq : 2 * nq] = -self.mass_matrix
+        dq[a:nq, p - nu:] = -h * np.eye(nu)
+        dA_vals = -rows.dG.ravel()
+        if dA_head is not None:
+            dA_vals = np.concatenate([dA_head, dA_vals])
+        db = np.zeros((self.m, p))
+        r_idx = self.contact_rows.start + np.arange(rows.n_rows)
+        np.add.at(db, (np.broadcast_to(r_idx[:, None], rows.cols.shape), rows.cols), rows.dg)
+        return SparseDirections(p, dP=dP, dq=dq, dA=(*self._dA_index, dA_vals), db=db)
+
     # ------------------------------------------------------------------ readouts
     def contact_forces(self, data: StepData, z: np.ndarray) -> np.ndarray:
         """(n_points, 2) normal and tangential contact force on each point [N]."""

@@ -322,24 +322,7 @@ class BoxRotation(Task):
         pieces = data.pieces
         if pieces is None or pieces.rows.dG is None or pieces.coupling.dH is None:
             pieces = data.pieces = self._pieces(data.q, derivatives=True)
-        off_u = p - nu
-        rows, coupling = pieces.rows, pieces.coupling
-        # dP: the springs' dH (pusher coordinates start at q index 1)
-        dP = (*self._dP_index, coupling.dH.ravel())
-        # dq: -h df (springs), -M (v_prev), -h I (u)
-        dq = np.zeros((self.n, p))
-        c = 1 + coupling.cols
-        for e in range(c.shape[0]):
-            dq[np.ix_(c[e], c[e])] -= h * coupling.df[e]
-        if velocity:
-            dq[:nq, nq : 2 * nq] = -self.mass_matrix
-        dq[1:nq, off_u:] = -h * np.eye(nu)
-        # dA = -dG on the contact rows, db = dg
-        dA = (*self._dA_index, -rows.dG.ravel())
-        db = np.zeros((self.m, p))
-        r_idx = 2 + np.arange(rows.n_rows)
-        np.add.at(db, (np.broadcast_to(r_idx[:, None], rows.cols.shape), rows.cols), rows.dg)
-        return SparseDirections(p, dP=dP, dq=dq, dA=dA, db=db)
+        return self.pusher_data_directions(pieces, velocity)
 
     # ------------------------------------------------------------------ parameters
     differentiable = (

@@ -363,26 +363,11 @@ class PlanarPush(Task):
         pieces = data.pieces
         if pieces is None or pieces.rows.dG is None or pieces.coupling.dH is None:
             pieces = data.pieces = self._pieces(data.q, derivatives=True)
-        off_u = p - nu
-        rows, coupling = pieces.rows, pieces.coupling
-        dP = (*self._dP_index, coupling.dH.ravel())
-        dq = np.zeros((self.n, p))
-        cc = 3 + coupling.cols
-        for e in range(cc.shape[0]):
-            dq[np.ix_(cc[e], cc[e])] -= h * coupling.df[e]
-        if velocity:
-            dq[:nq, nq : 2 * nq] = -self.mass_matrix
-        dq[3:nq, off_u:] = -h * np.eye(nu)
-        dA_vals = -rows.dG.ravel()
-        if self.corner_model:
+        corner = None
+        if self.corner_model:  # the omega column of the corner rows: d(R c_j)/dtheta
             arm = self.world_corners(data.q[2])
             corner = np.column_stack([arm[:, 0], arm[:, 1]]).ravel()  # rows (1, 2) per corner
-            dA_vals = np.concatenate([corner, dA_vals])
-        dA = (*self._dA_index, dA_vals)
-        db = np.zeros((self.m, p))
-        r_idx = self.friction_rows.stop + np.arange(rows.n_rows)
-        np.add.at(db, (np.broadcast_to(r_idx[:, None], rows.cols.shape), rows.cols), rows.dg)
-        return SparseDirections(p, dP=dP, dq=dq, dA=dA, db=db)
+        return self.pusher_data_directions(pieces, velocity, corner)
 
     # ------------------------------------------------------------------ parameters
     #: ``box_side`` is not declared: it moves the contact geometry (``phi`` and the
