@@ -180,6 +180,7 @@ class StepData:
     v_prev: np.ndarray
     u: np.ndarray
     pieces: Any  # task-specific (geometry, cone rows, coupling)
+    geometry: Any = None  # the contact geometry at q (no derivatives), once asked for
 
 
 class Task:
@@ -306,7 +307,12 @@ class Task:
         (see :meth:`contact_models.base.ContactModel.coulomb_shift`), in program rows and
         with derivatives over ``v`` (r, nq) and, with ``config``, ``theta = [q, v_prev?, u]``
         (r, p; only ``q`` enters, through the geometry)."""
-        geometry = self.contact_geometry(data.q, derivatives and config)
+        if derivatives and config:
+            geometry = self.contact_geometry(data.q, True)
+        else:  # the same at every program of a step's fixed point: computed once
+            geometry = data.geometry
+            if geometry is None:
+                geometry = data.geometry = self.contact_geometry(data.q, False)
         local = self.contact_model.coulomb_shift(geometry, v, self.table.mu_pusher, derivatives)
         r = local.shift.shape[0]
         rows = self.contact_rows.start + np.arange(r)
