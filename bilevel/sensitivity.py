@@ -51,6 +51,7 @@ others are tested against. ``BILEVEL_COMPILED=0`` in the environment, or
 
 from __future__ import annotations
 
+import math
 import os
 from collections.abc import Iterator
 from contextlib import contextmanager
@@ -95,9 +96,15 @@ __all__ = [
 #: Pivot ratio of the LU factor below which the KKT matrix is treated as singular.
 SINGULAR_PIVOT_RATIO = 1e-12
 
-#: A row's residual is measured against its own scale, but never against less than this
-#: fraction of the largest row scale of the same kind (see :func:`kkt_residual`).
+#: A primal row's scale is at least this many units of ``x`` seen through the row's largest
+#: coefficient (see :func:`kkt_residual`).
 RESIDUAL_FLOOR = 1e-8
+
+#: A row's residual is measured against its own scale, but never against less than this
+#: fraction of the largest row scale of the same kind: at the solve tolerance 1e-10 that is
+#: 1e-16 of the largest terms, the rounding level of double precision (see
+#: :func:`kkt_residual`).
+RELATIVE_FLOOR = 1e-6
 
 #: Programs whose reduced KKT matrix has more rows than this (n + m) take the sparse path.
 DENSE_MAX = 300
@@ -320,8 +327,8 @@ def _plain_residual(P, q, A, b, layout: ConeLayout, x, s, z, kappa: float) -> fl
     rd, dd, rp, pd, Px = _rows(P, q, A, b, x, s, z)
     zero = layout.zero
     rp[zero] = np.abs(rp[zero]) + np.abs(s[zero])
-    dual = _scaled_max(rd, dd, RESIDUAL_FLOOR)
-    primal = _scaled_max(rp, pd, RESIDUAL_FLOOR)
+    dual = _scaled_max(rd, dd, RELATIVE_FLOOR)
+    primal = _scaled_max(rp, pd, RELATIVE_FLOOR)
     comp_vec = jordan_product(layout, s, z) - kappa * layout.identity
     comp_vec[zero] = 0.0
     nn = layout.nonneg
@@ -338,8 +345,8 @@ def _plain_residual(P, q, A, b, layout: ConeLayout, x, s, z, kappa: float) -> fl
         ds, dz = ps - s, pz - z
         ds[zero] = 0.0
         dz[zero] = 0.0
-        cone = max(_scaled_max(ds, pd, RESIDUAL_FLOOR),
-                   _scaled_max(A.T @ dz, dd, RESIDUAL_FLOOR))
+        cone = max(_scaled_max(ds, pd, RELATIVE_FLOOR),
+                   _scaled_max(A.T @ dz, dd, RELATIVE_FLOOR))
     return float(max(dual, primal, comp, cone))
 
 
@@ -374,9 +381,14 @@ def kkt_residual(
     ``RESIDUAL_FLOOR * max_k |A_ik|`` (``RESIDUAL_FLOOR`` = 1e-8: one unit of ``x`` seen
     through the row's largest coefficient, which matters only where the solution itself is
     below 1e-8 units, such as a body at rest), and each of ``d_j``, ``p_i`` is at least
-    ``RESIDUAL_FLOOR`` times the largest of its kind. Both floors scale with the rows, so
-    the residual is invariant under scaling rows of ``(A, b)`` (blockwise for SOC) and the
-    objective, and under scaling variables as long as no floor is active. Dual and primal
+    ``RELATIVE_FLOOR`` = 1e-6 times the largest of its kind. The second is what double
+    precision allows: at the solve tolerance 1e-10 it asks a row whose terms are all below
+    1e-6 of the program's largest for an error of 1e-16 of those, the rounding level (a
+    tighter floor asks for accuracy no arithmetic on the largest terms delivers; seen on
+    LP-like Maros-Meszaros programs, whose exact-arithmetic-level rows then read 1e-9).
+    The residual is invariant under scaling the objective, under scaling rows of
+    ``(A, b)`` (blockwise for SOC) and variables as long as no floor is active, and the
+    first floor scales with its row. Dual and primal
     parts lie in [0, 1]. A point with residual 1e-10 (the solve tolerance) is the exact
     KKT point of a program whose data differ from the given ones by about 1e-10 relative
     to the terms they meet.
@@ -387,7 +399,7 @@ def kkt_residual(
     if path == "compiled":
         P, A = _dense(program)
         return float(_kernels().kkt_residual(P, q, A, b, program.layout.blocks, _f(x), _f(s),
-                                             _f(z), kappa, RESIDUAL_FLOOR))
+                                             _f(z), kappa, RELATIVE_FLOOR))
     if path == "sparse":
         from bilevel import sparse_kkt
 
@@ -948,7 +960,7 @@ def _refine(program, x, s, z, max_steps=10, tolerance=1e-13):
         P, A = _dense(program)
         x, s, z, best, steps, objective, fill = _kernels().refine(
             P, q, A, b, program.layout.blocks, _f(x), _f(s), _f(z), int(max_steps),
-            float(tolerance), RESIDUAL_FLOOR, _order(program, P, A))
+            float(tolerance), RELATIVE_FLOOR, _order(program, P, A))
         _note_fill(program, P, A, fill)
         return x, s, z, float(best), int(steps), float(objective)
     if path == "sparse":
@@ -993,7 +1005,7 @@ def semismooth_newton(P, q, A, b, layout, x, w, newton_step, project, max_steps,
         # the dual and primal rows of the KKT residual can be nonzero
         proj, D = project(layout, w_)
         rd, dd, rp, pd, _ = _rows(P, q, A, b, x_, proj, proj - w_)
-        res = max(_scaled_max(rd, dd, RESIDUAL_FLOOR), _scaled_max(rp, pd, RESIDUAL_FLOOR))
+        res = max(_scaled_max(rd, dd, RELATIVE_FLOOR), _scaled_max(rp, pd, RELATIVE_FLOOR))
         return res, rd, rp, proj, D
 
     best, rd, rp, proj, D = residual(x, w)
@@ -1039,26 +1051,94 @@ def central_point(
     """
     if not kappa > 0:
         raise InvalidInputError("kappa", f"must be > 0 for the central path, got {kappa}")
+    x, s, z, steps, res = _central_point(program, x, s, z, kappa, max_steps, tolerance)
+    if res <= tolerance or (steps == max_steps and res <= 1e3 * tolerance):
+        return x, s, z, steps
+    raise SolverError("centering_failed", f"central path at kappa={kappa} not reached: {res:.2e}")
+
+
+def _central_point(program, x, s, z, kappa, max_steps, tolerance):
+    """:func:`central_point` on the program's path, without the check:
+    ``(x, s, z, steps, residual)``."""
     path = _path(program)
     if path == "compiled":
         q, b = _vectors(program)
         P, A = _dense(program)
         x, s, z, steps, res, fill = _kernels().central_point(
             P, q, A, b, program.layout.blocks, _f(x), _f(s), _f(z), float(kappa),
-            int(max_steps), float(tolerance), RESIDUAL_FLOOR, _order(program, P, A))
+            int(max_steps), float(tolerance), RELATIVE_FLOOR, _order(program, P, A))
         _note_fill(program, P, A, fill)
-    elif path == "sparse":
+        return x, s, z, int(steps), float(res)
+    if path == "sparse":
         from bilevel import sparse_kkt
 
-        x, s, z, steps, res = sparse_kkt.central_point(program, x, s, z, kappa,
-                                                        max_steps=max_steps,
-                                                        tolerance=tolerance)
-    else:
-        x, s, z, steps, res = _plain_central_point(program, x, s, z, kappa, max_steps,
-                                                   tolerance)
-    if res <= tolerance or (steps == max_steps and res <= 1e3 * tolerance):
-        return x, s, z, steps
-    raise SolverError("centering_failed", f"central path at kappa={kappa} not reached: {res:.2e}")
+        return sparse_kkt.central_point(program, x, s, z, kappa, max_steps=max_steps,
+                                        tolerance=tolerance)
+    return _plain_central_point(program, x, s, z, kappa, max_steps, tolerance)
+
+
+def continued_refine(
+    program: ConeProgram,
+    x: np.ndarray,
+    s: np.ndarray,
+    z: np.ndarray,
+    *,
+    shrink: float = 0.1,
+    stages: int = 40,
+    accept: float = 1e-10,
+    stage_steps: int = 25,
+    max_steps: int = 120,
+) -> tuple[np.ndarray, np.ndarray, np.ndarray, float, int]:
+    r""":func:`refine` after following the central path from an interior point to ``kappa -> 0``.
+
+    The projection that :func:`refine` starts from decides each row's side of
+    complementarity by comparing ``s`` and ``z`` in absolute terms; on badly scaled
+    programs (rows of very different scales, LP-like degenerate vertices) an interior
+    point with a duality measure far above zero can sit on the wrong side in a small
+    row, and the Newton polish then stalls. This fallback first tracks the central path
+    :math:`s \circ z = \kappa e` (:func:`central_point`) from
+    :math:`\kappa_0 = \langle s, z\rangle / m_{\mathcal K}`, dividing ``kappa`` by
+    ``1 / shrink`` while each stage reaches a residual of ``accept`` and halving the
+    decrease (geometrically) when one does not (the first stage's point is kept either
+    way), so that the final projection is taken where ``s o z`` is negligible row by row;
+    then it polishes as :func:`refine` does.
+    Each stage takes at most ``stage_steps`` Newton steps and all stages together at most
+    ``max_steps`` (a fallback must not cost more than a few solves where it fails).
+
+    Returns
+    -------
+    x, s, z, residual, steps
+        ``residual`` is :func:`kkt_residual` of the returned point; ``steps`` counts the
+        Newton steps of the polish and of every stage.
+    """
+    layout = program.layout
+    x, s, z = (np.array(v, dtype=float) for v in (x, s, z))
+    cone_rows = np.ones(program.m, dtype=bool)
+    cone_rows[layout.zero] = False
+    mu = float(np.abs(s[cone_rows]) @ np.abs(z[cone_rows])) / max(int(cone_rows.sum()), 1)
+    steps = 0
+    if mu > 0 and np.isfinite(mu):
+        kappa, reached = mu, None
+        for _ in range(stages):
+            if steps >= max_steps:
+                break
+            xk, sk, zk, k_steps, res = _central_point(program, x, s, z, kappa,
+                                                      min(stage_steps, max_steps - steps),
+                                                      1e-13)
+            steps += int(k_steps)
+            if res <= accept or reached is None:
+                # the first stage is kept even where it misses: its point is centred, and
+                # polishing from there can succeed where polishing the raw point does not
+                x, s, z, reached = xk, sk, zk, kappa
+                kappa *= shrink
+            else:
+                kappa = math.sqrt(kappa * reached)  # a smaller decrease
+                if kappa > 0.9 * reached:
+                    break
+            if kappa < 1e-20 * mu:
+                break
+    x, s, z, residual, polish_steps, _ = _refine(program, x, s, z)
+    return x, s, z, float(residual), steps + int(polish_steps)
 
 
 def _plain_central_point(program, x, s, z, kappa, max_steps, tolerance):

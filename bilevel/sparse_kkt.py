@@ -258,24 +258,39 @@ class SymmetricSystem:
 
 
 class _Factor:
-    """SuperLU factor of a square sparse matrix, or least squares where it is singular."""
+    """SuperLU factor of a square sparse matrix, or least squares where it is singular.
+
+    SuperLU reads uninitialized memory when a column vanishes during elimination, which
+    happens on exactly singular matrices (xiaoyeli/superlu#33; seen here as a segfault that
+    depended on what earlier programs had left in the heap). So it factors
+    ``M + delta I`` with ``delta = 1e-14 max|M|``, which no elimination empties, and every
+    solve is refined against ``M`` itself; a matrix with an empty row or column, or whose
+    factor has a pivot below ``SINGULAR_PIVOT_RATIO`` of the largest, is singular and goes
+    to least squares.
+    """
 
     def __init__(self, M: sp.csc_array):
+        from bilevel.sensitivity import SINGULAR_PIVOT_RATIO, single_threaded_blas
+
         self.M = M
         self.lu: Any = None
-        from bilevel.sensitivity import single_threaded_blas
-
-        try:
-            # KKT matrices are structurally symmetric: minimum degree on A + A' and a
-            # threshold (0.1) that keeps the diagonal pivots where they are large enough
-            with single_threaded_blas():
-                lu = spla.splu(M, permc_spec="MMD_AT_PLUS_A", diag_pivot_thresh=0.1,
-                               options={"SymmetricMode": True})
-        except RuntimeError:  # exactly singular
-            lu = None
+        lu = None
+        magnitude = abs(M)
+        if M.shape[0] and (magnitude.max(axis=0).toarray().ravel().min() > 0
+                           and magnitude.max(axis=1).toarray().ravel().min() > 0):
+            delta = 1e-14 * float(magnitude.max())
+            shifted = (M + sp.diags(np.full(M.shape[0], delta), format="csc")).tocsc()
+            try:
+                # KKT matrices are structurally symmetric: minimum degree on A + A' and a
+                # threshold (0.1) that keeps the diagonal pivots where they are large enough
+                with single_threaded_blas():
+                    lu = spla.splu(shifted, permc_spec="MMD_AT_PLUS_A", diag_pivot_thresh=0.1,
+                                   options={"SymmetricMode": True})
+            except RuntimeError:  # exactly singular even shifted
+                lu = None
         if lu is not None:
             pivots = np.abs(lu.U.diagonal())
-            if pivots.size and pivots.min() > 1e-12 * max(pivots.max(), 1e-300):
+            if pivots.size and pivots.min() > SINGULAR_PIVOT_RATIO * max(pivots.max(), 1e-300):
                 self.lu = lu
         self.singular = self.lu is None
         self._dense: np.ndarray | None = None
@@ -287,9 +302,21 @@ class _Factor:
             return self._solve(rhs, trans)
 
     def _solve(self, rhs: np.ndarray, trans: bool) -> np.ndarray:
-        if self.lu is not None:
-            return self.lu.solve(np.asarray(rhs, dtype=float), trans="T" if trans else "N")
         M = self.M.T if trans else self.M
+        rhs = np.asarray(rhs, dtype=float)
+        if self.lu is not None:
+            mode = "T" if trans else "N"
+            y = self.lu.solve(rhs, trans=mode)
+            scale = max(float(np.abs(rhs).max()), 1e-300)
+            best = np.inf
+            for _ in range(REFINEMENT_SWEEPS):  # against M, not the shifted factor
+                r = rhs - M @ y
+                err = float(np.abs(r).max())
+                if err <= 1e-15 * scale or err >= best:
+                    break
+                best = err
+                y = y + self.lu.solve(r, trans=mode)
+            return y
         if M.shape[0] <= DENSE_LSTSQ_MAX:
             if self._dense is None:
                 self._dense = self.M.toarray()
@@ -456,7 +483,7 @@ def central_point(
     ``tolerance``. The same point as the damped Newton of the dense paths, reached
     differently. Returns ``(x, s, z, steps, residual)``.
     """
-    from bilevel.sensitivity import RESIDUAL_FLOOR, _rows, _scaled_max, kkt_residual
+    from bilevel.sensitivity import RELATIVE_FLOOR, _rows, _scaled_max, kkt_residual
 
     layout = program.layout
     P, A = csc(program)
@@ -468,7 +495,7 @@ def central_point(
     def state(x_: np.ndarray, w_: np.ndarray):
         s_, z_ = split_complementary(layout, w_, kappa)
         rd, dd, rp, pd, _ = _rows(P, q, A, b, x_, s_, z_)
-        res = max(_scaled_max(rd, dd, RESIDUAL_FLOOR), _scaled_max(rp, pd, RESIDUAL_FLOOR))
+        res = max(_scaled_max(rd, dd, RELATIVE_FLOOR), _scaled_max(rp, pd, RELATIVE_FLOOR))
         return res, rd, rp, s_, z_
 
     best, rd, rp, s, z = state(x, w)

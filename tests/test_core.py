@@ -211,3 +211,91 @@ def test_bench_reports_the_step_fields_of_issue_10(tmp_path, capsys):
         assert table["backends"]["clarabel"]["anitescu"]["programs_per_step"] == 1
     assert set(data["point_count"]) == {"2", "4"} and data["point_count"]["2"]["over_n2"] == 1
     assert "step+A,B" in capsys.readouterr().out
+
+
+def _degenerate_lp(seed, n=6, m=14, active=9):
+    """An LP ``min q'x, Ax + s = b, s >= 0`` with rows over 8 decades whose solution is a
+    vertex that is primal degenerate (``active`` > n rows active) and dual degenerate
+    (only n - 1 of them with a positive multiplier): what LP-like Maros-Meszaros programs
+    look like. Returns the program and the central-path point at a duality measure of
+    1e-3 of the objective (where an interior-point solver stops on such programs)."""
+    rng = np.random.default_rng(seed)
+    A = rng.normal(size=(m, n)) * 10.0 ** rng.uniform(-4, 4, (m, 1))
+    x = rng.normal(size=n)
+    rows = rng.permutation(m)[:active]
+    s = rng.uniform(0.5, 2.0, m) * np.abs(A).max(axis=1)
+    s[rows] = 0.0
+    z = np.zeros(m)
+    z[rows[: n - 1]] = rng.uniform(0.5, 2.0, n - 1)
+    program = bilevel.ConeProgram(np.zeros((n, n)), -A.T @ z, A, A @ x + s, [("nonneg", m)])
+    sol = bilevel.solve(program)
+    assert sol.solved
+    kappa = 1e-3 * max(abs(sol.objective), 1.0) / m
+    return program, S.central_point(program, sol.x, sol.s, sol.z, kappa)[:3], sol.objective
+
+
+@pytest.mark.parametrize("seed", [1, 4, 5, 6, 7, 8, 9, 10, 11, 12])
+def test_continued_refinement_reaches_the_solution_where_the_projection_picks_wrong(seed):
+    """From an interior point of a degenerate, badly scaled LP, projecting and polishing
+    stalls (the projection takes the wrong side of complementarity in some rows), also at
+    the rows' own scales; following the central path to kappa -> 0 first reaches it."""
+    program, (x, s, z), objective = _degenerate_lp(seed)
+    assert S.refine(program, x, s, z)[3] > 1e-6
+    assert S._equilibrated_refine(program, x, s, z)[3] > 1e-6
+    xc, sc, zc, residual, steps = S.continued_refine(program, x, s, z)
+    assert residual <= 1e-10 and steps > 0
+    assert residual == pytest.approx(S.kkt_residual(program, xc, sc, zc), rel=1e-12)
+    assert program.objective(xc) == pytest.approx(objective, rel=1e-9, abs=1e-9)
+
+
+@pytest.mark.parametrize("seed", [1, 6, 12])
+def test_finish_never_returns_a_point_worse_than_the_backends(seed):
+    """Where no polish reaches the tolerance (and both make the backend's point worse),
+    the result is the backend's own point, reported inaccurate with its residual."""
+    from bilevel.solution import Status
+    from bilevel.solvers import RawSolution, finish
+
+    program, (x, s, z), _ = _degenerate_lp(seed)
+    raw_residual = S.kkt_residual(program, x, s, z)
+    assert min(S.refine(program, x, s, z)[3],
+               S._equilibrated_refine(program, x, s, z)[3]) > raw_residual
+    sol = finish(program, RawSolution(x=x, z=z, s=s, status=Status.SOLVED), "test")
+    assert sol.status is Status.INACCURATE
+    assert sol.kkt_residual == raw_residual
+    np.testing.assert_array_equal(sol.x, x)
+
+
+def test_solve_with_falls_back_to_the_central_path_last():
+    """A backend that stops at such an interior point (and has no tightened copy): the
+    central-path fallback finishes it, and says so."""
+    from bilevel.solution import Status
+    from bilevel.solvers import RawSolution, solve_with
+
+    program, (x, s, z), objective = _degenerate_lp(1)
+
+    class StopsEarly:
+        def solve_raw(self, program):
+            return RawSolution(x=x.copy(), z=z.copy(), s=s.copy(), status=Status.SOLVED)
+
+    sol = solve_with(StopsEarly(), program, "stops-early")
+    assert sol.solved and sol.kkt_residual <= 1e-10
+    assert sol.timings.get("central_path") == 1.0
+    assert sol.objective == pytest.approx(objective, rel=1e-9, abs=1e-9)
+    assert sol.objective == pytest.approx(program.objective(sol.x))
+
+
+def test_rows_at_the_rounding_level_of_the_largest_terms_are_not_held_to_more():
+    """A row whose terms all vanish is measured against 1e-6 of the largest row of its
+    kind (``RELATIVE_FLOOR``): an error of 1e-16 of the largest terms (rounding) passes
+    the 1e-10 tolerance, one of 1e-13 does not."""
+    # min (x0 - 1e3)^2 / 2  s.t.  x0 + x1 = 1e3 (both terms ~1e3), x1 >= 0 (all terms 0)
+    program = bilevel.ConeProgram(np.diag([1.0, 0.0]), np.array([-1e3, 0.0]),
+                                  np.array([[1.0, 1.0], [0.0, -1.0]]), np.array([1e3, 0.0]),
+                                  cones=[("zero", 1), ("nonneg", 1)])
+    x, s, z = np.array([1e3, 0.0]), np.zeros(2), np.array([0.0, 0.0])
+    assert S.kkt_residual(program, x, s, z) == 0.0
+    for error, passes in ((1e-16, True), (1e-13, False)):
+        s_off = np.array([0.0, error * 1e3])  # the bound row's slack, off by `error` x 1e3
+        residual = S.kkt_residual(program, x, s_off, z)
+        assert (residual <= 1e-10) == passes, (error, residual)
+        assert residual == pytest.approx(error * 1e3 / (S.RELATIVE_FLOOR * 2e3), rel=1e-12)

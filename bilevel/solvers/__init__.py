@@ -14,7 +14,7 @@ from __future__ import annotations
 import importlib
 import math
 import time
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from typing import Any, Protocol
 
 import numpy as np
@@ -25,6 +25,7 @@ from bilevel.registry import Registry
 from bilevel.sensitivity import (
     _equilibrated_refine,
     _refine,
+    continued_refine,
     kkt_residual,
     uses_sparse_path,
 )
@@ -197,6 +198,11 @@ def finish(
             trial = _equilibrated_refine(program, x0, s0, z0)
             if trial[3] < residual:
                 x, s, z, residual, steps, objective = trial
+        if polish and residual > kkt_tolerance:
+            # never hand back a point worse than the backend's own
+            raw_residual = kkt_residual(program, x0, s0, z0)
+            if raw_residual < residual:
+                x, s, z, residual, steps, objective = x0, s0, z0, raw_residual, 0, None
         if residual <= kkt_tolerance:
             status = Status.SOLVED
         elif status is Status.SOLVED:
@@ -247,7 +253,9 @@ def solve_with(
     with it and the better refined answer is kept; ``timings["retry"]`` records that.
     Programs large enough for the sparse path (``n + m > DENSE_MAX``) go to the tightened
     copy first (Newton steps are then taken only if its point misses the tolerance) and to
-    ``backend`` on a retry.
+    ``backend`` on a retry. Where both miss, the tightened interior point is followed along
+    the central path before a last polish (:func:`bilevel.sensitivity.continued_refine`).
+    No step returns a point worse than the backend's own.
     ``key`` is passed to backends whose ``solve_raw`` takes one (per-step warm starts).
     """
     _check_program(program)
@@ -260,13 +268,39 @@ def solve_with(
         first, second = backend, (tightened() if tightened is not None else None)
     raw = first.solve_raw(program, key=key) if key is not None else first.solve_raw(program)
     sol = finish(program, raw, solver, polish=polish, kkt_tolerance=kkt_tolerance)
+    tight_raw = raw if second is backend else None
     if polish and sol.status is Status.INACCURATE and second is not None:
-        retry = finish(program, second.solve_raw(program), solver, polish=polish,
-                       kkt_tolerance=kkt_tolerance)
+        second_raw = second.solve_raw(program)
+        retry = finish(program, second_raw, solver, polish=polish, kkt_tolerance=kkt_tolerance)
+        if second is not backend:
+            tight_raw = second_raw
         if retry.kkt_residual < sol.kkt_residual:
             retry.timings["retry"] = 1.0
             sol = retry
+    if polish and sol.status is Status.INACCURATE:
+        sol = _along_the_central_path(program, tight_raw or raw, sol, kkt_tolerance)
     return sol
+
+
+def _along_the_central_path(program: ConeProgram, raw: RawSolution, sol: Solution,
+                            kkt_tolerance: float) -> Solution:
+    """The last resort when neither polish nor a tightened re-solve met the tolerance: the
+    backend's interior point (the tightened one where there was one) followed along the
+    central path towards ``kappa = 0`` before polishing (:func:`continued_refine`; LP-like
+    degenerate programs, whose interior point projects onto the wrong active set). Kept
+    only where it improves on ``sol``; ``timings["central_path"]`` says when it was."""
+    t0 = time.perf_counter()
+    x, s, z, residual, steps = continued_refine(program, _finite(raw.x), _finite(raw.s),
+                                                _finite(raw.z))
+    sol.timings["refine"] = sol.timings.get("refine", 0.0) + time.perf_counter() - t0
+    sol.timings["total"] = sol.timings.get("total", 0.0) + time.perf_counter() - t0
+    if not residual < sol.kkt_residual:
+        return sol
+    solved = residual <= kkt_tolerance
+    timings = {**sol.timings, "central_path": 1.0}
+    return replace(sol, x=x, s=s, z=z, kkt_residual=residual, refine_steps=steps,
+                   status=Status.SOLVED if solved else Status.INACCURATE,
+                   objective=program.objective(x) if solved else np.inf, timings=timings)
 
 
 def solve(
