@@ -299,3 +299,21 @@ def test_rows_at_the_rounding_level_of_the_largest_terms_are_not_held_to_more():
         residual = S.kkt_residual(program, x, s_off, z)
         assert (residual <= 1e-10) == passes, (error, residual)
         assert residual == pytest.approx(error * 1e3 / (S.RELATIVE_FLOOR * 2e3), rel=1e-12)
+
+
+def test_upper_triangle_is_scipy_triu_array_for_array():
+    """Clarabel gets exactly the arrays ``sp.triu`` would give (duplicates summed, explicit
+    zeros kept), so the faster upper triangle cannot change a solve."""
+    from bilevel.solvers.clarabel_ import _upper_triangle
+
+    rng = np.random.default_rng(0)
+    for _ in range(100):
+        n = int(rng.integers(1, 30))
+        M = sp.random(n, n, density=rng.uniform(0, 1), random_state=rng, format="coo")
+        k = min(3, M.nnz)  # three duplicate entries, two of them explicit zeros
+        M = sp.coo_matrix((np.concatenate([M.data, [0.0, 0.0, 1.5][:k]]),
+                           (np.concatenate([M.row, M.row[:k]]),
+                            np.concatenate([M.col, M.col[:k]]))), shape=(n, n))
+        want, got = sp.triu(sp.csc_matrix(M), format="csc"), _upper_triangle(sp.csc_matrix(M))
+        for attribute in ("indptr", "indices", "data"):
+            np.testing.assert_array_equal(getattr(got, attribute), getattr(want, attribute))

@@ -260,16 +260,18 @@ def solve_with(
     """
     _check_program(program)
     tightened = getattr(backend, "tightened", None)
-    if polish and tightened is not None and uses_sparse_path(program):
+    sparse_first = polish and tightened is not None and uses_sparse_path(program)
+    if sparse_first:
         # a large program: the backend's own tight tolerances cost a few more interior-point
         # iterations, less than a Newton polish (a sparse LU of n + m rows per step)
-        first, second, key = tightened(), backend, None
+        first, key = tightened(), None
     else:
-        first, second = backend, (tightened() if tightened is not None else None)
+        first = backend
     raw = first.solve_raw(program, key=key) if key is not None else first.solve_raw(program)
     sol = finish(program, raw, solver, polish=polish, kkt_tolerance=kkt_tolerance)
-    tight_raw = raw if second is backend else None
-    if polish and sol.status is Status.INACCURATE and second is not None:
+    tight_raw = raw if sparse_first else None
+    if polish and sol.status is Status.INACCURATE and tightened is not None:
+        second = backend if sparse_first else tightened()  # made only when needed
         second_raw = second.solve_raw(program)
         retry = finish(program, second_raw, solver, polish=polish, kkt_tolerance=kkt_tolerance)
         if second is not backend:
@@ -278,7 +280,8 @@ def solve_with(
             retry.timings["retry"] = 1.0
             sol = retry
     if polish and sol.status is Status.INACCURATE:
-        sol = _along_the_central_path(program, tight_raw or raw, sol, kkt_tolerance)
+        start = tight_raw if tight_raw is not None else raw
+        sol = _along_the_central_path(program, start, sol, kkt_tolerance)
     return sol
 
 

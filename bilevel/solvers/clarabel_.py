@@ -48,9 +48,15 @@ _DEFAULTS: dict[str, Any] = {
 }
 
 
+_SETTING_NAMES: list[str] = []
+
+
 def _settings(overrides: dict[str, Any]) -> clarabel.DefaultSettings:
     settings = clarabel.DefaultSettings()
-    allowed = sorted(n for n in dir(settings) if not n.startswith("_") and n != "default")
+    if not _SETTING_NAMES:  # once: dir() of a settings object costs more than a small solve
+        _SETTING_NAMES.extend(sorted(n for n in dir(settings)
+                                     if not n.startswith("_") and n != "default"))
+    allowed = _SETTING_NAMES
     for key, value in {**_DEFAULTS, **overrides}.items():
         if key not in allowed:
             raise InvalidInputError(
@@ -97,6 +103,19 @@ class _Pattern:
 
     def matrix(self, dense: np.ndarray) -> sp.csc_matrix:
         return sp.csc_matrix((self.values(dense), self.indices, self.indptr), shape=self.shape)
+
+
+def _upper_triangle(M: sp.csc_matrix) -> sp.csc_matrix:
+    """``sp.triu(M, format="csc")`` without the COO round trip (the same arrays: canonical
+    CSC, explicit zeros kept), which costs more than Clarabel on a small program."""
+    if not M.has_canonical_format:
+        M = M.copy()
+        M.sum_duplicates()
+    columns = np.repeat(np.arange(M.shape[1]), np.diff(M.indptr))
+    keep = M.indices <= columns
+    indptr = np.concatenate([[0], np.cumsum(np.bincount(columns[keep],
+                                                        minlength=M.shape[1]))])
+    return sp.csc_matrix((M.data[keep], M.indices[keep], indptr), shape=M.shape)
 
 
 def _same_structure(new: Any, old: Any) -> bool:
@@ -169,7 +188,7 @@ class ClarabelBackend:
         """Update the kept solver, or build one (new structure, or new nonzeros); True when
         the kept solver was updated."""
         if program.is_sparse:  # sparse data: build from it directly, no dense detour
-            P = sp.triu(sp.csc_matrix(program.P, dtype=float), format="csc")
+            P = _upper_triangle(sp.csc_matrix(program.P, dtype=float))
             A = sp.csc_matrix(program.A, dtype=float)
             self._solver = clarabel.DefaultSolver(
                 P, np.asarray(program.q, float), A, np.asarray(program.b, float),
