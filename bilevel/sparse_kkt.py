@@ -184,36 +184,54 @@ class SymmetricSystem:
     def __init__(self, P: sp.csc_array, A: sp.csc_array, D: sp.csc_array,
                  P1: sp.csc_array | None = None, reuse: SymmetricSystem | None = None):
         n, m = P.shape[0], A.shape[0]
+        N = n + m
         self.n, self.m = n, m
         self.A, self.D, self.P1 = A, D, P1
-        self.E = (D - sp.identity(m, format="csc")).tocsc()
-        M = sp.block_array([[P, A.T @ self.E], [self.E @ A, self.E @ D]], format="csc")
+        self.E = E = (D - sp.identity(m, format="csc")).tocsc()
+        # M = [[P, (EA)'], [EA, ED]] (E and D are symmetric), assembled from COO pieces in
+        # one conversion: the block constructors cost more than the factorization here
+        Pc, EA, ED = sp.coo_array(P), sp.coo_array(E @ A), sp.coo_array(E @ D)
+        M = sp.csc_array((np.concatenate([Pc.data, EA.data, EA.data, ED.data]),
+                          (np.concatenate([Pc.row, EA.col, EA.row + n, ED.row + n]),
+                           np.concatenate([Pc.col, EA.row + n, EA.col, ED.col + n]))),
+                         shape=(N, N))
         M.sum_duplicates()
         self.M = M
         # symmetric equilibration (powers of two): rows and columns of M to magnitude ~1
-        rmax = abs(M).max(axis=1).toarray().ravel()
-        pos = rmax > 0
-        self._d = np.where(pos, 2.0 ** -np.round(0.5 * np.log2(np.where(pos, rmax, 1.0))), 1.0)
-        dmat = sp.diags(self._d, format="csc")
-        scaled = dmat @ M @ dmat
+        # (M is symmetric, so its row maxima are its column maxima)
+        counts = np.diff(M.indptr)
+        magnitude = np.abs(M.data)
+        rmax = np.zeros(N)
+        filled = counts > 0
+        if magnitude.size:
+            rmax[filled] = np.maximum.reduceat(magnitude, M.indptr[:-1][filled])
+        self._d = np.where(filled, 2.0 ** -np.round(0.5 * np.log2(np.where(filled, rmax, 1.0))),
+                           1.0)
+        columns = np.repeat(np.arange(N), counts)
+        upper = M.indices <= columns
+        rows_u, cols_u = M.indices[upper], columns[upper]
+        scaled = M.data[upper] * self._d[rows_u] * self._d[cols_u]  # exact: powers of two
+        diagonal = np.arange(N)
         sign = np.concatenate([np.ones(n), -np.ones(m)])
         # a zero pivot (rounding swamps the regularization) gets a 100x larger one, twice;
         # iterative refinement removes whichever is used
         for attempt in range(3):
             delta = REGULARIZATION * 100.0 ** attempt
-            upper = sp.triu(scaled + sp.diags(delta * sign, format="csc"), format="csc")
-            upper.sort_indices()
-            self._pattern = (upper.indptr, upper.indices)
+            upper_m = sp.csc_array((np.concatenate([scaled, delta * sign]),
+                                    (np.concatenate([rows_u, diagonal]),
+                                     np.concatenate([cols_u, diagonal]))), shape=(N, N))
+            upper_m.sum_duplicates()
+            self._pattern = (upper_m.indptr, upper_m.indices)
             try:
                 if (attempt == 0 and reuse is not None
-                        and reuse._pattern[0].shape == upper.indptr.shape
-                        and reuse._pattern[1].shape == upper.indices.shape
-                        and np.array_equal(reuse._pattern[0], upper.indptr)
-                        and np.array_equal(reuse._pattern[1], upper.indices)):
+                        and reuse._pattern[0].shape == upper_m.indptr.shape
+                        and reuse._pattern[1].shape == upper_m.indices.shape
+                        and np.array_equal(reuse._pattern[0], upper_m.indptr)
+                        and np.array_equal(reuse._pattern[1], upper_m.indices)):
                     self._factor = reuse._factor
-                    self._factor.update(upper)
+                    self._factor.update(upper_m)
                 else:
-                    self._factor = qdldl.Solver(upper)
+                    self._factor = qdldl.Solver(upper_m)
                 break
             except RuntimeError:  # "not quasi-definite": a zero pivot
                 if attempt == 2:
