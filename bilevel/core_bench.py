@@ -9,8 +9,9 @@ Per size, medians in ms of: Clarabel called directly on the CSC data (``clarabel
 :func:`bilevel.solve` (Clarabel, then refinement; ``solve_ms``), one derivative direction
 and one adjoint on the factorization (``derivative_ms``, ``adjoint_ms``: the factorization
 is counted once in ``factor_ms``, then each direction costs a solve), the refined residual,
-the error against the known solution, and which linear-algebra path was taken. The scaling
-exponents are least-squares slopes of log time against log n.
+the error against the known solution, and which linear-algebra path was taken. Each median
+is over at least ``repeats`` calls and at least ``MIN_MEASURE_S`` seconds of them (up to
+``MAX_REPEATS``). The scaling exponents are least-squares slopes of log time against log n.
 
 ``bilevel bench --kernels`` times the lower level of the box task per call, compiled
 kernels against the plain numpy reference and against Clarabel alone (:func:`run_kernels`).
@@ -90,8 +91,18 @@ def random_sparse_program(n: int, seed: int = 0) -> SparseKnownProgram:
     return SparseKnownProgram(ConeProgram(P, q, A, b, cones), x, s, z)
 
 
+#: Each timing repeats until it has run for at least this long (seconds), up to
+#: ``MAX_REPEATS`` calls: three calls of a 0.1 ms solve measure the machine's noise.
+MIN_MEASURE_S = 0.5
+MAX_REPEATS = 1000
+
+
 def _median_ms(fn, repeats: int) -> float:
     fn()  # warm: the first call loads (or compiles) the kernels, reported separately
+    t0 = time.perf_counter()
+    fn()
+    once = max(time.perf_counter() - t0, 1e-9)
+    repeats = max(repeats, min(MAX_REPEATS, int(MIN_MEASURE_S / once)))
     samples = []
     for _ in range(repeats):
         t0 = time.perf_counter()
