@@ -438,18 +438,66 @@ class KKTFactor:
         return dP, dA
 
 
+#: A Newton direction from the regularized symmetric system is kept when it meets its
+#: equations to this fraction of the right-hand side; otherwise ``J`` is singular there
+#: (a degenerate vertex) and the step is taken in the least-squares sense instead.
+NEWTON_SOLVE_TOLERANCE = 1e-6
+#: Tikhonov weight of the least-squares Newton step, relative to ``max|J|^2``.
+LEAST_SQUARES_DAMPING = 1e-12
+#: Iterated-Tikhonov sweeps of the least-squares step (towards the minimum-norm solution).
+LEAST_SQUARES_SWEEPS = 4
+
+
+def _least_squares_step(J: sp.csc_array, rhs: np.ndarray) -> np.ndarray | None:
+    r"""A damped least-squares solution of ``J d = rhs`` for a singular sparse ``J``.
+
+    Iterated Tikhonov: :math:`d \leftarrow d + (J^\top J + \lambda I)^{-1} J^\top (r - J d)`,
+    each solve through the quasi-definite system ``[[I, J], [J', -lambda I]]`` (QDLDL), with
+    ``lambda = LEAST_SQUARES_DAMPING max|J|^2``; for a consistent system the sweeps approach
+    the minimum-norm solution. None if the factorization fails."""
+    N = J.shape[0]
+    big = float(abs(J).max()) if J.nnz else 0.0
+    if big == 0.0:
+        return None
+    lam = LEAST_SQUARES_DAMPING * big * big
+    upper = sp.block_array([[sp.identity(N, format="csc"), J],
+                            [None, -lam * sp.identity(N, format="csc")]], format="csc")
+    upper.sort_indices()
+    try:
+        factor = qdldl.Solver(upper)
+    except RuntimeError:
+        return None
+    d = np.zeros(N)
+    for _ in range(LEAST_SQUARES_SWEEPS):
+        residual = rhs - J @ d
+        d = d + factor.solve(np.concatenate([residual, np.zeros(N)]))[N:]
+    return d
+
+
 def _newton_step(P, A, D, r1, r2, previous):
     """``(dx, dw, system)`` from ``J [dx; dw] = [r1; r2]``: the symmetric system, or
-    SuperLU on ``J`` itself where QDLDL meets a zero pivot even regularized."""
+    SuperLU on ``J`` itself where QDLDL meets a zero pivot even regularized, or a damped
+    least-squares step where the symmetric system's solution misses the equations (a
+    singular ``J`` at a degenerate vertex, which the regularized solve and its iterative
+    refinement cannot handle)."""
+    n = P.shape[0]
     try:
         system = SymmetricSystem(P, A, D, reuse=previous)
     except RuntimeError:
-        n = P.shape[0]
         E = D - sp.identity(A.shape[0], format="csc")
         J = sp.block_array([[P, A.T @ E], [A, D]], format="csc")
         step = _Factor(J).solve(np.concatenate([r1, r2]))
         return step[:n], step[n:], None
     dx, dw = system.solve(r1, r2)
+    E = system.E
+    miss = max(float(np.abs(P @ dx + A.T @ (E @ dw) - r1).max(initial=0.0)),
+               float(np.abs(A @ dx + D @ dw - r2).max(initial=0.0)))
+    scale = max(float(np.abs(r1).max(initial=0.0)), float(np.abs(r2).max(initial=0.0)))
+    if miss > NEWTON_SOLVE_TOLERANCE * scale:
+        J = sp.block_array([[P, A.T @ E], [A, D]], format="csc")
+        step = _least_squares_step(J, np.concatenate([r1, r2]))
+        if step is not None:
+            return step[:n], step[n:], system
     return dx, dw, system
 
 

@@ -317,3 +317,42 @@ def test_upper_triangle_is_scipy_triu_array_for_array():
         want, got = sp.triu(sp.csc_matrix(M), format="csc"), _upper_triangle(sp.csc_matrix(M))
         for attribute in ("indptr", "indices", "data"):
             np.testing.assert_array_equal(getattr(got, attribute), getattr(want, attribute))
+
+
+def test_least_squares_newton_step_solves_a_consistent_singular_system():
+    """Iterated Tikhonov through the quasi-definite system: on a rank-deficient consistent
+    system it meets the equations, with about the minimum norm (its sweeps stay in the row
+    space of J)."""
+    from bilevel.sparse_kkt import _least_squares_step
+
+    rng = np.random.default_rng(3)
+    left, right = rng.normal(size=(40, 25)), rng.normal(size=(25, 40))
+    J = sp.csc_array(left @ right)  # rank 25 of 40
+    rhs = J @ rng.normal(size=40)
+    d = _least_squares_step(J, rhs)
+    assert np.abs(J @ d - rhs).max() <= 1e-8 * np.abs(rhs).max()
+    minimum_norm = np.linalg.lstsq(J.toarray(), rhs, rcond=None)[0]
+    assert np.linalg.norm(d) <= 1.01 * np.linalg.norm(minimum_norm)
+
+
+def test_sparse_newton_step_falls_back_where_the_symmetric_solve_misses(monkeypatch):
+    """Where the symmetric system's answer misses the Newton equations (seen on degenerate
+    LP vertices of the test set, QSHIP04L), the step is the least-squares one and meets
+    them."""
+    from bilevel import sparse_kkt
+    from bilevel.sparse_kkt import _newton_step
+
+    rng = np.random.default_rng(4)
+    n, m = 30, 40
+    P = sp.csc_array((n, n))
+    A = sp.csc_array(rng.normal(size=(m, n)))
+    d = np.ones(m)
+    d[:20] = 0.0  # 20 active rows of 30 variables: J is singular
+    D = sp.csc_array(sp.diags(d))
+    E = D - sp.identity(m, format="csc")
+    J = sp.block_array([[P, A.T @ E], [A, D]], format="csc")
+    rhs = J @ rng.normal(size=n + m)
+    monkeypatch.setattr(sparse_kkt.SymmetricSystem, "solve",
+                        lambda self, r1, r2: (np.zeros(n), np.zeros(m)))  # a missed solve
+    dx, dw, _ = _newton_step(P, A, D, rhs[:n], rhs[n:], None)
+    assert np.abs(J @ np.concatenate([dx, dw]) - rhs).max() <= 1e-8 * np.abs(rhs).max()
