@@ -438,10 +438,13 @@ class KKTFactor:
         return dP, dA
 
 
-#: A Newton direction from the regularized symmetric system is kept when it meets its
-#: equations to this fraction of the right-hand side; otherwise ``J`` is singular there
-#: (a degenerate vertex) and the step is taken in the least-squares sense instead.
-NEWTON_SOLVE_TOLERANCE = 1e-6
+#: A Newton direction from the regularized symmetric system is replaced by the
+#: least-squares one only when it misses its equations by more than this multiple of their
+#: right-hand side: then it is no Newton direction at all (``J`` singular at a degenerate
+#: vertex, QSHIP04L: a miss of 4e6 times). A tighter threshold (1e-6, 1e-3, 0.1 were
+#: tried) also replaces directions that, inexact, still lead the polish to the solution
+#: (QFORPLAN, LISWET2 were then lost).
+NEWTON_SOLVE_TOLERANCE = 1.0
 #: Tikhonov weight of the least-squares Newton step, relative to ``max|J|^2``.
 LEAST_SQUARES_DAMPING = 1e-12
 #: Iterated-Tikhonov sweeps of the least-squares step (towards the minimum-norm solution).

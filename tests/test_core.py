@@ -353,6 +353,6 @@ def test_sparse_newton_step_falls_back_where_the_symmetric_solve_misses(monkeypa
     J = sp.block_array([[P, A.T @ E], [A, D]], format="csc")
     rhs = J @ rng.normal(size=n + m)
     monkeypatch.setattr(sparse_kkt.SymmetricSystem, "solve",
-                        lambda self, r1, r2: (np.zeros(n), np.zeros(m)))  # a missed solve
+                        lambda self, r1, r2: (np.full(n, 1e3), np.full(m, 1e3)))  # a miss
     dx, dw, _ = _newton_step(P, A, D, rhs[:n], rhs[n:], None)
     assert np.abs(J @ np.concatenate([dx, dw]) - rhs).max() <= 1e-8 * np.abs(rhs).max()

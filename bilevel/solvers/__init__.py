@@ -293,8 +293,11 @@ def _along_the_central_path(program: ConeProgram, raw: RawSolution, sol: Solutio
     degenerate programs, whose interior point projects onto the wrong active set). Kept
     only where it improves on ``sol``; ``timings["central_path"]`` says when it was."""
     t0 = time.perf_counter()
-    x, s, z, residual, steps = continued_refine(program, _finite(raw.x), _finite(raw.s),
-                                                _finite(raw.z))
+    try:
+        x, s, z, residual, steps = continued_refine(program, _finite(raw.x), _finite(raw.s),
+                                                    _finite(raw.z))
+    except (np.linalg.LinAlgError, RuntimeError, FloatingPointError, ValueError):
+        residual = np.inf  # a last resort that breaks down leaves the answer as it was
     sol.timings["refine"] = sol.timings.get("refine", 0.0) + time.perf_counter() - t0
     sol.timings["total"] = sol.timings.get("total", 0.0) + time.perf_counter() - t0
     if not residual < sol.kkt_residual:
