@@ -282,9 +282,9 @@ class _Factor:
     happens on exactly singular matrices (xiaoyeli/superlu#33; seen here as a segfault that
     depended on what earlier programs had left in the heap). So it factors
     ``M + delta I`` with ``delta = 1e-14 max|M|``, which no elimination empties, and every
-    solve is refined against ``M`` itself; a matrix with an empty row or column, or whose
-    factor has a pivot below ``SINGULAR_PIVOT_RATIO`` of the largest, is singular and goes
-    to least squares.
+    solve is refined against ``M`` itself; a matrix whose shifted factor has a pivot below
+    ``SINGULAR_PIVOT_RATIO`` of the largest (an empty row or column gives one of ``delta``)
+    is singular and goes to least squares.
     """
 
     def __init__(self, M: sp.csc_array):
@@ -293,10 +293,8 @@ class _Factor:
         self.M = M
         self.lu: Any = None
         lu = None
-        magnitude = abs(M)
-        if M.shape[0] and (magnitude.max(axis=0).toarray().ravel().min() > 0
-                           and magnitude.max(axis=1).toarray().ravel().min() > 0):
-            delta = 1e-14 * float(magnitude.max())
+        if M.nnz:
+            delta = 1e-14 * float(abs(M).max())
             shifted = (M + sp.diags(np.full(M.shape[0], delta), format="csc")).tocsc()
             try:
                 # KKT matrices are structurally symmetric: minimum degree on A + A' and a
@@ -477,6 +475,11 @@ def _least_squares_step(J: sp.csc_array, rhs: np.ndarray) -> np.ndarray | None:
     return d
 
 
+def _newton_matrix(P, A, D, E) -> sp.csc_array:
+    """``J = [[P, A'E], [A, D]]``, the semismooth Newton matrix of refinement."""
+    return sp.block_array([[P, A.T @ E], [A, D]], format="csc")
+
+
 def _newton_step(P, A, D, r1, r2, previous):
     """``(dx, dw, system)`` from ``J [dx; dw] = [r1; r2]``: the symmetric system, or
     SuperLU on ``J`` itself where QDLDL meets a zero pivot even regularized, or a damped
@@ -487,8 +490,7 @@ def _newton_step(P, A, D, r1, r2, previous):
     try:
         system = SymmetricSystem(P, A, D, reuse=previous)
     except RuntimeError:
-        E = D - sp.identity(A.shape[0], format="csc")
-        J = sp.block_array([[P, A.T @ E], [A, D]], format="csc")
+        J = _newton_matrix(P, A, D, D - sp.identity(A.shape[0], format="csc"))
         step = _Factor(J).solve(np.concatenate([r1, r2]))
         return step[:n], step[n:], None
     dx, dw = system.solve(r1, r2)
@@ -497,8 +499,7 @@ def _newton_step(P, A, D, r1, r2, previous):
                float(np.abs(A @ dx + D @ dw - r2).max(initial=0.0)))
     scale = max(float(np.abs(r1).max(initial=0.0)), float(np.abs(r2).max(initial=0.0)))
     if miss > NEWTON_SOLVE_TOLERANCE * scale:
-        J = sp.block_array([[P, A.T @ E], [A, D]], format="csc")
-        step = _least_squares_step(J, np.concatenate([r1, r2]))
+        step = _least_squares_step(_newton_matrix(P, A, D, E), np.concatenate([r1, r2]))
         if step is not None:
             return step[:n], step[n:], system
     return dx, dw, system

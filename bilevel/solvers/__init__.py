@@ -186,11 +186,12 @@ def finish(
     objective = None
     if status in _REFINED:
         x0, s0, z0 = x, s, z
+        raw_residual = None
         if polish and not uses_sparse_path(program):
             x, s, z, residual, steps, objective = _refine(program, x, s, z)
         else:
             # large programs: polish (a sparse factorization per Newton step) only if needed
-            residual = kkt_residual(program, x, s, z)
+            residual = raw_residual = kkt_residual(program, x, s, z)
             if polish and residual > kkt_tolerance:
                 x, s, z, residual, steps, objective = _refine(program, x, s, z)
         if polish and residual > kkt_tolerance:
@@ -200,7 +201,8 @@ def finish(
                 x, s, z, residual, steps, objective = trial
         if polish and residual > kkt_tolerance:
             # never hand back a point worse than the backend's own
-            raw_residual = kkt_residual(program, x0, s0, z0)
+            if raw_residual is None:
+                raw_residual = kkt_residual(program, x0, s0, z0)
             if raw_residual < residual:
                 x, s, z, residual, steps, objective = x0, s0, z0, raw_residual, 0, None
         if residual <= kkt_tolerance:
@@ -274,7 +276,7 @@ def solve_with(
         second = backend if sparse_first else tightened()  # made only when needed
         second_raw = second.solve_raw(program)
         retry = finish(program, second_raw, solver, polish=polish, kkt_tolerance=kkt_tolerance)
-        if second is not backend:
+        if not sparse_first:
             tight_raw = second_raw
         if retry.kkt_residual < sol.kkt_residual:
             retry.timings["retry"] = 1.0
@@ -298,8 +300,9 @@ def _along_the_central_path(program: ConeProgram, raw: RawSolution, sol: Solutio
                                                     _finite(raw.z))
     except (np.linalg.LinAlgError, RuntimeError, FloatingPointError, ValueError):
         residual = np.inf  # a last resort that breaks down leaves the answer as it was
-    sol.timings["refine"] = sol.timings.get("refine", 0.0) + time.perf_counter() - t0
-    sol.timings["total"] = sol.timings.get("total", 0.0) + time.perf_counter() - t0
+    spent = time.perf_counter() - t0
+    sol.timings["refine"] = sol.timings.get("refine", 0.0) + spent
+    sol.timings["total"] = sol.timings.get("total", 0.0) + spent
     if not residual < sol.kkt_residual:
         return sol
     solved = residual <= kkt_tolerance

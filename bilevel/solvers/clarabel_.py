@@ -12,6 +12,7 @@ they are, with a fresh solver.
 
 from __future__ import annotations
 
+import functools
 import time
 from typing import Any
 
@@ -48,15 +49,16 @@ _DEFAULTS: dict[str, Any] = {
 }
 
 
-_SETTING_NAMES: list[str] = []
+@functools.cache
+def _setting_names() -> tuple[str, ...]:
+    """Clarabel's setting names, listed once (``dir()`` costs more than a small solve)."""
+    return tuple(sorted(n for n in dir(clarabel.DefaultSettings())
+                        if not n.startswith("_") and n != "default"))
 
 
 def _settings(overrides: dict[str, Any]) -> clarabel.DefaultSettings:
     settings = clarabel.DefaultSettings()
-    if not _SETTING_NAMES:  # once: dir() of a settings object costs more than a small solve
-        _SETTING_NAMES.extend(sorted(n for n in dir(settings)
-                                     if not n.startswith("_") and n != "default"))
-    allowed = _SETTING_NAMES
+    allowed = _setting_names()
     for key, value in {**_DEFAULTS, **overrides}.items():
         if key not in allowed:
             raise InvalidInputError(
