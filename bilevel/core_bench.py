@@ -6,9 +6,11 @@ Random feasible programs with a known primal-dual solution (the construction of
 boundary), a sparse positive definite ``P`` and a sparse ``A`` (about 3 entries per row,
 plus one entry per active row on distinct columns so that the active rows have full rank).
 Per size, medians in ms of: Clarabel called directly on the CSC data (``clarabel_ms``),
-:func:`bilevel.solve` (Clarabel, then refinement; ``solve_ms``), one derivative direction
-and one adjoint on the factorization (``derivative_ms``, ``adjoint_ms``: the factorization
-is counted once in ``factor_ms``, then each direction costs a solve), the refined residual,
+:func:`bilevel.solve` (Clarabel, then refinement; ``solve_ms``, on a new program object
+with the same arrays per call, so that conversions kept on a program are paid), one
+derivative direction and one adjoint on the factorization (``derivative_ms``,
+``adjoint_ms``: the factorization is counted once in ``factor_ms``, then each direction
+costs a solve), the refined residual,
 the error against the known solution, and which linear-algebra path was taken. Each median
 is over at least ``repeats`` calls and at least ``MIN_MEASURE_S`` seconds of them (up to
 ``MAX_REPEATS``). The scaling exponents are least-squares slopes of log time against log n.
@@ -128,6 +130,13 @@ def _clarabel_direct(program: ConeProgram):
     return run
 
 
+def _fresh(program: ConeProgram) -> ConeProgram:
+    """The same data as a new program object, so that what a program keeps after its first
+    solve (converted matrices) is paid on every timed call, as by a one-shot user."""
+    return ConeProgram(program.P, program.q, program.A, program.b, program.cones,
+                       structure=program.structure, validate=False)
+
+
 def measure(n: int, seed: int = 0, repeats: int = 3) -> dict[str, Any]:
     """One row of the core bench: timings and accuracy at size ``n``."""
     import bilevel
@@ -137,13 +146,13 @@ def measure(n: int, seed: int = 0, repeats: int = 3) -> dict[str, Any]:
     program = kp.program
     clarabel_ms = _median_ms(_clarabel_direct(program), repeats)
     sol = bilevel.solve(program)
-    solve_ms = _median_ms(lambda: bilevel.solve(program), repeats)
+    solve_ms = _median_ms(lambda: bilevel.solve(_fresh(program)), repeats)
     rng = np.random.default_rng(seed)
     dq, db = rng.normal(size=(program.n, 1)), rng.normal(size=(program.m, 1))
     gx = rng.normal(size=program.n)
     system = sensitivity.KKTSystem(program, sol.x, sol.s, sol.z)
-    factor_ms = _median_ms(lambda: sensitivity.KKTSystem(program, sol.x, sol.s, sol.z),
-                           repeats)
+    factor_ms = _median_ms(
+        lambda: sensitivity.KKTSystem(_fresh(program), sol.x, sol.s, sol.z), repeats)
     derivative_ms = _median_ms(lambda: system.jacobian(dq=dq, db=db), repeats)
     adjoint_ms = _median_ms(lambda: system.adjoint(gx=gx), repeats)
     return {

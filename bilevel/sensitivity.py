@@ -307,19 +307,38 @@ def _scaled_max(r: np.ndarray, scale: np.ndarray, floor: float) -> float:
     return float((np.abs(r) / np.maximum(scale, floor * smax)).max())
 
 
+def _magnitudes(P, A):
+    """``(|P|, |A|, |A|', max_k |A_ik|)``: computed once per pair of sparse matrices (every
+    residual of a solve needs them; the sparse path's ``P, A`` are the program's own CSC
+    copies, :func:`bilevel.sparse_kkt.csc`), per call for dense ones."""
+    sparse = sp.issparse(A) and sp.issparse(P)
+    if sparse:
+        cached = A.__dict__.get("_bilevel_magnitudes")
+        if cached is not None and cached[0] is P:
+            return cached[1]
+    absP, absA = abs(P), abs(A)
+    if A.shape[0] and A.shape[1]:
+        arow = absA.max(axis=1)
+        arow = arow.toarray().ravel() if sp.issparse(arow) else arow
+    else:
+        arow = np.zeros(A.shape[0])
+    out = (absP, absA, absA.T, arow)
+    if sparse:
+        A.__dict__["_bilevel_magnitudes"] = (P, out)
+    return out
+
+
 def _rows(P, q, A, b, x, s, z):
     """Dual/primal rows and their scales (sparse or dense ``P, A``)."""
+    absP, absA, absAT, arow = _magnitudes(P, A)
     Px = P @ x
     rd = Px + q + A.T @ z
     ax = np.abs(x)
-    absA = abs(A)
-    dd = abs(P) @ ax + np.abs(q) + absA.T @ np.abs(z)
+    dd = absP @ ax + np.abs(q) + absAT @ np.abs(z)
     rp = A @ x + s - b
     pd = absA @ ax + np.abs(b) + np.abs(s)
     if pd.size:
-        arow = absA.max(axis=1)
-        pd = np.maximum(pd, RESIDUAL_FLOOR * (arow.toarray().ravel() if sp.issparse(arow)
-                                              else arow))
+        pd = np.maximum(pd, RESIDUAL_FLOOR * arow)
     return rd, dd, rp, pd, Px
 
 

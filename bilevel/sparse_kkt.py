@@ -96,6 +96,13 @@ def project_with_jacobian(layout: ConeLayout, w: np.ndarray) -> tuple[np.ndarray
 REGULARIZATION = 1e-10
 #: Iterative-refinement sweeps against the unregularized M (stops earlier when converged).
 REFINEMENT_SWEEPS = 6
+#: Sweeps of a chord solve (another D's factorization preconditioning this M).
+CHORD_SWEEPS = 10
+#: A chord Newton direction is kept when it misses its equations by at most this fraction of
+#: their right-hand side: an inexact Newton step with forcing term 1e-3, which lowers the
+#: residual at least a thousandfold where the exact step would solve it (the line search
+#: still keeps only steps that lower it).
+CHORD_TOLERANCE = 1e-3
 
 
 def _spectral_parts(layout: ConeLayout, s: np.ndarray, z: np.ndarray):
@@ -182,7 +189,8 @@ class SymmetricSystem:
     """
 
     def __init__(self, P: sp.csc_array, A: sp.csc_array, D: sp.csc_array,
-                 P1: sp.csc_array | None = None, reuse: SymmetricSystem | None = None):
+                 P1: sp.csc_array | None = None, reuse: SymmetricSystem | None = None,
+                 chord: SymmetricSystem | None = None):
         n, m = P.shape[0], A.shape[0]
         N = n + m
         self.n, self.m = n, m
@@ -197,6 +205,13 @@ class SymmetricSystem:
                          shape=(N, N))
         M.sum_duplicates()
         self.M = M
+        self._sweeps = REFINEMENT_SWEEPS
+        if chord is not None:
+            # no factorization: ``chord``'s (of a nearby D) preconditions iterative
+            # refinement against this M; the caller checks that the solves converge
+            self._d, self._factor, self._pattern = chord._d, chord._factor, chord._pattern
+            self._sweeps = CHORD_SWEEPS
+            return
         # symmetric equilibration (powers of two): rows and columns of M to magnitude ~1
         # (M is symmetric, so its row maxima are its column maxima)
         counts = np.diff(M.indptr)
@@ -229,9 +244,11 @@ class SymmetricSystem:
                         and np.array_equal(reuse._pattern[0], upper_m.indptr)
                         and np.array_equal(reuse._pattern[1], upper_m.indices)):
                     self._factor = reuse._factor
-                    self._factor.update(upper_m)
+                    self._factor.update(upper_m, upper=True)
                 else:
-                    self._factor = qdldl.Solver(upper_m)
+                    # upper=True: the triangle is given (qdldl would otherwise take it
+                    # again in Python, about 100 us per call whatever the size)
+                    self._factor = qdldl.Solver(upper_m, upper=True)
                 break
             except RuntimeError:  # "not quasi-definite": a zero pivot
                 if attempt == 2:
@@ -243,7 +260,7 @@ class SymmetricSystem:
         y = d * self._factor.solve(d * rhs)
         scale = max(float(np.abs(rhs).max()), 1e-300)
         best = np.inf
-        for _ in range(REFINEMENT_SWEEPS):
+        for _ in range(self._sweeps):
             r = rhs - self.M @ y
             err = float(np.abs(r).max())
             if err <= 1e-15 * scale or err >= best:
@@ -465,7 +482,7 @@ def _least_squares_step(J: sp.csc_array, rhs: np.ndarray) -> np.ndarray | None:
                             [None, -lam * sp.identity(N, format="csc")]], format="csc")
     upper.sort_indices()
     try:
-        factor = qdldl.Solver(upper)
+        factor = qdldl.Solver(upper, upper=True)
     except RuntimeError:
         return None
     d = np.zeros(N)
@@ -480,13 +497,32 @@ def _newton_matrix(P, A, D, E) -> sp.csc_array:
     return sp.block_array([[P, A.T @ E], [A, D]], format="csc")
 
 
+def _miss(P, A, D, E, dx, dw, r1, r2) -> tuple[float, float]:
+    """How far ``(dx, dw)`` misses ``J [dx; dw] = [r1; r2]``, and the right-hand side's size."""
+    miss = max(float(np.abs(P @ dx + A.T @ (E @ dw) - r1).max(initial=0.0)),
+               float(np.abs(A @ dx + D @ dw - r2).max(initial=0.0)))
+    scale = max(float(np.abs(r1).max(initial=0.0)), float(np.abs(r2).max(initial=0.0)))
+    return miss, scale
+
+
 def _newton_step(P, A, D, r1, r2, previous):
-    """``(dx, dw, system)`` from ``J [dx; dw] = [r1; r2]``: the symmetric system, or
-    SuperLU on ``J`` itself where QDLDL meets a zero pivot even regularized, or a damped
-    least-squares step where the symmetric system's solution misses the equations (a
-    singular ``J`` at a degenerate vertex, which the regularized solve and its iterative
+    """``(dx, dw, system)`` from ``J [dx; dw] = [r1; r2]``.
+
+    After a first step, a chord step: the previous step's factorization preconditions
+    iterative refinement against this step's ``M`` (near a solution ``D`` barely changes,
+    and a sparse factorization costs more than an interior-point iteration of Clarabel),
+    kept when it meets the equations to ``CHORD_TOLERANCE``. Otherwise the symmetric
+    system, or SuperLU on ``J`` itself where QDLDL meets a zero pivot even regularized, or
+    a damped least-squares step where the symmetric system's solution misses the equations
+    (a singular ``J`` at a degenerate vertex, which the regularized solve and its iterative
     refinement cannot handle)."""
     n = P.shape[0]
+    if previous is not None:
+        chord = SymmetricSystem(P, A, D, chord=previous)
+        dx, dw = chord.solve(r1, r2)
+        miss, scale = _miss(P, A, D, chord.E, dx, dw, r1, r2)
+        if miss <= CHORD_TOLERANCE * scale:
+            return dx, dw, chord
     try:
         system = SymmetricSystem(P, A, D, reuse=previous)
     except RuntimeError:
@@ -495,9 +531,7 @@ def _newton_step(P, A, D, r1, r2, previous):
         return step[:n], step[n:], None
     dx, dw = system.solve(r1, r2)
     E = system.E
-    miss = max(float(np.abs(P @ dx + A.T @ (E @ dw) - r1).max(initial=0.0)),
-               float(np.abs(A @ dx + D @ dw - r2).max(initial=0.0)))
-    scale = max(float(np.abs(r1).max(initial=0.0)), float(np.abs(r2).max(initial=0.0)))
+    miss, scale = _miss(P, A, D, E, dx, dw, r1, r2)
     if miss > NEWTON_SOLVE_TOLERANCE * scale:
         step = _least_squares_step(_newton_matrix(P, A, D, E), np.concatenate([r1, r2]))
         if step is not None:

@@ -356,3 +356,57 @@ def test_sparse_newton_step_falls_back_where_the_symmetric_solve_misses(monkeypa
                         lambda self, r1, r2: (np.full(n, 1e3), np.full(m, 1e3)))  # a miss
     dx, dw, _ = _newton_step(P, A, D, rhs[:n], rhs[n:], None)
     assert np.abs(J @ np.concatenate([dx, dw]) - rhs).max() <= 1e-8 * np.abs(rhs).max()
+
+
+def _newton_data(seed: int, active: np.ndarray):
+    """A small strictly convex Newton system ``J = [[P, A'E], [A, D]]`` with orthant rows
+    ``active`` (D = 0 there, 1 elsewhere)."""
+    rng = np.random.default_rng(seed)
+    n, m = 20, 30
+    G = rng.normal(size=(n, n))
+    P = sp.csc_array(G @ G.T + np.eye(n))
+    A = sp.csc_array(rng.normal(size=(m, n)) * (rng.random((m, n)) < 0.3))
+    d = np.ones(m)
+    d[active] = 0.0
+    D = sp.csc_array(sp.diags(d))
+    J = sp.block_array([[P, A.T @ (D - sp.identity(m))], [A, D]], format="csc")
+    return P, A, D, J, rng.normal(size=n + m)
+
+
+def test_chord_newton_step_reuses_the_factorization_where_it_converges(monkeypatch):
+    """A second Newton step with a nearby D (two active rows' D moved from 0 to 1e-3) takes
+    the previous factorization as preconditioner, factors nothing, and meets the Newton
+    equations to CHORD_TOLERANCE of their size."""
+    from bilevel import sparse_kkt
+    from bilevel.sparse_kkt import CHORD_TOLERANCE, _newton_step
+
+    P, A, D, J, rhs = _newton_data(5, np.arange(10))
+    n = P.shape[0]
+    _, _, first = _newton_step(P, A, D, rhs[:n], rhs[n:], None)
+    d2 = D.diagonal().copy()
+    d2[[3, 7]] = 1e-3
+    D2 = sp.csc_array(sp.diags(d2))
+    J2 = sp.block_array([[P, A.T @ (D2 - sp.identity(A.shape[0]))], [A, D2]], format="csc")
+    factorizations = []
+    real = sparse_kkt.qdldl.Solver
+    monkeypatch.setattr(sparse_kkt.qdldl, "Solver",
+                        lambda *a, **k: factorizations.append(1) or real(*a, **k))
+    dx, dw, system = _newton_step(P, A, D2, rhs[:n], rhs[n:], first)
+    assert factorizations == [] and system._factor is first._factor
+    miss = np.abs(J2 @ np.concatenate([dx, dw]) - rhs).max()
+    assert 0 < miss <= CHORD_TOLERANCE * np.abs(rhs).max()
+
+
+def test_chord_newton_step_factors_anew_where_the_active_set_moved():
+    """Where D changed much (ten rows switched between active and inactive) the chord
+    does not converge: the step is factored anew and solves the equations exactly."""
+    from bilevel import sparse_kkt
+    from bilevel.sparse_kkt import _newton_step
+
+    P, A, D, _, rhs = _newton_data(6, np.arange(10))
+    _, _, D2, J2, _ = _newton_data(6, np.arange(10, 20))
+    n = P.shape[0]
+    _, _, first = _newton_step(P, A, D, rhs[:n], rhs[n:], None)
+    dx, dw, system = _newton_step(P, A, D2, rhs[:n], rhs[n:], first)
+    assert system._sweeps == sparse_kkt.REFINEMENT_SWEEPS  # a factored system, no chord
+    assert np.abs(J2 @ np.concatenate([dx, dw]) - rhs).max() <= 1e-12 * np.abs(rhs).max()

@@ -265,7 +265,10 @@ def solve_with(
     sparse_first = polish and tightened is not None and uses_sparse_path(program)
     if sparse_first:
         # a large program: the backend's own tight tolerances cost a few more interior-point
-        # iterations, less than a Newton polish (a sparse LU of n + m rows per step)
+        # iterations, less than a Newton polish (a sparse LU of n + m rows per step). Measured
+        # the other way round (defaults first, polish, tight re-solve where it misses): 1.0-1.4x
+        # Clarabel on the core bench's random programs instead of 1.2-1.5x, but 14 of the
+        # Maros-Meszaros programs then needed the re-solve and their median went 2.0 -> 2.35x
         first, key = tightened(), None
     else:
         first = backend
