@@ -180,6 +180,23 @@ def jordan_jacobian(layout: ConeLayout, s: np.ndarray,
     return D, P1
 
 
+def _refined(M, rhs: np.ndarray, approximate_solve, sweeps: int) -> np.ndarray:
+    """``M y = rhs`` by ``approximate_solve`` (a nearby matrix's factorization) and up to
+    ``sweeps`` of iterative refinement against ``M``, stopping at 1e-15 of ``rhs`` or when a
+    sweep no longer lowers the residual."""
+    y = approximate_solve(rhs)
+    scale = max(float(np.abs(rhs).max()), 1e-300)
+    best = np.inf
+    for _ in range(sweeps):
+        r = rhs - M @ y
+        err = float(np.abs(r).max())
+        if err <= 1e-15 * scale or err >= best:
+            break
+        best = err
+        y = y + approximate_solve(r)
+    return y
+
+
 class SymmetricSystem:
     """``J = [[P, A'E], [A, D]]`` solved through the quasi-definite ``M`` (module docstring).
 
@@ -205,13 +222,21 @@ class SymmetricSystem:
                          shape=(N, N))
         M.sum_duplicates()
         self.M = M
-        self._sweeps = REFINEMENT_SWEEPS
         if chord is not None:
             # no factorization: ``chord``'s (of a nearby D) preconditions iterative
-            # refinement against this M; the caller checks that the solves converge
+            # refinement against this M; the caller checks that the solves converge and
+            # calls :meth:`factorize` where they do not
             self._d, self._factor, self._pattern = chord._d, chord._factor, chord._pattern
             self._sweeps = CHORD_SWEEPS
-            return
+        else:
+            self.factorize(reuse)
+
+    def factorize(self, reuse: SymmetricSystem | None = None) -> None:
+        """Equilibrate and factor this ``M`` (in place of ``reuse``'s factorization where
+        the pattern is the same). Raises ``RuntimeError`` on a zero pivot."""
+        M, n, m = self.M, self.n, self.m
+        N = n + m
+        self._sweeps = REFINEMENT_SWEEPS
         # symmetric equilibration (powers of two): rows and columns of M to magnitude ~1
         # (M is symmetric, so its row maxima are its column maxima)
         counts = np.diff(M.indptr)
@@ -257,17 +282,7 @@ class SymmetricSystem:
     def _solve_M(self, rhs: np.ndarray) -> np.ndarray:
         """``M y = rhs`` (consistent), by the regularized factor and iterative refinement."""
         d = self._d
-        y = d * self._factor.solve(d * rhs)
-        scale = max(float(np.abs(rhs).max()), 1e-300)
-        best = np.inf
-        for _ in range(self._sweeps):
-            r = rhs - self.M @ y
-            err = float(np.abs(r).max())
-            if err <= 1e-15 * scale or err >= best:
-                break
-            best = err
-            y = y + d * self._factor.solve(d * r)
-        return y
+        return _refined(self.M, rhs, lambda r: d * self._factor.solve(d * r), self._sweeps)
 
     def _columns(self, fn, a: np.ndarray, b: np.ndarray):
         if a.ndim == 1:
@@ -339,17 +354,8 @@ class _Factor:
         rhs = np.asarray(rhs, dtype=float)
         if self.lu is not None:
             mode = "T" if trans else "N"
-            y = self.lu.solve(rhs, trans=mode)
-            scale = max(float(np.abs(rhs).max()), 1e-300)
-            best = np.inf
-            for _ in range(REFINEMENT_SWEEPS):  # against M, not the shifted factor
-                r = rhs - M @ y
-                err = float(np.abs(r).max())
-                if err <= 1e-15 * scale or err >= best:
-                    break
-                best = err
-                y = y + self.lu.solve(r, trans=mode)
-            return y
+            # against M, not the shifted factor
+            return _refined(M, rhs, lambda r: self.lu.solve(r, trans=mode), REFINEMENT_SWEEPS)
         if M.shape[0] <= DENSE_LSTSQ_MAX:
             if self._dense is None:
                 self._dense = self.M.toarray()
@@ -517,14 +523,16 @@ def _newton_step(P, A, D, r1, r2, previous):
     (a singular ``J`` at a degenerate vertex, which the regularized solve and its iterative
     refinement cannot handle)."""
     n = P.shape[0]
-    if previous is not None:
-        chord = SymmetricSystem(P, A, D, chord=previous)
-        dx, dw = chord.solve(r1, r2)
-        miss, scale = _miss(P, A, D, chord.E, dx, dw, r1, r2)
-        if miss <= CHORD_TOLERANCE * scale:
-            return dx, dw, chord
     try:
-        system = SymmetricSystem(P, A, D, reuse=previous)
+        if previous is None:
+            system = SymmetricSystem(P, A, D)
+        else:
+            system = SymmetricSystem(P, A, D, chord=previous)
+            dx, dw = system.solve(r1, r2)
+            miss, scale = _miss(P, A, D, system.E, dx, dw, r1, r2)
+            if miss <= CHORD_TOLERANCE * scale:
+                return dx, dw, system
+            system.factorize(reuse=previous)  # the M already assembled
     except RuntimeError:
         J = _newton_matrix(P, A, D, D - sp.identity(A.shape[0], format="csc"))
         step = _Factor(J).solve(np.concatenate([r1, r2]))

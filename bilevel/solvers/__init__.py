@@ -268,7 +268,7 @@ def solve_with(
         # iterations, less than a Newton polish (a sparse LU of n + m rows per step). Measured
         # the other way round (defaults first, polish, tight re-solve where it misses): 1.0-1.4x
         # Clarabel on the core bench's random programs instead of 1.2-1.5x, but 14 of the
-        # Maros-Meszaros programs then needed the re-solve and their median went 2.0 -> 2.35x
+        # Maros-Meszaros programs then needed the re-solve (median 1.54x -> 2.0x per problem)
         first, key = tightened(), None
     else:
         first = backend
