@@ -12,7 +12,11 @@ separately, ``first_call``). Per contact model (point, FDLC N = 2):
   fresh Clarabel solve (what this bench called "bare Clarabel" before);
 - per backend and per pusher contact law (``anitescu``: one program per step; ``coulomb``,
   the default: the fixed point of 1-4 programs), ``step_us`` (``dynamics.step`` on a state
-  not seen before: assembly, solves, refinement), ``step_jacobians_us`` (step plus ``A, B``
+  not seen before, caches cleared: assembly, solves, refinement), ``rollout_step_us``
+  (a state not seen before whose control is 0.1% from the one solved last at the same time
+  index, as in a line-search rollout: warm starts apply), ``programs_per_step`` and
+  ``backend_calls_per_step`` (programs the backend solved; the rest took warm-started
+  Newton steps), the same two for the rollout step, ``step_jacobians_us`` (step plus ``A, B``
   at ``kappa = 1e-5``, the central-path point included), ``step_jacobians_exact_us``
   (``kappa = 0``), and their ratios to ``bare_clarabel_us``;
 - ``reference_step_jacobians_us``: the step and its derivative along every state and
@@ -161,10 +165,22 @@ def _reference(dynamics, x, u):
     return run
 
 
+#: relative size of the control perturbations of ``rollout_step_us``
+ROLLOUT_PERTURBATION = 1e-3
+
+
 def _step_timings(dyn, points, repeats: int) -> dict[str, float]:
     def fresh_step(x, u):
         dyn.clear_cache()
         dyn.step(x, u)
+
+    rng = np.random.default_rng(0)
+
+    def rollout_step(x, u):
+        # a state not seen before, next to the one solved last at the same time index:
+        # what a line-search rollout asks for (warm starts from the last solve of step t)
+        du = ROLLOUT_PERTURBATION * (np.abs(u) + 1e-3) * rng.standard_normal(u.shape)
+        dyn.step(x, u + du, 0)
 
     def fresh_jac(x, u, kappa):
         dyn.clear_cache()
@@ -175,11 +191,21 @@ def _step_timings(dyn, points, repeats: int) -> dict[str, float]:
         return statistics.median(_median_us(lambda x=x, u=u: fn(x, u), repeats)
                                  for x, u in points)
 
-    before = dyn.solve_count
+    before, warm_before = dyn.solve_count, dyn.warm_count
     for x, u in points:
         fresh_step(x, u)
     programs = (dyn.solve_count - before) / len(points)
+    backend = programs - (dyn.warm_count - warm_before) / len(points)
+    before, warm_before = dyn.solve_count, dyn.warm_count
+    rollout_us = med(rollout_step)
+    rollout_steps = len(points) * (repeats + 1)
+    rollout_programs = (dyn.solve_count - before) / rollout_steps
+    rollout_backend = rollout_programs - (dyn.warm_count - warm_before) / rollout_steps
     return {"step_us": med(fresh_step),
+            "rollout_step_us": rollout_us,
+            "rollout_programs_per_step": rollout_programs,
+            "rollout_backend_calls_per_step": rollout_backend,
+            "backend_calls_per_step": backend,
             "step_jacobians_us": med(lambda x, u: fresh_jac(x, u, 1e-5)),
             "step_jacobians_exact_us": med(lambda x, u: fresh_jac(x, u, 0.0)),
             "programs_per_step": programs}
@@ -213,6 +239,7 @@ def _step_table(model: str, backends: list[str], quick: bool) -> dict[str, Any]:
             reps = max(5, repeats // 10) if name.startswith(SLOW_BACKENDS) else repeats
             row = _step_timings(dyn, points, reps)
             row["step_over_bare"] = row["step_us"] / bare
+            row["rollout_step_over_bare"] = row["rollout_step_us"] / bare
             row["step_jacobians_over_bare"] = row["step_jacobians_us"] / bare
             per_backend[name][law] = row
     out["backends"] = per_backend
@@ -235,7 +262,8 @@ def _plan(cfg: dict[str, Any]) -> dict[str, Any]:
     row, _, _ = run_one(spec)
     wall = time.perf_counter() - t0
     return {"ilqr_s": wall, "lower_level_solves": row["lower_level_solves"],
-            "iterations": row["iterations"], "attempts": row["attempts"],
+            "iterations": row["iterations"], "s_per_iteration": wall / max(1, row["iterations"]),
+            "attempts": row["attempts"],
             "final_error_deg": row["final_error_deg"], "converged": row["converged"],
             "horizon": spec.config.task.horizon}
 
@@ -366,17 +394,22 @@ def format_table(result: dict[str, Any]) -> str:
                      f"Clarabel {table['assembly_bare_clarabel_us']:.0f} us; diffcp step+A,B "
                      + (f"{ref:.0f} us" if ref else "n/a"))
         lines.append(f"  {'backend':<18} {'law':<9} {'step us':>8} {'x bare':>7} "
-                     f"{'step+A,B us':>12} {'x bare':>7} {'exact us':>9} {'programs':>9}")
+                     f"{'rollout us':>10} {'x bare':>7} "
+                     f"{'step+A,B us':>12} {'x bare':>7} {'exact us':>9} {'programs':>9} "
+                     f"{'backend':>8}")
         for name, laws in table["backends"].items():
             if "error" in laws:
                 lines.append(f"  {name:<18} {laws['error']}")
                 continue
             for law, row in laws.items():
                 lines.append(f"  {name:<18} {law:<9} {row['step_us']:8.0f} "
-                             f"{row['step_over_bare']:7.2f} {row['step_jacobians_us']:12.0f} "
+                             f"{row['step_over_bare']:7.2f} {row['rollout_step_us']:10.0f} "
+                             f"{row['rollout_step_over_bare']:7.2f} "
+                             f"{row['step_jacobians_us']:12.0f} "
                              f"{row['step_jacobians_over_bare']:7.2f} "
                              f"{row['step_jacobians_exact_us']:9.0f} "
-                             f"{row['programs_per_step']:9.2f}")
+                             f"{row['programs_per_step']:9.2f} "
+                             f"{row['backend_calls_per_step']:8.2f}")
     lines.append("FDLC point count: step+A,B us (x N=2)")
     for n, row in result["point_count"].items():
         lines.append(f"  N={n:<3} {row['step_jacobians_us']:9.0f} ({row['over_n2']:.1f}x)")
@@ -387,7 +420,8 @@ def format_table(result: dict[str, Any]) -> str:
                 continue
             if "ilqr_s" in row:
                 lines.append(f"  {name:<22} {row['ilqr_s']:7.2f} s {row['lower_level_solves']:7d}"
-                             f" solves {row['iterations']:4d} it  error "
+                             f" solves {row['iterations']:4d} it "
+                             f"{1e3 * row['s_per_iteration']:5.1f} ms/it  error "
                              f"{row['final_error_deg']:+.4f} deg")
             else:
                 lines.append(f"  {name:<22} {row.get('skipped') or row.get('error')}")

@@ -168,6 +168,13 @@ class SolverTable(_Table):
     settings: dict[str, Any] = Field(
         default_factory=dict, description="backend settings, forwarded and checked by the "
         "backend (e.g. max_iter for clarabel)")
+    warm_start: bool = Field(
+        True, description="try Newton steps on a step's KKT conditions from a nearby solved "
+        "program first (the Coulomb fixed point's previous program, the last solve of the "
+        "same time step) and call the backend only where they miss kkt_tolerance; the "
+        "answer meets the same tolerance either way")
+    warm_steps: int = Field(8, ge=1, le=50, description="Newton steps a warm start may take "
+                            "before the backend is called")
 
 
 class GradientTable(_Table):

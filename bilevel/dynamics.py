@@ -23,6 +23,16 @@ Jacobians. With ``dv/dtheta`` from the KKT derivative of the step's program
 (the checked fallback). The last few solves are cached by ``(x, u)``: iLQR linearizes the
 trajectory its line search just rolled out, and the study reads contact forces on the
 replayed one, so those ask for solves that were just made.
+
+Warm starts (``solver.warm_start``, on by default). A rollout asks for the same time step
+at a state and control close to the last ones, and Coulomb's fixed point for programs that
+differ only in ``b``: such a program is first solved by Newton steps on its KKT conditions
+from the nearby solution (:func:`bilevel.solvers.warm_solve`), and the backend is called
+only where they miss ``kkt_tolerance``. On the box study's plans that leaves about one
+program in twenty to Clarabel. Every answer meets the same tolerance, but which nearby
+solution a step starts from depends on what was solved before, so two models that have
+seen different programs agree to the tolerance's order (about 1e-12 relative on ``v``),
+not bit for bit; ``warm_start = false`` takes every program to the backend.
 """
 
 from __future__ import annotations
@@ -39,7 +49,7 @@ from bilevel.config import Config, resolve
 from bilevel.errors import InvalidInputError, SolverError
 from bilevel.sensitivity import KKTSystem, SparseDirections, central_point
 from bilevel.solution import Solution
-from bilevel.solvers import make_backend, solve_error, solve_with
+from bilevel.solvers import make_backend, solve_error, solve_with, warm_solve
 from bilevel.tasks import StateLayout, StepData, Task, make_task
 from contact_models import make_contact_model
 
@@ -67,6 +77,10 @@ class DynamicsOptions:
         docstring).
     coulomb_iterations, coulomb_tolerance : at most that many programs per step, until the
         shift changes by at most the tolerance [m/s].
+    warm_start, warm_steps : solve a program first by at most ``warm_steps`` Newton steps
+        from a nearby solution (:func:`bilevel.solvers.warm_solve`): the Coulomb fixed
+        point's previous program, else the last program solved at the same time index
+        ``t``; the backend only where they miss ``kkt_tolerance``.
     """
 
     mode: str = "quasi_dynamic"
@@ -80,6 +94,8 @@ class DynamicsOptions:
     contact_friction: str = "coulomb"
     coulomb_iterations: int = 25
     coulomb_tolerance: float = 1e-13
+    warm_start: bool = True
+    warm_steps: int = 8
 
     @classmethod
     def from_config(cls, config: Config) -> DynamicsOptions:
@@ -89,7 +105,8 @@ class DynamicsOptions:
                    kkt_tolerance=config.solver.kkt_tolerance,
                    cache_size=4 * (config.task.horizon + 1),
                    contact_friction=config.task.contact_friction,
-                   coulomb_iterations=config.task.coulomb_iterations)
+                   coulomb_iterations=config.task.coulomb_iterations,
+                   warm_start=config.solver.warm_start, warm_steps=config.solver.warm_steps)
 
 
 @dataclass
@@ -145,7 +162,8 @@ class OptimizationDynamics:
     Build it with :func:`make_dynamics` (from a config) or directly from a task and
     :class:`DynamicsOptions`. Attributes: ``task``, ``nx``, ``nu``, ``nq``, ``x0``,
     ``layout`` (:class:`~bilevel.tasks.StateLayout` of the state), ``n_points``, ``mode``,
-    ``h``, ``contact_model``, ``options``, ``solve_count`` (lower-level solves so far).
+    ``h``, ``contact_model``, ``options``, ``solve_count`` (lower-level programs solved so
+    far), ``warm_count`` (how many of them by warm-started Newton steps, not the backend).
     """
 
     def __init__(self, task: Task, options: DynamicsOptions | None = None):
@@ -177,8 +195,10 @@ class OptimizationDynamics:
         # backends with per-key state (ProxQP warm starts) take the time index as key
         self._keyed_backend = "key" in inspect.signature(self._backend.solve_raw).parameters
         self.solve_count = 0
+        self.warm_count = 0
         self._solves: dict[bytes, SolvedStep] = {}
         self._coulomb_warm: dict[int, np.ndarray] = {}  # last fixed point's shift per step
+        self._last_solution: dict[int, Solution] = {}  # last program solved per step
         self._zero_velocity = np.zeros(self.nq)
 
     # ------------------------------------------------------------------ helpers
@@ -209,14 +229,27 @@ class OptimizationDynamics:
         if self.options.contact_friction == "coulomb":
             step = self._coulomb_fixed_point(program, data, x, u, t)
         else:
-            step = SolvedStep(program, data, self._solve_program(program, x, u, t))
+            step = SolvedStep(program, data, self._solve_program(
+                program, x, u, t, self._last_solution.get(t) if t is not None else None))
+        if t is not None:
+            self._last_solution[t] = step.solution
         if len(self._solves) >= self.options.cache_size:
             self._solves.pop(next(iter(self._solves)))  # oldest first
         self._solves[key] = step
         return step
 
     def _solve_program(self, program: ConeProgram, x: np.ndarray, u: np.ndarray,
-                       t: int | None) -> Solution:
+                       t: int | None, start: Solution | None = None) -> Solution:
+        """``program`` solved: from ``start`` by Newton steps if warm starts are on and they
+        meet the tolerance, else by the backend (raises SolverError if unsolved)."""
+        if start is not None and self.options.warm_start:
+            solution = warm_solve(program, start, self.solver_name,
+                                  kkt_tolerance=self.options.kkt_tolerance,
+                                  max_steps=self.options.warm_steps)
+            if solution is not None:
+                self.solve_count += 1
+                self.warm_count += 1
+                return solution
         solution = solve_with(self._backend, program, self.solver_name,
                               kkt_tolerance=self.options.kkt_tolerance,
                               key=t if self._keyed_backend else None)
@@ -239,7 +272,9 @@ class OptimizationDynamics:
         Stops when ``|F(c)|_inf <= coulomb_tolerance``; each program counts as a solve.
         With the time index ``t`` the iteration starts from the shift the last fixed point
         of step ``t`` ended at (rollouts revisit nearby states at the same step): one or
-        two programs instead of two or three.
+        two programs instead of two or three. With warm starts, the first program is started
+        from the last solution of step ``t`` and every later one from the program before it
+        (only ``b`` moved), so most of them need no backend call.
         """
         shift: np.ndarray | float = 0.0
         warm = self._coulomb_warm.get(t) if t is not None else None
@@ -251,10 +286,12 @@ class OptimizationDynamics:
             b[self.task.contact_rows] += shift
             program = ConeProgram(base.P, base.q, base.A, b, base.cones,
                                   structure=base.structure, validate=False)
-        step = SolvedStep(program, data, self._solve_program(program, x, u, t))
+        last = self._last_solution.get(t) if t is not None else None
+        step = SolvedStep(program, data, self._solve_program(program, x, u, t, last))
         best = np.inf
         for k in range(1, self.options.coulomb_iterations + 1):
-            new = self.task.coulomb_shift(data, step.solution.x[: self.nq], True, config=False)
+            v = step.solution.x[: self.nq]
+            new = self.task.coulomb_shift(data, v)  # its derivatives only for a Newton step
             residual = new.shift - shift
             size = float(np.max(np.abs(residual), initial=0.0))
             if size <= self.options.coulomb_tolerance:
@@ -264,6 +301,7 @@ class OptimizationDynamics:
             if size >= best:
                 update = residual  # Newton did not help: the plain fixed-point update
             else:
+                new = self.task.coulomb_shift(data, v, True, config=False)
                 sol = step.solution
                 r = new.rows.size
                 db = np.zeros((step.program.m, r))
@@ -280,7 +318,8 @@ class OptimizationDynamics:
             b[new.rows] += shift
             program = ConeProgram(base.P, base.q, base.A, b, base.cones,
                                   structure=base.structure, validate=False)
-            step = SolvedStep(program, data, self._solve_program(program, x, u, t))
+            step = SolvedStep(program, data,
+                              self._solve_program(program, x, u, t, step.solution))
         raise SolverError("coulomb_not_converged",
                           f"the Coulomb fixed point did not converge in "
                           f"{self.options.coulomb_iterations} programs at x={x.tolist()}, "
@@ -431,6 +470,7 @@ class OptimizationDynamics:
         """Forget cached solves and warm starts (benchmarks time fresh solves)."""
         self._solves.clear()
         self._coulomb_warm.clear()
+        self._last_solution.clear()
         cache = getattr(self.task, "_geometry_cache", None)
         if cache is not None:
             cache.clear()

@@ -25,14 +25,16 @@ def test_reaches_goal_within_half_a_degree(model, goal_deg):
     assert abs(row["final_error_deg"]) < 0.5, (spec.id, row, result.stop_reason)
     # the reported trajectory is an exact-model replay of the reported controls: each
     # reported state is the step of the one before (checked step by step, because a fresh
-    # solver's answers differ from a long-used one's in the last bits, and the box's
-    # sliding dynamics amplifies that over 26 steps to ~1e-10 rad)
+    # model's answers differ from a long-used one's in the last bits: its solver has seen
+    # other programs, and its warm starts begin from other solutions; every answer meets the
+    # KKT tolerance, and the box's sliding dynamics amplifies the last bits over 26 steps
+    # to ~1e-10 rad)
     dyn = make_dynamics(spec.config)
     states = arrays["states"]
     np.testing.assert_array_equal(states[0], dyn.x0)
     for t, u in enumerate(arrays["controls"]):
         np.testing.assert_allclose(dyn.step(states[t], u, t), states[t + 1], rtol=0,
-                                   atol=1e-14)
+                                   atol=1e-13)
     assert math.isclose(np.degrees(states[-1, 0] - math.radians(goal_deg)),
                         row["final_error_deg"], abs_tol=1e-12)
     # bounds and forces are physical

@@ -208,6 +208,13 @@ def test_bench_reports_the_step_fields_of_issue_10(tmp_path, capsys):
             row = table["backends"]["clarabel"][law]
             assert row["step_over_bare"] == row["step_us"] / table["bare_clarabel_us"]
             assert row["programs_per_step"] >= 1
+            assert (row["rollout_step_over_bare"]
+                    == row["rollout_step_us"] / table["bare_clarabel_us"])
+            # a fresh step has no earlier solve to start from: one backend call at least;
+            # a rollout step next to the last solve of its time step mostly none
+            assert 1 <= row["backend_calls_per_step"] <= row["programs_per_step"]
+            assert row["rollout_programs_per_step"] >= 1
+            assert row["rollout_backend_calls_per_step"] < 0.5
         assert table["backends"]["clarabel"]["anitescu"]["programs_per_step"] == 1
     assert set(data["point_count"]) == {"2", "4"} and data["point_count"]["2"]["over_n2"] == 1
     assert "step+A,B" in capsys.readouterr().out

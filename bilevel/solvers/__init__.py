@@ -41,6 +41,7 @@ __all__ = [
     "solve",
     "solve_error",
     "solve_with",
+    "warm_solve",
 ]
 
 #: Relative KKT residual a refined point must reach to be reported as solved.
@@ -236,6 +237,33 @@ def _finite(v: Any) -> np.ndarray:
     if math.isfinite(v @ v):  # one reduction; an overflow to inf only costs the check below
         return v
     return np.nan_to_num(v, nan=0.0, posinf=0.0, neginf=0.0)
+
+
+def warm_solve(program: ConeProgram, start: Solution, solver: str, *,
+               kkt_tolerance: float = KKT_TOLERANCE, max_steps: int = 8) -> Solution | None:
+    r"""``program`` solved by Newton steps from the solution of a nearby program, or None.
+
+    The semismooth Newton refinement of :func:`bilevel.sensitivity.refine` started at
+    ``start`` (a solved program of the same dimensions, e.g. the same step with the contact
+    rows' ``b`` shifted, or the same time step at a nearby state). Its iterates have ``s``
+    and ``z`` in their cones and exactly complementary, so a point that meets the dual and
+    primal rows to ``kkt_tolerance`` is a solution as good as a refined backend answer;
+    where an active set changes too much for ``max_steps`` steps, None says "call the
+    backend". The result has ``iterations = 0`` and ``timings["warm"] = 1``.
+    """
+    if (start.x.shape != (program.n,) or start.s.shape != (program.m,)
+            or not start.solved):
+        return None
+    t0 = time.perf_counter()
+    x, s, z, residual, steps, objective = _refine(program, start.x, start.s, start.z,
+                                                  max_steps=max_steps)
+    if not residual <= kkt_tolerance:
+        return None
+    spent = time.perf_counter() - t0
+    return Solution(x=x, z=z, s=s, status=Status.SOLVED, solver=solver, iterations=0,
+                    objective=program.objective(x) if objective is None else objective,
+                    kkt_residual=residual, refine_steps=steps,
+                    timings={"refine": spent, "total": spent, "warm": 1.0})
 
 
 def solve_with(
