@@ -290,18 +290,17 @@ class OptimizationDynamics:
         step = SolvedStep(program, data, self._solve_program(program, x, u, t, last))
         best = np.inf
         for k in range(1, self.options.coulomb_iterations + 1):
-            v = step.solution.x[: self.nq]
-            new = self.task.coulomb_shift(data, v)  # its derivatives only for a Newton step
+            new = self.task.coulomb_shift(data, step.solution.x[: self.nq], True, config=False)
             residual = new.shift - shift
             size = float(np.max(np.abs(residual), initial=0.0))
             if size <= self.options.coulomb_tolerance:
                 if t is not None:
-                    self._coulomb_warm[t] = np.broadcast_to(shift, new.shift.shape).copy()
+                    self._coulomb_warm[t] = (np.full(new.shift.shape, shift)
+                                             if np.isscalar(shift) else shift.copy())
                 return SolvedStep(step.program, data, step.solution, True, k - 1)
             if size >= best:
                 update = residual  # Newton did not help: the plain fixed-point update
             else:
-                new = self.task.coulomb_shift(data, v, True, config=False)
                 sol = step.solution
                 r = new.rows.size
                 db = np.zeros((step.program.m, r))

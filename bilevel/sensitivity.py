@@ -444,7 +444,11 @@ def _not_strictly_complementary(layout: ConeLayout, s: np.ndarray, z: np.ndarray
     if layout.m == 0 or layout.m == layout.zero.size:
         return False
     scale = max(float(np.abs(s).max()), float(np.abs(z).max()), 1e-300)
-    return min_eigenvalue(layout, s + z, scalar=True) <= DEGENERACY_TOLERANCE * scale
+    if compiled_enabled():
+        smallest = _kernels().min_eigenvalue(layout.blocks, _f(s + z))
+    else:
+        smallest = min_eigenvalue(layout, s + z, scalar=True)
+    return smallest <= DEGENERACY_TOLERANCE * scale
 
 
 def degenerate_blocks(
