@@ -47,11 +47,24 @@ import numpy as np
 from bilevel.cone_program import ConeProgram
 from bilevel.config import Config, resolve
 from bilevel.errors import InvalidInputError, SolverError
-from bilevel.sensitivity import KKTSystem, SparseDirections, central_point
-from bilevel.solution import Solution
+from bilevel.sensitivity import (
+    DEGENERACY_TOLERANCE,
+    RELATIVE_FLOOR,
+    KKTSystem,
+    SparseDirections,
+    _dense,
+    _kernels,
+    _order,
+    _path,
+    _vectors,
+    central_point,
+    compiled_enabled,
+)
+from bilevel.solution import Solution, Status
 from bilevel.solvers import make_backend, solve_error, solve_with, warm_solve
 from bilevel.tasks import StateLayout, StepData, Task, make_task
 from contact_models import make_contact_model
+from contact_models.base import STICK_SPEED, ContactModel
 
 __all__ = ["DynamicsOptions", "FixedPointChain", "OptimizationDynamics", "SolvedStep",
            "make_dynamics"]
@@ -199,6 +212,12 @@ class OptimizationDynamics:
         self._solves: dict[bytes, SolvedStep] = {}
         self._coulomb_warm: dict[int, np.ndarray] = {}  # last fixed point's shift per step
         self._last_solution: dict[int, Solution] = {}  # last program solved per step
+        # the fixed point in one compiled call: the default correction of polyhedral rows
+        self._compiled_coulomb = (
+            options.contact_friction == "coulomb" and options.warm_start
+            and type(task).coulomb_shift is Task.coulomb_shift
+            and type(task.contact_model).coulomb_shift is ContactModel.coulomb_shift
+            and getattr(task.contact_model, "cone_form", None) == "polyhedral")
         self._zero_velocity = np.zeros(self.nq)
 
     # ------------------------------------------------------------------ helpers
@@ -287,6 +306,12 @@ class OptimizationDynamics:
             program = ConeProgram(base.P, base.q, base.A, b, base.cones,
                                   structure=base.structure, validate=False)
         last = self._last_solution.get(t) if t is not None else None
+        if last is not None and self._compiled_coulomb and compiled_enabled():
+            fast = self._compiled_fixed_point(base, data, program, last,
+                                              np.zeros(program.b[self.task.contact_rows].size)
+                                              if warm is None else np.array(shift), t)
+            if fast is not None:
+                return fast
         step = SolvedStep(program, data, self._solve_program(program, x, u, t, last))
         best = np.inf
         for k in range(1, self.options.coulomb_iterations + 1):
@@ -323,6 +348,48 @@ class OptimizationDynamics:
                           f"the Coulomb fixed point did not converge in "
                           f"{self.options.coulomb_iterations} programs at x={x.tolist()}, "
                           f"u={u.tolist()}")
+
+    def _compiled_fixed_point(self, base: ConeProgram, data: StepData, program: ConeProgram,
+                              start: Solution, shift: np.ndarray, t: int | None
+                              ) -> SolvedStep | None:
+        """:meth:`_coulomb_fixed_point` in one compiled call, every program warm-started
+        (:func:`bilevel.kernels.coulomb_fixed_point`), for the default Coulomb correction of
+        polyhedral contact rows on the dense compiled path; None where that call does not
+        finish (a polish misses the tolerance, a singular Newton system on the shift), and
+        the general loop then solves the step (its backend calls included)."""
+        if (_path(program) != "compiled" or start.x.shape != (program.n,)
+                or start.s.shape != (program.m,)):
+            return None
+        geometry = data.geometry
+        if geometry is None:
+            geometry = data.geometry = self.task.contact_geometry(data.q, False)
+        rows = self.task.contact_rows
+        if rows.stop - rows.start != 2 * geometry.n_points:
+            return None
+        P, A = _dense(program)
+        q, b = _vectors(base)
+        x, s, z, residual, shift, programs, status = _kernels().coulomb_fixed_point(
+            P, q, A, b, program.layout.blocks, _order(program, P, A), rows.start, self.nq,
+            np.ascontiguousarray(geometry.Jt, dtype=float),
+            np.ascontiguousarray(geometry.cols, dtype=np.int64),
+            float(self.task.table.mu_pusher), STICK_SPEED, start.x, start.s, start.z,
+            shift, self.options.coulomb_iterations, self.options.coulomb_tolerance,
+            self.options.warm_steps, 1e-13, RELATIVE_FLOOR, self.options.kkt_tolerance,
+            DEGENERACY_TOLERANCE)
+        if status != 0:
+            return None
+        b = base.b.copy()
+        b[rows] += shift
+        program = ConeProgram(base.P, base.q, base.A, b, base.cones,
+                              structure=base.structure, validate=False)
+        solution = Solution(x=x, z=z, s=s, status=Status.SOLVED, solver=self.solver_name,
+                            objective=program.objective(x), kkt_residual=float(residual),
+                            timings={"warm": 1.0, "compiled_fixed_point": 1.0})
+        self.solve_count += int(programs)
+        self.warm_count += int(programs)
+        if t is not None:
+            self._coulomb_warm[t] = shift.copy()
+        return SolvedStep(program, data, solution, True, int(programs) - 1)
 
     def _next_state(self, x: np.ndarray, v: np.ndarray) -> np.ndarray:
         q_next = x[: self.nq] + self.h * v

@@ -997,3 +997,101 @@ def central_point(P, q, A, b, blocks, x, s, z, kappa, max_steps, tolerance, floo
                     s[i] = 0.0
         res = kkt_residual(P, q, A, b, blocks, x, s, z, kappa, floor)
     return x, s, z, max_steps, res, fill
+
+
+# --------------------------------------------------------------------------- Coulomb
+@njit(cache=True)
+def _anitescu_shift(Jt, cols, v, mu, stick_speed, nq, derivatives):
+    """``c`` (2N,): ``mu |J_t,i v|`` on both rows of each point, and its derivative over
+    ``v`` (2N, nq; 0-sized without ``derivatives``), as
+    :func:`contact_models.base.anitescu_coulomb_shift` with the rows placed in ``v``."""
+    N, k = Jt.shape
+    shift = np.empty(2 * N)
+    d_velocity = np.zeros((2 * N if derivatives else 0, nq))
+    for i in range(N):
+        w_t = 0.0
+        for a in range(k):
+            w_t += Jt[i, a] * v[cols[i, a]]
+        shift[2 * i] = shift[2 * i + 1] = mu * abs(w_t)
+        if derivatives and abs(w_t) > stick_speed:
+            sign = 1.0 if w_t > 0 else -1.0
+            for a in range(k):
+                d_velocity[2 * i, cols[i, a]] = mu * sign * Jt[i, a]
+                d_velocity[2 * i + 1, cols[i, a]] = mu * sign * Jt[i, a]
+    return shift, d_velocity
+
+
+@njit(cache=True)
+def coulomb_fixed_point(P, q, A, b0, blocks, order, row0, nq, Jt, cols, mu, stick_speed, x, s,
+                        z, shift, max_programs, tolerance, warm_steps, refine_tolerance, floor,
+                        kkt_tolerance, degeneracy_tolerance):
+    """Coulomb's fixed point for Anitescu's polyhedral contact rows (two per point from row
+    ``row0``, shifted by ``c_i = mu |J_t,i v|``, ``v = x[:nq]``), every program solved by
+    the semismooth Newton polish (:func:`refine`) from the solution of the program before
+    it, the first from ``(x, s, z)``: the loop of
+    :meth:`bilevel.OptimizationDynamics._coulomb_fixed_point` (Newton on the shift, the
+    plain update after a step that did not help).
+
+    Returns ``(x, s, z, residual, shift, programs, status)``: ``status`` 0 converged (the
+    shift moved by at most ``tolerance``), 1 a program's polish missed ``kkt_tolerance`` in
+    ``warm_steps`` steps, 2 no convergence in ``max_programs``, 3 a singular Newton system
+    on the shift; on 1-3 the caller takes the general path.
+    """
+    n, m = P.shape[0], A.shape[0]
+    r = 2 * Jt.shape[0]
+    b = b0.copy()
+    for j in range(r):
+        b[row0 + j] += shift[j]
+    x, s, z, residual, _, _, _ = refine(P, q, A, b, blocks, x, s, z, warm_steps,
+                                        refine_tolerance, floor, order)
+    programs = 1
+    if not residual <= kkt_tolerance:
+        return x, s, z, residual, shift, programs, 1
+    best = np.inf
+    identity = np.arange(r)
+    for _ in range(max_programs):
+        new, d_velocity = _anitescu_shift(Jt, cols, x, mu, stick_speed, nq, True)
+        update = new - shift
+        size = 0.0
+        for j in range(r):
+            size = max(size, abs(update[j]))
+        if size <= tolerance:
+            return x, s, z, residual, shift, programs, 0
+        if size < best:
+            K, factors, singular = kkt_factor(P, A, blocks, s, z, order)
+            scale = 1e-300
+            for i in range(m):
+                scale = max(scale, abs(s[i]), abs(z[i]))
+            if min_eigenvalue(blocks, s + z) <= degeneracy_tolerance * scale:
+                singular = True
+            rhs_x = np.zeros((n, r))
+            rhs_b = np.zeros((m, r))
+            for j in range(r):
+                rhs_b[row0 + j, j] = 1.0
+            dx, _, _ = solve_reduced(K, factors, singular, A, blocks, z, rhs_x, rhs_b)
+            jac = np.zeros((r, r))
+            for a in range(r):
+                for c in range(r):
+                    acc = 0.0
+                    for j in range(nq):
+                        acc += d_velocity[a, j] * dx[j, c]
+                    jac[a, c] = acc - (1.0 if a == c else 0.0)
+            jac_factors, _, jac_singular = lu_factor(jac, identity)
+            if jac_singular:
+                return x, s, z, residual, shift, programs, 3
+            rhs = np.empty((r, 1))
+            rhs[:, 0] = update
+            step = lu_solve(jac_factors, rhs, False)
+            for j in range(r):
+                update[j] = -step[j, 0]
+        best = min(best, size)
+        shift = np.maximum(shift + update, 0.0)
+        b = b0.copy()
+        for j in range(r):
+            b[row0 + j] += shift[j]
+        x, s, z, residual, _, _, _ = refine(P, q, A, b, blocks, x, s, z, warm_steps,
+                                            refine_tolerance, floor, order)
+        programs += 1
+        if not residual <= kkt_tolerance:
+            return x, s, z, residual, shift, programs, 1
+    return x, s, z, residual, shift, programs, 2

@@ -95,3 +95,56 @@ def test_warm_started_rollouts_match_the_backend_and_rarely_call_it(model, frict
 def test_warm_steps_out_of_range_name_the_field():
     with pytest.raises(ConfigError, match="solver.warm_steps"):
         make_dynamics({"solver": {"warm_steps": 0}})
+
+
+def rollouts(dyn, model: str, trials: int = 6, T: int = 8):
+    """Line-search-like rollouts from x0 (the same controls for every dynamics)."""
+    rng = np.random.default_rng(1)
+    push = [22.0, 12.0] if model == "point" else [18.0, 8.0]
+    base = np.tile(push, dyn.nu // 2) + 0.5 * rng.normal(size=(T, dyn.nu))
+    states, compiled = [], 0
+    for trial in range(trials):
+        controls = base + 0.1 * trial * rng.normal(size=(T, dyn.nu))
+        x = dyn.x0
+        for t in range(T):
+            x = dyn.step(x, controls[t], t)
+            states.append(x)
+            compiled += "compiled_fixed_point" in dyn.solved_step(
+                states[-2] if t else dyn.x0, controls[t], t).solution.timings
+    return np.array(states), compiled
+
+
+@pytest.mark.parametrize("model", ["point", "fdlc"])
+def test_the_compiled_fixed_point_agrees_with_the_general_loop(model):
+    """Rollout steps take Coulomb's fixed point in one compiled call; the general loop (the
+    same warm starts, one program per call) gives the same states to rounding."""
+    fast = dynamics(True, model)
+    loop = dynamics(True, model)
+    loop._compiled_coulomb = False
+    fast_states, compiled = rollouts(fast, model)
+    loop_states, none = rollouts(loop, model)
+    assert none == 0 and compiled >= 0.5 * len(fast_states)
+    np.testing.assert_allclose(fast_states, loop_states, rtol=0, atol=1e-12)
+    assert fast.solve_count >= len(fast_states)  # every program of the fixed point counted
+
+
+def test_a_contact_model_with_its_own_coulomb_correction_keeps_it():
+    """The compiled fixed point is the default polyhedral correction's; a plugin that
+    overrides ``coulomb_shift`` has its own method called on every program."""
+    from bilevel.dynamics import OptimizationDynamics
+    from contact_models.point import PointContact
+
+    calls = []
+
+    class Recorded(PointContact):
+        def coulomb_shift(self, geometry, v, mu, derivatives=False):
+            calls.append(1)
+            return super().coulomb_shift(geometry, v, mu, derivatives)
+
+    reference = dynamics(True, "point")
+    own = OptimizationDynamics(type(reference.task)(reference.task.table, Recorded()),
+                               reference.options)
+    own_states, compiled = rollouts(own, "point", trials=3)
+    assert compiled == 0 and len(calls) >= len(own_states)
+    np.testing.assert_allclose(own_states, rollouts(reference, "point", trials=3)[0],
+                               rtol=0, atol=1e-12)
