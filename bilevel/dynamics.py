@@ -467,11 +467,45 @@ class OptimizationDynamics:
         step = self._solve(x, u, t)
         system = self.kkt_system(step, kappa)
         directions = self.task.data_derivatives(step.data, self.velocity)
+        if step.coulomb and self._compiled_coulomb and system.path == "compiled":
+            return self._compiled_chain(step, system, directions)
         if step.coulomb:
             chain = self.fixed_point_chain(step, system)
             if chain is not None:
                 return chain.forward(system, directions, chain.shift.d_theta)
         return system.jacobian(directions)[0][: self.nq]
+
+    def _compiled_chain(self, step: SolvedStep, system: KKTSystem,
+                        directions: SparseDirections) -> np.ndarray:
+        """:meth:`FixedPointChain.forward` for the default Coulomb correction of polyhedral
+        rows: the data directions and the shifted rows' unit directions in one reduced
+        solve, the shift's derivatives by a compiled kernel."""
+        program, nq = step.program, self.nq
+        n, m = program.n, program.m
+        rhs_x, rhs_b = directions.contract(system.x, system.z, n, m)
+        p = rhs_x.shape[1]
+        rows = self.task.contact_rows
+        r = rows.stop - rows.start
+        geometry = self.task.contact_geometry(step.data.q, True)
+        _, d_velocity, d_config = _kernels().anitescu_shift_derivatives(
+            np.ascontiguousarray(geometry.Jt, dtype=float),
+            np.ascontiguousarray(geometry.dJt, dtype=float),
+            np.ascontiguousarray(geometry.cols, dtype=np.int64), step.solution.x[:nq],
+            float(self.task.table.mu_pusher), STICK_SPEED, nq)
+        if not (d_velocity.any() or d_config.any()):
+            return system.solve_reduced(rhs_x, rhs_b)[0][:nq]
+        both_x = np.zeros((n, p + r))
+        both_x[:, :p] = rhs_x
+        both_b = np.zeros((m, p + r))
+        both_b[:, :p] = rhs_b
+        both_b[rows.start + np.arange(r), p + np.arange(r)] = 1.0
+        dv = system.solve_reduced(both_x, both_b)[0][:nq]
+        dv_theta, dv_shift = dv[:, :p], dv[:, p:]
+        lhs = -(dv_shift @ d_velocity)
+        lhs[np.diag_indices(nq)] += 1.0
+        rhs = dv_theta.copy()
+        rhs[:, :nq] += dv_shift @ d_config  # the shift depends on theta through q only
+        return np.linalg.solve(lhs, rhs)
 
     def solved_step(self, x: Any, u: Any, t: int | None = None) -> SolvedStep:
         """The step's :class:`SolvedStep`: the program the step solved (the Coulomb fixed

@@ -1095,3 +1095,27 @@ def coulomb_fixed_point(P, q, A, b0, blocks, order, row0, nq, Jt, cols, mu, stic
         if not residual <= kkt_tolerance:
             return x, s, z, residual, shift, programs, 1
     return x, s, z, residual, shift, programs, 2
+
+
+@njit(cache=True)
+def anitescu_shift_derivatives(Jt, dJt, cols, v, mu, stick_speed, nq):
+    """The Coulomb shift of :func:`_anitescu_shift` and its derivatives over ``v`` and over
+    ``q`` (both (2N, nq)), the latter through ``d J_t / d q`` (``dJt[i, a, b]``: of
+    ``Jt[i, a]`` along ``q[cols[i, b]]``), as
+    :func:`contact_models.base.anitescu_coulomb_shift` with the rows placed in ``q``."""
+    N, k = Jt.shape
+    shift, d_velocity = _anitescu_shift(Jt, cols, v, mu, stick_speed, nq, True)
+    d_config = np.zeros((2 * N, nq))
+    for i in range(N):
+        w_t = 0.0
+        for a in range(k):
+            w_t += Jt[i, a] * v[cols[i, a]]
+        if abs(w_t) > stick_speed:
+            sign = 1.0 if w_t > 0 else -1.0
+            for b in range(k):
+                acc = 0.0
+                for a in range(k):
+                    acc += dJt[i, a, b] * v[cols[i, a]]
+                d_config[2 * i, cols[i, b]] = mu * sign * acc
+                d_config[2 * i + 1, cols[i, b]] = mu * sign * acc
+    return shift, d_velocity, d_config

@@ -148,3 +148,32 @@ def test_a_contact_model_with_its_own_coulomb_correction_keeps_it():
     assert compiled == 0 and len(calls) >= len(own_states)
     np.testing.assert_allclose(own_states, rollouts(reference, "point", trials=3)[0],
                                rtol=0, atol=1e-12)
+
+
+@pytest.mark.parametrize("mode", ["quasi_dynamic", "dynamic"])
+@pytest.mark.parametrize("model", ["point", "fdlc"])
+def test_the_compiled_chain_rule_agrees_with_the_general_one(model, mode):
+    """The Jacobians through Coulomb's fixed point (one reduced solve for the data and the
+    shifted rows, the shift's derivatives compiled) equal the general chain rule's, at
+    sliding and sticking states, exact and at kappa > 0."""
+    fast = make_dynamics({"contact_model": {"name": model}, "task": {"mode": mode}})
+    loop = make_dynamics({"contact_model": {"name": model}, "task": {"mode": mode}})
+    loop._compiled_coulomb = False
+    rng = np.random.default_rng(4)
+    push = [22.0, 12.0] if model == "point" else [18.0, 8.0]
+    sliding = 0
+    for _ in range(16):
+        u = np.tile(push, fast.nu // 2) + 2.0 * rng.normal(size=fast.nu)
+        x = fast.x0.copy()
+        if mode == "dynamic":
+            x[fast.nq:] = 0.01 * rng.normal(size=fast.nq)
+        for kappa in (0.0, 1e-5):
+            A, B = fast.jacobians(x, u, kappa=kappa)
+            A_ref, B_ref = loop.jacobians(x, u, kappa=kappa)
+            scale = max(1.0, np.abs(A_ref).max(), np.abs(B_ref).max())
+            np.testing.assert_allclose(A, A_ref, rtol=0, atol=1e-11 * scale)
+            np.testing.assert_allclose(B, B_ref, rtol=0, atol=1e-11 * scale)
+        r = fast.readouts(x, u)
+        sliding += bool(np.any((np.abs(r["tangential_velocity"]) > 1e-6)
+                               & (r["contact_forces"][:, 0] > 1e-6)))
+    assert sliding >= 3  # the shift's own derivative matters at these
