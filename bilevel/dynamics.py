@@ -306,13 +306,20 @@ class OptimizationDynamics:
             program = ConeProgram(base.P, base.q, base.A, b, base.cones,
                                   structure=base.structure, validate=False)
         last = self._last_solution.get(t) if t is not None else None
-        if last is not None and self._compiled_coulomb and compiled_enabled():
-            fast = self._compiled_fixed_point(base, data, program, last,
-                                              np.zeros(program.b[self.task.contact_rows].size)
-                                              if warm is None else np.array(shift), t)
+        first = None  # the first program's solution, when the backend had to make it
+        if self._compiled_coulomb and compiled_enabled():
+            if last is None or not self._fits(program, last):
+                first = self._solve_program(program, x, u, t)
+            r = self.task.contact_rows.stop - self.task.contact_rows.start
+            fast = self._compiled_fixed_point(
+                base, data, program, last if first is None else first,
+                np.zeros(r) if warm is None else np.array(shift, dtype=float), t,
+                first_counted=first is not None)
             if fast is not None:
                 return fast
-        step = SolvedStep(program, data, self._solve_program(program, x, u, t, last))
+        if first is None:
+            first = self._solve_program(program, x, u, t, last)
+        step = SolvedStep(program, data, first)
         best = np.inf
         for k in range(1, self.options.coulomb_iterations + 1):
             new = self.task.coulomb_shift(data, step.solution.x[: self.nq], True, config=False)
@@ -349,16 +356,20 @@ class OptimizationDynamics:
                           f"{self.options.coulomb_iterations} programs at x={x.tolist()}, "
                           f"u={u.tolist()}")
 
+    @staticmethod
+    def _fits(program: ConeProgram, solution: Solution) -> bool:
+        return solution.x.shape == (program.n,) and solution.s.shape == (program.m,)
+
     def _compiled_fixed_point(self, base: ConeProgram, data: StepData, program: ConeProgram,
-                              start: Solution, shift: np.ndarray, t: int | None
-                              ) -> SolvedStep | None:
+                              start: Solution, shift: np.ndarray, t: int | None,
+                              first_counted: bool = False) -> SolvedStep | None:
         """:meth:`_coulomb_fixed_point` in one compiled call, every program warm-started
-        (:func:`bilevel.kernels.coulomb_fixed_point`), for the default Coulomb correction of
-        polyhedral contact rows on the dense compiled path; None where that call does not
-        finish (a polish misses the tolerance, a singular Newton system on the shift), and
-        the general loop then solves the step (its backend calls included)."""
-        if (_path(program) != "compiled" or start.x.shape != (program.n,)
-                or start.s.shape != (program.m,)):
+        (:func:`bilevel.kernels.coulomb_fixed_point`) from ``start`` (``first_counted``:
+        ``start`` already solves ``program``, and was counted), for the default Coulomb
+        correction of polyhedral contact rows on the dense compiled path; None where that
+        call does not finish (a polish misses the tolerance, a singular Newton system on the
+        shift), and the general loop then solves the step (its backend calls included)."""
+        if _path(program) != "compiled" or not self._fits(program, start):
             return None
         geometry = data.geometry
         if geometry is None:
@@ -384,9 +395,11 @@ class OptimizationDynamics:
                               structure=base.structure, validate=False)
         solution = Solution(x=x, z=z, s=s, status=Status.SOLVED, solver=self.solver_name,
                             objective=program.objective(x), kkt_residual=float(residual),
-                            timings={"warm": 1.0, "compiled_fixed_point": 1.0})
-        self.solve_count += int(programs)
-        self.warm_count += int(programs)
+                            timings={"compiled_fixed_point": 1.0,
+                                     "warm": float(programs > 1 or not first_counted)})
+        warm_programs = int(programs) - (1 if first_counted else 0)  # the rest are new
+        self.solve_count += warm_programs
+        self.warm_count += warm_programs
         if t is not None:
             self._coulomb_warm[t] = shift.copy()
         return SolvedStep(program, data, solution, True, int(programs) - 1)
