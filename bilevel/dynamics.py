@@ -48,17 +48,12 @@ from bilevel.cone_program import ConeProgram
 from bilevel.config import Config, resolve
 from bilevel.errors import InvalidInputError, SolverError
 from bilevel.sensitivity import (
-    DEGENERACY_TOLERANCE,
-    RELATIVE_FLOOR,
     KKTSystem,
     SparseDirections,
-    _dense,
-    _kernels,
-    _order,
-    _path,
-    _vectors,
     central_point,
     compiled_enabled,
+    coulomb_fixed_point,
+    coulomb_shift_derivatives,
 )
 from bilevel.solution import Solution, Status
 from bilevel.solvers import make_backend, solve_error, solve_with, warm_solve
@@ -364,12 +359,12 @@ class OptimizationDynamics:
                               start: Solution, shift: np.ndarray, t: int | None,
                               first_counted: bool = False) -> SolvedStep | None:
         """:meth:`_coulomb_fixed_point` in one compiled call, every program warm-started
-        (:func:`bilevel.kernels.coulomb_fixed_point`) from ``start`` (``first_counted``:
+        (:func:`bilevel.sensitivity.coulomb_fixed_point`) from ``start`` (``first_counted``:
         ``start`` already solves ``program``, and was counted), for the default Coulomb
         correction of polyhedral contact rows on the dense compiled path; None where that
         call does not finish (a polish misses the tolerance, a singular Newton system on the
         shift), and the general loop then solves the step (its backend calls included)."""
-        if _path(program) != "compiled" or not self._fits(program, start):
+        if not self._fits(program, start):
             return None
         geometry = data.geometry
         if geometry is None:
@@ -377,32 +372,29 @@ class OptimizationDynamics:
         rows = self.task.contact_rows
         if rows.stop - rows.start != 2 * geometry.n_points:
             return None
-        P, A = _dense(program)
-        q, b = _vectors(base)
-        x, s, z, residual, shift, programs, status = _kernels().coulomb_fixed_point(
-            P, q, A, b, program.layout.blocks, _order(program, P, A), rows.start, self.nq,
-            np.ascontiguousarray(geometry.Jt, dtype=float),
-            np.ascontiguousarray(geometry.cols, dtype=np.int64),
-            float(self.task.table.mu_pusher), STICK_SPEED, start.x, start.s, start.z,
-            shift, self.options.coulomb_iterations, self.options.coulomb_tolerance,
-            self.options.warm_steps, 1e-13, RELATIVE_FLOOR, self.options.kkt_tolerance,
-            DEGENERACY_TOLERANCE)
-        if status != 0:
+        opts = self.options
+        found = coulomb_fixed_point(
+            base, rows.start, self.nq, geometry.Jt, geometry.cols, self.task.table.mu_pusher,
+            (start.x, start.s, start.z), shift, stick_speed=STICK_SPEED,
+            max_programs=opts.coulomb_iterations, tolerance=opts.coulomb_tolerance,
+            max_steps=opts.warm_steps, kkt_tolerance=opts.kkt_tolerance)
+        if found is None:
             return None
+        x, s, z, residual, shift, programs = found
         b = base.b.copy()
         b[rows] += shift
         program = ConeProgram(base.P, base.q, base.A, b, base.cones,
                               structure=base.structure, validate=False)
         solution = Solution(x=x, z=z, s=s, status=Status.SOLVED, solver=self.solver_name,
-                            objective=program.objective(x), kkt_residual=float(residual),
+                            objective=program.objective(x), kkt_residual=residual,
                             timings={"compiled_fixed_point": 1.0,
                                      "warm": float(programs > 1 or not first_counted)})
-        warm_programs = int(programs) - (1 if first_counted else 0)  # the rest are new
+        warm_programs = programs - (1 if first_counted else 0)  # the rest are new
         self.solve_count += warm_programs
         self.warm_count += warm_programs
         if t is not None:
             self._coulomb_warm[t] = shift.copy()
-        return SolvedStep(program, data, solution, True, int(programs) - 1)
+        return SolvedStep(program, data, solution, True, programs - 1)
 
     def _next_state(self, x: np.ndarray, v: np.ndarray) -> np.ndarray:
         q_next = x[: self.nq] + self.h * v
@@ -500,11 +492,9 @@ class OptimizationDynamics:
         rows = self.task.contact_rows
         r = rows.stop - rows.start
         geometry = self.task.contact_geometry(step.data.q, True)
-        _, d_velocity, d_config = _kernels().anitescu_shift_derivatives(
-            np.ascontiguousarray(geometry.Jt, dtype=float),
-            np.ascontiguousarray(geometry.dJt, dtype=float),
-            np.ascontiguousarray(geometry.cols, dtype=np.int64), step.solution.x[:nq],
-            float(self.task.table.mu_pusher), STICK_SPEED, nq)
+        d_velocity, d_config = coulomb_shift_derivatives(
+            geometry.Jt, geometry.dJt, geometry.cols, step.solution.x[:nq],
+            self.task.table.mu_pusher, nq, STICK_SPEED)
         if not (d_velocity.any() or d_config.any()):
             return system.solve_reduced(rhs_x, rhs_b)[0][:nq]
         both_x = np.zeros((n, p + r))

@@ -83,6 +83,8 @@ __all__ = [
     "SolutionDerivative",
     "central_point",
     "compiled_enabled",
+    "coulomb_fixed_point",
+    "coulomb_shift_derivatives",
     "kkt_residual",
     "linear_algebra_path",
     "refine",
@@ -1098,6 +1100,66 @@ def _central_point(program, x, s, z, kappa, max_steps, tolerance):
         return sparse_kkt.central_point(program, x, s, z, kappa, max_steps=max_steps,
                                         tolerance=tolerance)
     return _plain_central_point(program, x, s, z, kappa, max_steps, tolerance)
+
+
+def coulomb_fixed_point(
+    base: ConeProgram,
+    first_row: int,
+    nq: int,
+    Jt: np.ndarray,
+    cols: np.ndarray,
+    mu: float,
+    start: tuple[np.ndarray, np.ndarray, np.ndarray],
+    shift: np.ndarray,
+    *,
+    stick_speed: float,
+    max_programs: int,
+    tolerance: float,
+    max_steps: int,
+    kkt_tolerance: float,
+) -> tuple[np.ndarray, np.ndarray, np.ndarray, float, np.ndarray, int] | None:
+    r"""Coulomb's fixed point of polyhedral contact rows in one compiled call.
+
+    ``base``'s rows ``first_row + 2i, + 1`` (Anitescu's two rows of point ``i``) get ``b``
+    shifted by ``c_i = mu |J_t,i v|`` (``J_t`` (N, k) over the coordinates ``cols`` (N, k)
+    of ``v = x[:nq]``) until ``c`` moves by at most ``tolerance``: Newton steps on
+    ``c(v(c)) - c`` with ``dv/dc`` from the KKT derivative, the plain update after one that
+    did not help, every program polished (:func:`refine`, at most ``max_steps`` steps) from
+    the solution of the one before, the first from ``start = (x, s, z)`` with the shift
+    ``shift`` (2N,). Returns ``(x, s, z, kkt residual, shift, programs)``, or None where that
+    does not finish: the program is not on the compiled path, a polish misses
+    ``kkt_tolerance``, ``max_programs`` do not converge, or the Newton system on the shift is
+    singular (the caller then takes a general loop).
+    """
+    if _path(base) != "compiled":
+        return None
+    P, A = _dense(base)
+    q, b = _vectors(base)
+    x, s, z = start
+    x, s, z, residual, shift, programs, status = _kernels().coulomb_fixed_point(
+        P, q, A, b, base.layout.blocks, _order(base, P, A), int(first_row), int(nq),
+        np.ascontiguousarray(Jt, dtype=float), np.ascontiguousarray(cols, dtype=np.int64),
+        float(mu), float(stick_speed), _f(x), _f(s), _f(z), _f(shift), int(max_programs),
+        float(tolerance), int(max_steps), 1e-13, RELATIVE_FLOOR, float(kkt_tolerance),
+        DEGENERACY_TOLERANCE)
+    if status != 0:
+        return None
+    return x, s, z, float(residual), shift, int(programs)
+
+
+def coulomb_shift_derivatives(
+    Jt: np.ndarray, dJt: np.ndarray, cols: np.ndarray, v: np.ndarray, mu: float, nq: int,
+    stick_speed: float,
+) -> tuple[np.ndarray, np.ndarray]:
+    r"""The derivatives of the polyhedral Coulomb shift ``c_i = mu |J_t,i v|`` (both rows of
+    point ``i``) over ``v`` and over ``q`` through ``J_t(q)`` (``dJt[i, a, b] = d J_t[i, a]
+    / d q[cols[i, b]]``): two dense (2N, nq) arrays, compiled (0 at a sticking point,
+    ``|J_t v| <= stick_speed``, where ``|.|`` has its kink)."""
+    _, d_velocity, d_config = _kernels().anitescu_shift_derivatives(
+        np.ascontiguousarray(Jt, dtype=float), np.ascontiguousarray(dJt, dtype=float),
+        np.ascontiguousarray(cols, dtype=np.int64), _f(v), float(mu), float(stick_speed),
+        int(nq))
+    return d_velocity, d_config
 
 
 def continued_refine(
