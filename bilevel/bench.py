@@ -175,12 +175,15 @@ def _step_timings(dyn, points, repeats: int) -> dict[str, float]:
         dyn.step(x, u)
 
     rng = np.random.default_rng(0)
+    rollout_steps = 0
 
     def rollout_step(x, u):
         # a state not seen before, next to the one solved last at the same time index:
         # what a line-search rollout asks for (warm starts from the last solve of step t)
+        nonlocal rollout_steps
         du = ROLLOUT_PERTURBATION * (np.abs(u) + 1e-3) * rng.standard_normal(u.shape)
         dyn.step(x, u + du, 0)
+        rollout_steps += 1
 
     def fresh_jac(x, u, kappa):
         dyn.clear_cache()
@@ -198,7 +201,6 @@ def _step_timings(dyn, points, repeats: int) -> dict[str, float]:
     backend = programs - (dyn.warm_count - warm_before) / len(points)
     before, warm_before = dyn.solve_count, dyn.warm_count
     rollout_us = med(rollout_step)
-    rollout_steps = len(points) * (repeats + 1)
     rollout_programs = (dyn.solve_count - before) / rollout_steps
     rollout_backend = rollout_programs - (dyn.warm_count - warm_before) / rollout_steps
     return {"step_us": med(fresh_step),

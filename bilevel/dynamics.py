@@ -290,28 +290,24 @@ class OptimizationDynamics:
         from the last solution of step ``t`` and every later one from the program before it
         (only ``b`` moved), so most of them need no backend call.
         """
-        shift: np.ndarray | float = 0.0
+        r = self.task.contact_rows.stop - self.task.contact_rows.start
         warm = self._coulomb_warm.get(t) if t is not None else None
-        program = base
-        if warm is not None and warm.shape == (self.task.contact_rows.stop
-                                               - self.task.contact_rows.start,):
-            shift = warm
-            b = base.b.copy()
-            b[self.task.contact_rows] += shift
-            program = ConeProgram(base.P, base.q, base.A, b, base.cones,
-                                  structure=base.structure, validate=False)
+        if warm is not None and warm.shape != (r,):
+            warm = None
+        shift: np.ndarray | float = 0.0 if warm is None else warm
         last = self._last_solution.get(t) if t is not None else None
-        first = None  # the first program's solution, when the backend had to make it
+        program = first = None  # first: the first program's solution, if the backend made it
         if self._compiled_coulomb and compiled_enabled():
-            if last is None or not self._fits(program, last):
+            if last is None or not self._fits(base, last):
+                program = self._shifted(base, warm)
                 first = self._solve_program(program, x, u, t)
-            r = self.task.contact_rows.stop - self.task.contact_rows.start
             fast = self._compiled_fixed_point(
-                base, data, program, last if first is None else first,
-                np.zeros(r) if warm is None else np.array(shift, dtype=float), t,
-                first_counted=first is not None)
+                base, data, last if first is None else first,
+                np.zeros(r) if warm is None else warm, t, first_counted=first is not None)
             if fast is not None:
                 return fast
+        if program is None:
+            program = self._shifted(base, warm)
         if first is None:
             first = self._solve_program(program, x, u, t, last)
         step = SolvedStep(program, data, first)
@@ -340,10 +336,7 @@ class OptimizationDynamics:
                     update = -np.linalg.lstsq(jac, residual, rcond=None)[0]
             best = min(best, size)
             shift = np.maximum(shift + update, 0.0)
-            b = base.b.copy()
-            b[new.rows] += shift
-            program = ConeProgram(base.P, base.q, base.A, b, base.cones,
-                                  structure=base.structure, validate=False)
+            program = self._shifted(base, shift)
             step = SolvedStep(program, data,
                               self._solve_program(program, x, u, t, step.solution))
         raise SolverError("coulomb_not_converged",
@@ -355,16 +348,26 @@ class OptimizationDynamics:
     def _fits(program: ConeProgram, solution: Solution) -> bool:
         return solution.x.shape == (program.n,) and solution.s.shape == (program.m,)
 
-    def _compiled_fixed_point(self, base: ConeProgram, data: StepData, program: ConeProgram,
-                              start: Solution, shift: np.ndarray, t: int | None,
+    def _shifted(self, base: ConeProgram, shift: np.ndarray | None) -> ConeProgram:
+        """``base`` with its contact rows' ``b`` shifted by ``shift`` (``base`` for None)."""
+        if shift is None:
+            return base
+        b = base.b.copy()
+        b[self.task.contact_rows] += shift
+        return ConeProgram(base.P, base.q, base.A, b, base.cones, structure=base.structure,
+                           validate=False)
+
+    def _compiled_fixed_point(self, base: ConeProgram, data: StepData, start: Solution,
+                              shift: np.ndarray, t: int | None,
                               first_counted: bool = False) -> SolvedStep | None:
         """:meth:`_coulomb_fixed_point` in one compiled call, every program warm-started
         (:func:`bilevel.sensitivity.coulomb_fixed_point`) from ``start`` (``first_counted``:
-        ``start`` already solves ``program``, and was counted), for the default Coulomb
-        correction of polyhedral contact rows on the dense compiled path; None where that
-        call does not finish (a polish misses the tolerance, a singular Newton system on the
-        shift), and the general loop then solves the step (its backend calls included)."""
-        if not self._fits(program, start):
+        ``start`` already solves ``base`` shifted by ``shift``, and was counted), for the
+        default Coulomb correction of polyhedral contact rows on the dense compiled path;
+        None where that call does not finish (a polish misses the tolerance, a singular
+        Newton system on the shift), and the general loop then solves the step (its backend
+        calls included)."""
+        if not self._fits(base, start):
             return None
         geometry = data.geometry
         if geometry is None:
@@ -381,10 +384,7 @@ class OptimizationDynamics:
         if found is None:
             return None
         x, s, z, residual, shift, programs = found
-        b = base.b.copy()
-        b[rows] += shift
-        program = ConeProgram(base.P, base.q, base.A, b, base.cones,
-                              structure=base.structure, validate=False)
+        program = self._shifted(base, shift)
         solution = Solution(x=x, z=z, s=s, status=Status.SOLVED, solver=self.solver_name,
                             objective=program.objective(x), kkt_residual=residual,
                             timings={"compiled_fixed_point": 1.0,

@@ -1002,23 +1002,24 @@ def central_point(P, q, A, b, blocks, x, s, z, kappa, max_steps, tolerance, floo
 # --------------------------------------------------------------------------- Coulomb
 @njit(cache=True)
 def _anitescu_shift(Jt, cols, v, mu, stick_speed, nq, derivatives):
-    """``c`` (2N,): ``mu |J_t,i v|`` on both rows of each point, and its derivative over
-    ``v`` (2N, nq; 0-sized without ``derivatives``), as
-    :func:`contact_models.base.anitescu_coulomb_shift` with the rows placed in ``v``."""
+    """``c`` (2N,): ``mu |J_t,i v|`` on both rows of each point, its derivative over ``v``
+    (2N, nq; 0-sized without ``derivatives``), as
+    :func:`contact_models.base.anitescu_coulomb_shift` with the rows placed in ``v``, and
+    the tangential velocities ``J_t,i v`` (N,)."""
     N, k = Jt.shape
     shift = np.empty(2 * N)
+    w_t = np.zeros(N)
     d_velocity = np.zeros((2 * N if derivatives else 0, nq))
     for i in range(N):
-        w_t = 0.0
         for a in range(k):
-            w_t += Jt[i, a] * v[cols[i, a]]
-        shift[2 * i] = shift[2 * i + 1] = mu * abs(w_t)
-        if derivatives and abs(w_t) > stick_speed:
-            sign = 1.0 if w_t > 0 else -1.0
+            w_t[i] += Jt[i, a] * v[cols[i, a]]
+        shift[2 * i] = shift[2 * i + 1] = mu * abs(w_t[i])
+        if derivatives and abs(w_t[i]) > stick_speed:
+            sign = 1.0 if w_t[i] > 0 else -1.0
             for a in range(k):
                 d_velocity[2 * i, cols[i, a]] = mu * sign * Jt[i, a]
                 d_velocity[2 * i + 1, cols[i, a]] = mu * sign * Jt[i, a]
-    return shift, d_velocity
+    return shift, d_velocity, w_t
 
 
 @njit(cache=True)
@@ -1050,7 +1051,7 @@ def coulomb_fixed_point(P, q, A, b0, blocks, order, row0, nq, Jt, cols, mu, stic
     best = np.inf
     identity = np.arange(r)
     for _ in range(max_programs):
-        new, d_velocity = _anitescu_shift(Jt, cols, x, mu, stick_speed, nq, True)
+        new, d_velocity, _ = _anitescu_shift(Jt, cols, x, mu, stick_speed, nq, True)
         update = new - shift
         size = 0.0
         for j in range(r):
@@ -1104,14 +1105,11 @@ def anitescu_shift_derivatives(Jt, dJt, cols, v, mu, stick_speed, nq):
     ``Jt[i, a]`` along ``q[cols[i, b]]``), as
     :func:`contact_models.base.anitescu_coulomb_shift` with the rows placed in ``q``."""
     N, k = Jt.shape
-    shift, d_velocity = _anitescu_shift(Jt, cols, v, mu, stick_speed, nq, True)
+    shift, d_velocity, w_t = _anitescu_shift(Jt, cols, v, mu, stick_speed, nq, True)
     d_config = np.zeros((2 * N, nq))
     for i in range(N):
-        w_t = 0.0
-        for a in range(k):
-            w_t += Jt[i, a] * v[cols[i, a]]
-        if abs(w_t) > stick_speed:
-            sign = 1.0 if w_t > 0 else -1.0
+        if abs(w_t[i]) > stick_speed:
+            sign = 1.0 if w_t[i] > 0 else -1.0
             for b in range(k):
                 acc = 0.0
                 for a in range(k):
