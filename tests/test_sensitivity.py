@@ -115,33 +115,54 @@ def _cholesky_derivative(L, dP):
     return L @ (np.tril(X) - 0.5 * np.diag(np.diag(X)))
 
 
-#: Largest error seen against diffcp on seeds 0-3, relative to the direction's largest
-#: |dx|: 1.7e-6 (seed 1, db); the others 4e-9 to 6.5e-7. It is diffcp's: its own Clarabel
-#: solve of the epigraph form stops 1e-8 to 3e-7 from the known optimum.
-DIFFCP_RTOL = 5e-6
+#: diffcp's derivative map and ours, evaluated at the same refined point, agree to 4e-12 of
+#: each direction's largest |dx| on seeds 0-3. (At diffcp's own Clarabel solution, which
+#: stops 1e-8 to 3e-6 from the optimum, the two differed by up to 5.3e-6: that was the
+#: reference's solve error, and it depended on the CPU.)
+DIFFCP_RTOL = 1e-9
+
+
+def _epigraph_solution(program, A, b, c):
+    """The epigraph SOCP solved and refined by ``bilevel.solve``; its ``x`` must be the QP's."""
+    n = program.n
+    epigraph = ConeProgram(np.zeros((n + 1, n + 1)), c, A, b,
+                           list(program.cones) + [("soc", n + 2)])
+    solution = bilevel.solve(epigraph)
+    assert solution.status == "solved"
+    return solution
 
 
 @pytest.mark.parametrize("seed", range(4))
-def test_derivative_matches_diffcp(seed):
+def test_derivative_matches_diffcp(seed, monkeypatch):
     """All four data directions against diffcp, on the epigraph form of the QP.
 
     diffcp's dense mode takes no quadratic objective, so ``P = F'F`` moves into a rotated
     cone; a ``dP`` direction becomes ``dF`` (the derivative of the Cholesky factor) there.
     Direction k perturbs one of ``P, q, A, b`` only, so that each term is held to a
-    tolerance relative to its own effect.
+    tolerance relative to its own effect. diffcp differentiates its residual map at the
+    point its solver returns; that point is replaced by the refined epigraph solution (the
+    QP's own ``x`` to 1e-12), so that what is compared is the two derivative computations
+    and not two solvers' accuracy.
     """
+    import diffcp.cone_program
+
     program = random_program(seed).program
     n, m = program.n, program.m
     A, b, c, cones = _diffcp_epigraph(program)
-    tight = dict(tol_gap_abs=1e-13, tol_gap_rel=1e-13, tol_feas=1e-13, max_iter=500)
+    solution = bilevel.solve(program)
+    epigraph = _epigraph_solution(program, A, b, c)
+    np.testing.assert_allclose(epigraph.x[:n], solution.x, rtol=0, atol=1e-12)
+    point = {"x": epigraph.x.copy(), "y": epigraph.z.copy(), "s": epigraph.s.copy(),
+             "info": {"status": "Solved"}}
+    monkeypatch.setattr(diffcp.cone_program, "solve_internal", lambda *a, **k: point)
     _, _, _, derivative, _ = diffcp.solve_and_derivative(
-        sp.csc_matrix(A), b, c, cones, solve_method="Clarabel", mode="dense", **tight)
+        sp.csc_matrix(A), b, c, cones, solve_method="Clarabel", mode="dense")
     dP, dq, dA, db = directions(program, seed, p=4)
     for k, data in enumerate((dP, dq, dA, db)):
         keep = data[..., k].copy()
         data[...] = 0.0
         data[..., k] = keep  # direction k: P, q, A or b alone
-    d = solution_derivative(program, bilevel.solve(program), dP, dq, dA, db)
+    d = solution_derivative(program, solution, dP, dq, dA, db)
     L = np.linalg.cholesky(program.P)
     for k in range(4):
         dA_ep = np.zeros_like(A)
@@ -155,6 +176,30 @@ def test_derivative_matches_diffcp(seed):
         assert scale > 0.1  # each direction moves the solution
         np.testing.assert_allclose(d.dx[:, k], dx_ref[:n], rtol=0, atol=DIFFCP_RTOL * scale)
         np.testing.assert_allclose(d.dz[:, k], dz_ref[:m], rtol=0, atol=DIFFCP_RTOL * scale)
+
+
+def test_diffcp_end_to_end_within_its_solve_error():
+    """diffcp's own solve and derivative, unpatched: the derivative differs from ours by no
+    more than a small multiple of its solution's distance from the refined optimum (the
+    error a derivative taken at that inexact point carries)."""
+    for seed in range(4):
+        program = random_program(seed).program
+        n, m = program.n, program.m
+        A, b, c, cones = _diffcp_epigraph(program)
+        tight = dict(tol_gap_abs=1e-13, tol_gap_rel=1e-13, tol_feas=1e-13, max_iter=500)
+        x_ref, _, _, derivative, _ = diffcp.solve_and_derivative(
+            sp.csc_matrix(A), b, c, cones, solve_method="Clarabel", mode="dense", **tight)
+        solution = bilevel.solve(program)
+        solve_error = np.abs(x_ref[:n] - solution.x).max() / max(1.0, np.abs(solution.x).max())
+        dP, dq, dA, db = directions(program, seed, p=1)
+        d = solution_derivative(program, solution, np.zeros_like(dP), dq, dA, db)
+        dA_ep = np.zeros_like(A)
+        dA_ep[:m, :n] = dA[..., 0]
+        db_ep = np.zeros_like(b)
+        db_ep[:m] = db[:, 0]
+        dx_ref, _, _ = derivative(sp.csc_matrix(dA_ep), db_ep, np.concatenate([dq[:, 0], [0]]))
+        scale = np.abs(d.dx[:, 0]).max()
+        assert np.abs(d.dx[:, 0] - dx_ref[:n]).max() <= 1e-9 * scale + 100 * solve_error * scale
 
 
 @pytest.mark.parametrize("seed", range(4))
