@@ -189,6 +189,12 @@ class GradientTable(_Table):
                            description="finite-difference step of method = finite_difference")
 
 
+#: The initial-force scales of the goal retries (``optimizer.goal_retry_force_scales``). On
+#: the planar 90 degree turn (FDLC, ``experiments/planar_retry_sweep.py``) one attempt from
+#: initial forces 0.7-2.0 reached the goal in 22 of 32 runs; 1.25 and 0.9 in all 8 of theirs.
+GOAL_RETRY_FORCE_SCALES = (1.25, 0.9, 1.5, 0.7, 1.1, 2.0, 0.8, 1.75, 0.6, 3.0)
+
+
 class OptimizerTable(BaseModel):
     """``name``, the continuation schedule and the initial guess; every other key is an
     option of the named optimizer, validated through that optimizer's ``options_type`` (for
@@ -215,10 +221,15 @@ class OptimizerTable(BaseModel):
         1.0, ge=-1e3, le=1e3, description="total force along +x at the initial guess [N], "
         "split equally over the points (the paper: 'same magnitude')")
     goal_retries: int = Field(
-        2, ge=0, le=10, description="a plan whose final state misses the task's goal "
-        "tolerance is planned again, each time with one relaxed-contact stage fewer (the "
-        "leading stage becomes exact), up to this many times; the plan of lowest cost is kept "
-        "and every attempt's solves count")
+        4, ge=0, le=10, description="a plan whose final state misses the task's goal "
+        "tolerance is planned again from another initial guess (retry k: initial_force times "
+        "goal_retry_force_scales[k-1]; the same schedule), up to this many times; the plan of "
+        "lowest cost is kept and every attempt's solves count")
+    goal_retry_force_scales: list[Annotated[float, Field(gt=0.0, le=100.0)]] = Field(
+        default_factory=lambda: list(GOAL_RETRY_FORCE_SCALES), max_length=10,
+        description="the initial guess of retry k is initial_force times its k-th entry; at "
+        "least goal_retries entries, no duplicates and no 1 (a retry from the first attempt's "
+        "guess would repeat it)")
 
     def options(self) -> dict[str, Any]:
         """The optimizer's own options (the keys not listed above)."""
@@ -447,6 +458,15 @@ def _check_plugin_names(cfg: Config) -> None:
         if relaxed[-1]:
             raise ConfigError("optimizer.relaxed_contact_schedule", "the last stage must be "
                               "false: the plan is refined and replayed under the task's law")
+
+    scales = cfg.optimizer.goal_retry_force_scales
+    if len(scales) < cfg.optimizer.goal_retries:
+        raise ConfigError("optimizer.goal_retry_force_scales",
+                          f"needs at least goal_retries ({cfg.optimizer.goal_retries}) entries, "
+                          f"got {len(scales)}")
+    if len(set(scales)) != len(scales) or 1.0 in scales:
+        raise ConfigError("optimizer.goal_retry_force_scales",
+                          f"entries must be distinct and not 1 (the first attempt's), got {scales}")
 
     family = cfg.solver.name.partition(":")[0]
     if family not in backends:

@@ -183,15 +183,7 @@ def relaxed_stages(cfg: Config) -> list[bool]:
     return list(given) if given is not None else [i < n - 2 for i in range(n)]
 
 
-def _one_fewer(relaxed: list[bool]) -> list[bool]:
-    """The schedule with its first relaxed stage made exact."""
-    out = list(relaxed)
-    out[out.index(True)] = False
-    return out
-
-
-def _schedule(cfg: Config, dynamics: Any, relaxed: list[bool] | None = None
-              ) -> list[ContinuationStage]:
+def _schedule(cfg: Config, dynamics: Any) -> list[ContinuationStage]:
     """The continuation stages: ``kappa_schedule`` for the gradients, and per stage a forward
     model smoothed by ``friction_smoothing_schedule`` (``dynamics.smoothed(eps)``) and, where
     :func:`relaxed_stages` says so, on Anitescu's relaxed cone (``dynamics.relaxed()``); one
@@ -201,7 +193,7 @@ def _schedule(cfg: Config, dynamics: Any, relaxed: list[bool] | None = None
     eps_list = cfg.optimizer.friction_smoothing_schedule or [0.0] * len(kappas)
     models: dict[tuple[float, bool], Any] = {}
     stages = []
-    relaxed = relaxed_stages(cfg) if relaxed is None else relaxed
+    relaxed = relaxed_stages(cfg)
     for kappa, eps, relax in zip(kappas, eps_list, relaxed):
         key = (eps, relax)
         if key != (0.0, False) and key not in models:
@@ -221,20 +213,21 @@ def run_one(
     task = dynamics.task
     horizon = cfg.task.horizon
     cost = task.make_cost(dynamics, spec.goal, cfg.cost, horizon)
-    u_init = task.initial_controls(horizon, cfg.optimizer.initial_force)
     optimizer = get_optimizer(cfg.optimizer.name)
-    relaxed = relaxed_stages(cfg)
+    scales = [1.0, *cfg.optimizer.goal_retry_force_scales[: cfg.optimizer.goal_retries]]
     attempts: list[OptimizerResult] = []
-    while True:
+    for scale in scales:
+        # a retry starts from another initial guess with the same schedule: making relaxed
+        # stages exact instead (the previous retry) reached the planar 90 degree goal in 0 of
+        # 8 runs, other initial forces in 22 of 32 (experiments/planar_retry_sweep.py)
+        u_init = task.initial_controls(horizon, cfg.optimizer.initial_force * scale)
         result = optimizer(
-            dynamics, cost, dynamics.x0, u_init, schedule=_schedule(cfg, dynamics, relaxed),
+            dynamics, cost, dynamics.x0, u_init, schedule=_schedule(cfg, dynamics),
             options=cfg.optimizer.options(), progress=progress,
         )
         attempts.append(result)
-        if (task.goal_met(result.states[-1], spec.goal, dynamics.layout) or not any(relaxed)
-                or len(attempts) > cfg.optimizer.goal_retries):
+        if task.goal_met(result.states[-1], spec.goal, dynamics.layout):
             break
-        relaxed = _one_fewer(relaxed)
     result = min(attempts, key=lambda r: r.cost)  # every cost is an exact-model replay
     readouts = replay_readouts(dynamics, result.states, result.controls)
     forces = readouts["contact_forces"]
@@ -278,7 +271,8 @@ def replay_readouts(dynamics: Any, states: np.ndarray, controls: np.ndarray
 def environment() -> tuple[dict[str, str], dict[str, Any]]:
     """Package versions and machine facts for ``summary.json``."""
     versions = {}
-    for pkg in ("bilevel", "numpy", "scipy", "clarabel", "pydantic", "matplotlib"):
+    for pkg in ("bilevel", "numpy", "scipy", "clarabel", "numba", "qdldl", "pydantic",
+                "matplotlib"):
         try:
             versions[pkg] = metadata.version(pkg)
         except metadata.PackageNotFoundError:
@@ -289,9 +283,38 @@ def environment() -> tuple[dict[str, str], dict[str, Any]]:
         "python": platform.python_version(),
         "platform": platform.platform(),
         "processor": platform.machine(),
+        "cpu": _cpu_model(),
+        "cpu_features": _vector_features(),
         "cpu_count": os.cpu_count(),
     }
     return versions, machine
+
+
+def _cpu_model() -> str:
+    """The CPU's model name (``/proc/cpuinfo``; else ``platform.processor()``)."""
+    try:
+        with open("/proc/cpuinfo", encoding="utf-8", errors="replace") as f:
+            for line in f:
+                if line.startswith("model name"):
+                    return line.partition(":")[2].strip()
+    except OSError:
+        pass
+    return platform.processor() or "unknown"
+
+
+def _vector_features() -> list[str]:
+    """The vector instruction sets numpy detected (AVX2, AVX512F, ...): BLAS and the compiled
+    kernels pick their code paths by them, and results move in the last bits with them (a plan
+    can then land in another local optimum; README: the paper's study)."""
+    try:
+        from numpy._core._multiarray_umath import __cpu_features__ as features
+    except ImportError:  # numpy < 2
+        try:
+            from numpy.core._multiarray_umath import __cpu_features__ as features
+        except ImportError:
+            return []
+    wanted = ("SSE42", "AVX", "FMA3", "AVX2", "AVX512F", "AVX512_SKX", "ASIMD", "SVE")
+    return [name for name in wanted if features.get(name)]
 
 
 def _csv_text(rows: list[dict[str, Any]], fields: tuple[str, ...], digest: str) -> str:

@@ -10,6 +10,7 @@ from bilevel.dynamics import make_dynamics
 from bilevel.errors import ConfigError
 from bilevel.optimizers.ilqr import rollout
 from bilevel.study import _schedule, replay_readouts
+from bilevel.tasks.box_rotation import BoxRotation
 
 
 def test_schedule_builds_one_smoothed_model_per_distinct_eps():
@@ -82,3 +83,47 @@ def test_config_validates_optimizer_options_through_ilqr_options(key, value, wor
         resolve({"optimizer": {key: value}})
     assert info.value.field == f"optimizer.{key}"
     assert words in str(info.value)
+
+
+def test_goal_retries_start_from_scaled_initial_forces(monkeypatch):
+    """A plan that misses its goal is planned again from initial_force times the next
+    goal_retry_force_scales entry, with the same schedule; the cheapest attempt is kept and
+    every attempt's solves and iterations count."""
+    import bilevel.study as study
+    from bilevel.optimizers import get_optimizer
+
+    calls = []
+    ilqr = get_optimizer("ilqr")
+
+    def recording(dynamics, cost, x0, u_init, **kwargs):
+        result = ilqr(dynamics, cost, x0, u_init, **kwargs)
+        calls.append((u_init[0, 0], len(kwargs["schedule"]), result))
+        return result
+
+    monkeypatch.setattr(study, "get_optimizer", lambda name: recording)
+    monkeypatch.setattr(BoxRotation, "goal_met", lambda self, x, goal, layout: False)
+    cfg = {"study": {"goals_deg": [10.0], "contact_models": ["point"]},
+           "task": {"horizon": 4},
+           "optimizer": {"max_iterations": 2, "goal_retries": 2, "initial_force": 2.0,
+                         "goal_retry_force_scales": [1.5, 0.5, 3.0]}}
+    spec = study.plan_runs(cfg)[0]
+    row, arrays, result = study.run_one(spec)
+    assert [force for force, _, _ in calls] == pytest.approx([2.0, 3.0, 1.0])  # N=1 point
+    assert {stages for _, stages, _ in calls} == {4}  # the same schedule every time
+    assert row["attempts"] == 3
+    assert row["lower_level_solves"] == sum(r.lower_level_solves for _, _, r in calls)
+    assert row["iterations"] == sum(r.iterations for _, _, r in calls)
+    assert result.cost == min(r.cost for _, _, r in calls)
+
+
+@pytest.mark.parametrize("optimizer, words", [
+    ({"goal_retries": 3, "goal_retry_force_scales": [1.5, 0.5]}, "at least goal_retries (3)"),
+    ({"goal_retries": 2, "goal_retry_force_scales": [1.5, 1.5]}, "distinct"),
+    ({"goal_retries": 2, "goal_retry_force_scales": [1.0, 0.5]}, "not 1"),
+    ({"goal_retry_force_scales": [-1.0]}, "greater than 0"),
+])
+def test_goal_retry_force_scales_are_validated(optimizer, words):
+    with pytest.raises(ConfigError) as err:
+        resolve({"optimizer": optimizer})
+    assert err.value.field.startswith("optimizer.goal_retry_force_scales")
+    assert words in str(err.value)
