@@ -223,8 +223,9 @@ class OptimizerTable(BaseModel):
     goal_retries: int = Field(
         4, ge=0, le=10, description="a plan whose final state misses the task's goal "
         "tolerance is planned again from another initial guess (retry k: initial_force times "
-        "goal_retry_force_scales[k-1]; the same schedule), up to this many times; the plan of "
-        "lowest cost is kept and every attempt's solves count")
+        "goal_retry_force_scales[k-1]; the same schedule), up to this many times; the cheapest "
+        "plan that reaches the goal (of all, if none does) is kept and every attempt's solves "
+        "count")
     goal_retry_force_scales: list[Annotated[float, Field(gt=0.0, le=100.0)]] = Field(
         default_factory=lambda: list(GOAL_RETRY_FORCE_SCALES), max_length=10,
         description="the initial guess of retry k is initial_force times its k-th entry; at "

@@ -215,7 +215,7 @@ def run_one(
     cost = task.make_cost(dynamics, spec.goal, cfg.cost, horizon)
     optimizer = get_optimizer(cfg.optimizer.name)
     scales = [1.0, *cfg.optimizer.goal_retry_force_scales[: cfg.optimizer.goal_retries]]
-    attempts: list[OptimizerResult] = []
+    attempts: list[tuple[bool, OptimizerResult]] = []
     for scale in scales:
         # a retry starts from another initial guess with the same schedule: making relaxed
         # stages exact instead (the previous retry) reached the planar 90 degree goal in 0 of
@@ -225,10 +225,13 @@ def run_one(
             dynamics, cost, dynamics.x0, u_init, schedule=_schedule(cfg, dynamics),
             options=cfg.optimizer.options(), progress=progress,
         )
-        attempts.append(result)
-        if task.goal_met(result.states[-1], spec.goal, dynamics.layout):
+        met = bool(task.goal_met(result.states[-1], spec.goal, dynamics.layout))
+        attempts.append((met, result))
+        if met:
             break
-    result = min(attempts, key=lambda r: r.cost)  # every cost is an exact-model replay
+    # a plan that reaches the goal before any that does not, then the lowest cost (every
+    # cost is an exact-model replay)
+    result = min(attempts, key=lambda a: (not a[0], a[1].cost))[1]
     readouts = replay_readouts(dynamics, result.states, result.controls)
     forces = readouts["contact_forces"]
     metrics = task.metrics(result.states, result.controls, readouts, spec.goal,
@@ -236,9 +239,9 @@ def run_one(
     goal_row = task.goal_row(spec.goal)
     row = {
         "id": spec.id, "model": spec.model, "n_points": spec.n_points, **goal_row, **metrics,
-        "iterations": int(sum(r.iterations for r in attempts)),
-        "lower_level_solves": int(sum(r.lower_level_solves for r in attempts)),
-        "wall_time_s": float(sum(r.wall_time_s for r in attempts)),
+        "iterations": int(sum(r.iterations for _, r in attempts)),
+        "lower_level_solves": int(sum(r.lower_level_solves for _, r in attempts)),
+        "wall_time_s": float(sum(r.wall_time_s for _, r in attempts)),
         "converged": bool(result.converged),
         "attempts": len(attempts),
     }

@@ -127,3 +127,29 @@ def test_goal_retry_force_scales_are_validated(optimizer, words):
         resolve({"optimizer": optimizer})
     assert err.value.field.startswith("optimizer.goal_retry_force_scales")
     assert words in str(err.value)
+
+
+def test_a_plan_that_reaches_the_goal_is_kept_over_a_cheaper_miss(monkeypatch):
+    """The kept attempt is the cheapest of those that reach the goal, not the cheapest of all:
+    here only the second attempt "reaches" it, and it costs more than the first."""
+    import bilevel.study as study
+    from bilevel.optimizers import get_optimizer
+
+    calls = []
+    ilqr = get_optimizer("ilqr")
+
+    def recording(dynamics, cost, x0, u_init, **kwargs):
+        calls.append(ilqr(dynamics, cost, x0, u_init, **kwargs))
+        return calls[-1]
+
+    monkeypatch.setattr(study, "get_optimizer", lambda name: recording)
+    monkeypatch.setattr(BoxRotation, "goal_met", lambda self, x, goal, layout: len(calls) == 2)
+    cfg = {"study": {"goals_deg": [10.0], "contact_models": ["point"]},
+           "task": {"horizon": 4},
+           "optimizer": {"max_iterations": 1, "goal_retries": 3, "initial_force": 20.0,
+                         "goal_retry_force_scales": [0.05, 2.0, 3.0]}}
+    row, _, result = study.run_one(study.plan_runs(cfg)[0])
+    assert row["attempts"] == 2  # stopped at the attempt that reached the goal
+    assert calls[1].cost > calls[0].cost  # the test's premise: the miss was cheaper
+    assert result.cost == calls[1].cost
+    np.testing.assert_array_equal(result.controls, calls[1].controls)
