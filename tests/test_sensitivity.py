@@ -122,6 +122,20 @@ def _cholesky_derivative(L, dP):
 DIFFCP_RTOL = 1e-9
 
 
+def _epigraph_direction(program, A, b, dq, dA, db, dP=None):
+    """One QP data direction as the epigraph form's ``(dA, db, dc)`` for diffcp's
+    ``derivative``; ``dP`` moves the Cholesky factor ``F`` in the rotated cone's rows."""
+    n, m = program.n, program.m
+    dA_ep = np.zeros_like(A)
+    dA_ep[:m, :n] = dA
+    if dP is not None:
+        L = np.linalg.cholesky(program.P)
+        dA_ep[m + 1 : m + 1 + n, :n] = -_cholesky_derivative(L, dP).T / np.sqrt(2)
+    db_ep = np.zeros_like(b)
+    db_ep[:m] = db
+    return sp.csc_matrix(dA_ep), db_ep, np.concatenate([dq, [0.0]])
+
+
 def _epigraph_solution(program, A, b, c):
     """The epigraph SOCP solved and refined by ``bilevel.solve``; its ``x`` must be the QP's."""
     n = program.n
@@ -163,15 +177,9 @@ def test_derivative_matches_diffcp(seed, monkeypatch):
         data[...] = 0.0
         data[..., k] = keep  # direction k: P, q, A or b alone
     d = solution_derivative(program, solution, dP, dq, dA, db)
-    L = np.linalg.cholesky(program.P)
     for k in range(4):
-        dA_ep = np.zeros_like(A)
-        dA_ep[:m, :n] = dA[..., k]
-        dA_ep[m + 1 : m + 1 + n, :n] = -_cholesky_derivative(L, dP[..., k]).T / np.sqrt(2)
-        db_ep = np.zeros_like(b)
-        db_ep[:m] = db[:, k]
-        dx_ref, dz_ref, _ = derivative(sp.csc_matrix(dA_ep), db_ep,
-                                       np.concatenate([dq[:, k], [0.0]]))
+        dx_ref, dz_ref, _ = derivative(*_epigraph_direction(
+            program, A, b, dq[:, k], dA[..., k], db[:, k], dP[..., k]))
         scale = np.abs(d.dx[:, k]).max()
         assert scale > 0.1  # each direction moves the solution
         np.testing.assert_allclose(d.dx[:, k], dx_ref[:n], rtol=0, atol=DIFFCP_RTOL * scale)
@@ -184,7 +192,7 @@ def test_diffcp_end_to_end_within_its_solve_error():
     error a derivative taken at that inexact point carries)."""
     for seed in range(4):
         program = random_program(seed).program
-        n, m = program.n, program.m
+        n = program.n
         A, b, c, cones = _diffcp_epigraph(program)
         tight = dict(tol_gap_abs=1e-13, tol_gap_rel=1e-13, tol_feas=1e-13, max_iter=500)
         x_ref, _, _, derivative, _ = diffcp.solve_and_derivative(
@@ -193,11 +201,8 @@ def test_diffcp_end_to_end_within_its_solve_error():
         solve_error = np.abs(x_ref[:n] - solution.x).max() / max(1.0, np.abs(solution.x).max())
         dP, dq, dA, db = directions(program, seed, p=1)
         d = solution_derivative(program, solution, np.zeros_like(dP), dq, dA, db)
-        dA_ep = np.zeros_like(A)
-        dA_ep[:m, :n] = dA[..., 0]
-        db_ep = np.zeros_like(b)
-        db_ep[:m] = db[:, 0]
-        dx_ref, _, _ = derivative(sp.csc_matrix(dA_ep), db_ep, np.concatenate([dq[:, 0], [0]]))
+        dx_ref, _, _ = derivative(*_epigraph_direction(program, A, b, dq[:, 0], dA[..., 0],
+                                                       db[:, 0]))
         scale = np.abs(d.dx[:, 0]).max()
         assert np.abs(d.dx[:, 0] - dx_ref[:n]).max() <= 1e-9 * scale + 100 * solve_error * scale
 

@@ -85,10 +85,10 @@ def test_config_validates_optimizer_options_through_ilqr_options(key, value, wor
     assert words in str(info.value)
 
 
-def test_goal_retries_start_from_scaled_initial_forces(monkeypatch):
-    """A plan that misses its goal is planned again from initial_force times the next
-    goal_retry_force_scales entry, with the same schedule; the cheapest attempt is kept and
-    every attempt's solves and iterations count."""
+@pytest.fixture
+def ilqr_calls(monkeypatch):
+    """The study's optimizer replaced by iLQR that records each call's result and initial
+    controls: a list of ``(u_init, schedule length, result)``, appended as the study runs."""
     import bilevel.study as study
     from bilevel.optimizers import get_optimizer
 
@@ -97,10 +97,20 @@ def test_goal_retries_start_from_scaled_initial_forces(monkeypatch):
 
     def recording(dynamics, cost, x0, u_init, **kwargs):
         result = ilqr(dynamics, cost, x0, u_init, **kwargs)
-        calls.append((u_init[0, 0], len(kwargs["schedule"]), result))
+        calls.append((u_init, len(kwargs["schedule"]), result))
         return result
 
     monkeypatch.setattr(study, "get_optimizer", lambda name: recording)
+    return calls
+
+
+def test_goal_retries_start_from_scaled_initial_forces(ilqr_calls, monkeypatch):
+    """A plan that misses its goal is planned again from initial_force times the next
+    goal_retry_force_scales entry, with the same schedule; the cheapest attempt is kept and
+    every attempt's solves and iterations count."""
+    import bilevel.study as study
+
+    calls = ilqr_calls
     monkeypatch.setattr(BoxRotation, "goal_met", lambda self, x, goal, layout: False)
     cfg = {"study": {"goals_deg": [10.0], "contact_models": ["point"]},
            "task": {"horizon": 4},
@@ -108,7 +118,7 @@ def test_goal_retries_start_from_scaled_initial_forces(monkeypatch):
                          "goal_retry_force_scales": [1.5, 0.5, 3.0]}}
     spec = study.plan_runs(cfg)[0]
     row, arrays, result = study.run_one(spec)
-    assert [force for force, _, _ in calls] == pytest.approx([2.0, 3.0, 1.0])  # N=1 point
+    assert [u[0, 0] for u, _, _ in calls] == pytest.approx([2.0, 3.0, 1.0])  # N=1 point
     assert {stages for _, stages, _ in calls} == {4}  # the same schedule every time
     assert row["attempts"] == 3
     assert row["lower_level_solves"] == sum(r.lower_level_solves for _, _, r in calls)
@@ -129,26 +139,19 @@ def test_goal_retry_force_scales_are_validated(optimizer, words):
     assert words in str(err.value)
 
 
-def test_a_plan_that_reaches_the_goal_is_kept_over_a_cheaper_miss(monkeypatch):
+def test_a_plan_that_reaches_the_goal_is_kept_over_a_cheaper_miss(ilqr_calls, monkeypatch):
     """The kept attempt is the cheapest of those that reach the goal, not the cheapest of all:
     here only the second attempt "reaches" it, and it costs more than the first."""
     import bilevel.study as study
-    from bilevel.optimizers import get_optimizer
 
-    calls = []
-    ilqr = get_optimizer("ilqr")
-
-    def recording(dynamics, cost, x0, u_init, **kwargs):
-        calls.append(ilqr(dynamics, cost, x0, u_init, **kwargs))
-        return calls[-1]
-
-    monkeypatch.setattr(study, "get_optimizer", lambda name: recording)
-    monkeypatch.setattr(BoxRotation, "goal_met", lambda self, x, goal, layout: len(calls) == 2)
+    monkeypatch.setattr(BoxRotation, "goal_met",
+                        lambda self, x, goal, layout: len(ilqr_calls) == 2)
     cfg = {"study": {"goals_deg": [10.0], "contact_models": ["point"]},
            "task": {"horizon": 4},
            "optimizer": {"max_iterations": 1, "goal_retries": 3, "initial_force": 20.0,
                          "goal_retry_force_scales": [0.05, 2.0, 3.0]}}
     row, _, result = study.run_one(study.plan_runs(cfg)[0])
+    calls = [r for _, _, r in ilqr_calls]
     assert row["attempts"] == 2  # stopped at the attempt that reached the goal
     assert calls[1].cost > calls[0].cost  # the test's premise: the miss was cheaper
     assert result.cost == calls[1].cost
