@@ -38,6 +38,8 @@ not bit for bit; ``warm_start = false`` takes every program to the backend.
 from __future__ import annotations
 
 import inspect
+import math
+from collections import OrderedDict
 from collections.abc import Mapping
 from dataclasses import dataclass, field, replace
 from typing import Any
@@ -50,8 +52,10 @@ from bilevel.errors import InvalidInputError, SolverError
 from bilevel.sensitivity import (
     KKTSystem,
     SparseDirections,
+    central_coulomb_chain,
     central_point,
     compiled_enabled,
+    coulomb_chain,
     coulomb_fixed_point,
     coulomb_shift_derivatives,
 )
@@ -204,7 +208,7 @@ class OptimizationDynamics:
         self._keyed_backend = "key" in inspect.signature(self._backend.solve_raw).parameters
         self.solve_count = 0
         self.warm_count = 0
-        self._solves: dict[bytes, SolvedStep] = {}
+        self._solves: OrderedDict[bytes, SolvedStep] = OrderedDict()
         self._coulomb_warm: dict[int, np.ndarray] = {}  # last fixed point's shift per step
         self._last_solution: dict[int, Solution] = {}  # last program solved per step
         # the fixed point in one compiled call: the default correction of polyhedral rows
@@ -248,7 +252,7 @@ class OptimizationDynamics:
         if t is not None:
             self._last_solution[t] = step.solution
         if len(self._solves) >= self.options.cache_size:
-            self._solves.pop(next(iter(self._solves)))  # oldest first
+            self._solves.popitem(last=False)  # oldest first
         self._solves[key] = step
         return step
 
@@ -383,10 +387,10 @@ class OptimizationDynamics:
             max_steps=opts.warm_steps, kkt_tolerance=opts.kkt_tolerance)
         if found is None:
             return None
-        x, s, z, residual, shift, programs = found
+        x, s, z, residual, shift, programs, objective = found
         program = self._shifted(base, shift)
         solution = Solution(x=x, z=z, s=s, status=Status.SOLVED, solver=self.solver_name,
-                            objective=program.objective(x), kkt_residual=residual,
+                            objective=objective, kkt_residual=residual,
                             timings={"compiled_fixed_point": 1.0,
                                      "warm": float(programs > 1 or not first_counted)})
         warm_programs = programs - (1 if first_counted else 0)  # the rest are new
@@ -441,7 +445,7 @@ class OptimizationDynamics:
         """
         x, u = self._check(x, u)
         kappa = self.kappa if kappa is None else float(kappa)
-        if not (np.isfinite(kappa) and kappa >= 0):
+        if not (math.isfinite(kappa) and kappa >= 0):
             raise InvalidInputError("kappa", f"must be finite and >= 0, got {kappa}")
         if self.options.gradient_method == "finite_difference":
             return self._fd_jacobians(x, u, t)
@@ -449,9 +453,9 @@ class OptimizationDynamics:
         nq, h = self.nq, self.h
         dv_dq, dv_du = dv[:, :nq], dv[:, -self.nu :]
         if not self.velocity:
-            A = h * dv_dq
-            A[np.diag_indices(nq)] += 1.0
-            return A, h * dv_du
+            A = dv_dq * h  # a new C-contiguous array: its flat view steps along the diagonal
+            A.ravel()[:: nq + 1] += 1.0
+            return A, dv_du * h
         dv_dv = dv[:, nq : 2 * nq]
         A = np.empty((self.nx, self.nx))
         A[:nq, :nq] = h * dv_dq
@@ -470,6 +474,10 @@ class OptimizationDynamics:
     def _velocity_derivative(self, x: np.ndarray, u: np.ndarray, t: int | None,
                              kappa: float) -> np.ndarray:
         step = self._solve(x, u, t)
+        if step.coulomb and self._compiled_coulomb and compiled_enabled():
+            dv = self._fused_chain(step, kappa)
+            if dv is not None:
+                return dv
         system = self.kkt_system(step, kappa)
         directions = self.task.data_derivatives(step.data, self.velocity)
         if step.coulomb and self._compiled_coulomb and system.path == "compiled":
@@ -480,11 +488,27 @@ class OptimizationDynamics:
                 return chain.forward(system, directions, chain.shift.d_theta)
         return system.jacobian(directions)[0][: self.nq]
 
+    def _fused_chain(self, step: SolvedStep, kappa: float) -> np.ndarray | None:
+        """:meth:`kkt_system` and :meth:`_compiled_chain` in one compiled call
+        (:func:`bilevel.sensitivity.central_coulomb_chain`); None where it does not apply."""
+        nq, sol = self.nq, step.solution
+        rows = self.task.contact_rows
+        geometry = self.task.contact_geometry(step.data.q, True)
+        if rows.stop - rows.start != 2 * geometry.n_points:
+            return None
+        return central_coulomb_chain(
+            step.program, sol.x, sol.s, sol.z, kappa,
+            self.task.data_derivatives(step.data, self.velocity), rows.start, nq,
+            geometry.Jt, geometry.dJt, geometry.cols, sol.x[:nq], self.task.table.mu_pusher,
+            STICK_SPEED)
+
     def _compiled_chain(self, step: SolvedStep, system: KKTSystem,
                         directions: SparseDirections) -> np.ndarray:
         """:meth:`FixedPointChain.forward` for the default Coulomb correction of polyhedral
         rows: the data directions and the shifted rows' unit directions in one reduced
-        solve, the shift's derivatives by a compiled kernel."""
+        solve, the shift's derivatives and the chain rule in the same compiled call
+        (:func:`bilevel.sensitivity.coulomb_chain`; the numpy chain below where its small
+        system is exactly singular)."""
         program, nq = step.program, self.nq
         n, m = program.n, program.m
         rhs_x, rhs_b = directions.contract(system.x, system.z, n, m)
@@ -492,6 +516,11 @@ class OptimizationDynamics:
         rows = self.task.contact_rows
         r = rows.stop - rows.start
         geometry = self.task.contact_geometry(step.data.q, True)
+        dv = coulomb_chain(system, rhs_x, rhs_b, rows.start, nq, geometry.Jt, geometry.dJt,
+                           geometry.cols, step.solution.x[:nq], self.task.table.mu_pusher,
+                           STICK_SPEED)
+        if dv is not None:
+            return dv
         d_velocity, d_config = coulomb_shift_derivatives(
             geometry.Jt, geometry.dJt, geometry.cols, step.solution.x[:nq],
             self.task.table.mu_pusher, nq, STICK_SPEED)

@@ -415,6 +415,116 @@ def equilibration(ap, ai, ax, N):
     return rs, cs
 
 
+#: Up to this many rows :func:`lu_factor` eliminates densely (right-looking, no graph
+#: search): for the small KKT matrices of the box tasks that is several times faster than
+#: the sparse elimination, whose bookkeeping dominates at that size.
+DENSE_LU_MAX = 24
+
+
+@njit(cache=True)
+def _dense_lu_factor(M, col_order):
+    """:func:`lu_factor` by dense right-looking elimination, the same equilibration, pivot
+    rule and factor format (zeros of ``L`` and ``U`` are not stored)."""
+    N = M.shape[0]
+    rs = np.empty(N)
+    for i in range(N):
+        rmax = 0.0
+        for j in range(N):
+            rmax = max(rmax, abs(M[i, j]))
+        rs[i] = 1.0 / _power_of_two(rmax)
+    cs = np.empty(N)
+    for j in range(N):
+        cmax = 0.0
+        for i in range(N):
+            cmax = max(cmax, abs(M[i, j]) * rs[i])
+        cs[j] = 1.0 / _power_of_two(cmax)
+    W = np.empty((N, N))  # row p: the row now at position p; column k: col_order[k]
+    for i in range(N):
+        for k in range(N):
+            col = col_order[k]
+            W[i, k] = M[i, col] * rs[i] * cs[col]
+    row_at = np.arange(N)  # the original row at position p
+    position = np.arange(N)  # the position of original row i
+    info = 0
+    big = 0.0
+    small = np.inf
+    for k in range(N):
+        ipos = -1
+        amax = -1.0
+        for p in range(k, N):
+            v = abs(W[p, k])
+            if v > amax:
+                amax = v
+                ipos = p
+        if ipos < 0 or amax <= 0.0:
+            info = k + 1
+            break
+        diag = position[col_order[k]]  # the diagonal row wins ties, as in the sparse LU
+        if diag >= k and abs(W[diag, k]) >= amax:
+            ipos = diag
+        if ipos != k:
+            for j in range(N):
+                W[k, j], W[ipos, j] = W[ipos, j], W[k, j]
+            ra, rb = row_at[k], row_at[ipos]
+            row_at[k], row_at[ipos] = rb, ra
+            position[rb], position[ra] = k, ipos
+        pivot = W[k, k]
+        inv = 1.0 / pivot
+        for p in range(k + 1, N):
+            f = W[p, k]
+            if f != 0.0:
+                f *= inv
+                W[p, k] = f
+                for j in range(k + 1, N):
+                    W[p, j] -= f * W[k, j]
+        v = abs(pivot)
+        big = max(big, v)
+        small = min(small, v)
+    pinv = np.empty(N, np.int64)
+    for p in range(N):
+        pinv[row_at[p]] = p
+    lnz = 0
+    unz = 0
+    for k in range(N):
+        for p in range(N):
+            if p > k and W[p, k] != 0.0:
+                lnz += 1
+            elif p < k and W[p, k] != 0.0:
+                unz += 1
+    lp = np.zeros(N + 1, np.int64)
+    up = np.zeros(N + 1, np.int64)
+    li = np.empty(lnz + N, np.int64)
+    lx = np.empty(lnz + N)
+    ui = np.empty(unz + N, np.int64)
+    ux = np.empty(unz + N)
+    lnz = 0
+    unz = 0
+    for k in range(N):
+        lp[k] = lnz
+        up[k] = unz
+        li[lnz] = k
+        lx[lnz] = 1.0
+        lnz += 1
+        for p in range(k + 1, N):
+            if W[p, k] != 0.0:
+                li[lnz] = p
+                lx[lnz] = W[p, k]
+                lnz += 1
+        for p in range(k):
+            if W[p, k] != 0.0:
+                ui[unz] = p
+                ux[unz] = W[p, k]
+                unz += 1
+        ui[unz] = k
+        ux[unz] = W[k, k]
+        unz += 1
+    lp[N] = lnz
+    up[N] = unz
+    singular = info != 0 or (N > 0 and small <= SINGULAR_PIVOT_RATIO * max(big, 1e-300))
+    factors = (pinv, col_order, lp, li, lx, up, ui, ux, rs, cs)
+    return factors, info, singular
+
+
 @njit(cache=True)
 def lu_factor(M, col_order):
     """Sparse LU with partial pivoting of dense-stored ``M``, columns taken in ``col_order``.
@@ -433,7 +543,19 @@ def lu_factor(M, col_order):
     (CSC, diagonal last) such that ``(R M C)[pinv^-1][:, col_order] = L U``; ``info = k + 1``
     if step ``k`` found no nonzero pivot (the factorization stops there; 0 if none) and
     ``singular``: ``info != 0`` or ``min |U_kk| <= 1e-12 max |U_kk|``.
+
+    Up to :data:`DENSE_LU_MAX` rows the same factorization is computed densely
+    (:func:`_dense_lu_factor`: same equilibration, pivot rule and format; the updates are
+    summed in another order, so the factors agree to rounding, not bit for bit).
     """
+    if M.shape[0] <= DENSE_LU_MAX:
+        return _dense_lu_factor(M, col_order)
+    return _sparse_lu_factor(M, col_order)
+
+
+@njit(cache=True)
+def _sparse_lu_factor(M, col_order):
+    """:func:`lu_factor` by sparse left-looking elimination."""
     N = M.shape[0]
     # CSC of M, by rows (M is row-major)
     ap = np.zeros(N + 1, np.int64)
@@ -757,6 +879,26 @@ def kkt_factor(P, A, blocks, s, z, order):
 
 
 @njit(cache=True)
+def not_strictly_complementary(blocks, s, z, tolerance):
+    """Some cone block has ``s + z`` within ``tolerance * max(|s|_inf, |z|_inf)`` of the
+    boundary (:func:`bilevel.sensitivity.degenerate_blocks`)."""
+    scale = 1e-300
+    for i in range(s.shape[0]):
+        scale = max(scale, abs(s[i]), abs(z[i]))
+    return min_eigenvalue(blocks, s + z) <= tolerance * scale
+
+
+@njit(cache=True)
+def kkt_factor_checked(P, A, blocks, s, z, order, degeneracy_tolerance):
+    """:func:`kkt_factor` with ``singular`` also True at a point that is not strictly
+    complementary; returns ``(K, factors, singular, fill)``."""
+    K, factors, singular = kkt_factor(P, A, blocks, s, z, order)
+    if not singular and not_strictly_complementary(blocks, s, z, degeneracy_tolerance):
+        singular = True
+    return K, factors, singular, factors[3].shape[0] + factors[6].shape[0]
+
+
+@njit(cache=True)
 def kkt_solve(K, factors, singular, rhs, trans):
     """``K X = rhs`` (``K' X = rhs``): LU, or least squares where ``K`` is singular."""
     if singular:
@@ -1033,21 +1175,21 @@ def coulomb_fixed_point(P, q, A, b0, blocks, order, row0, nq, Jt, cols, mu, stic
     :meth:`bilevel.OptimizationDynamics._coulomb_fixed_point` (Newton on the shift, the
     plain update after a step that did not help).
 
-    Returns ``(x, s, z, residual, shift, programs, status)``: ``status`` 0 converged (the
-    shift moved by at most ``tolerance``), 1 a program's polish missed ``kkt_tolerance`` in
-    ``warm_steps`` steps, 2 no convergence in ``max_programs``, 3 a singular Newton system
-    on the shift; on 1-3 the caller takes the general path.
+    Returns ``(x, s, z, residual, shift, programs, status, objective)``: ``status`` 0
+    converged (the shift moved by at most ``tolerance``), 1 a program's polish missed
+    ``kkt_tolerance`` in ``warm_steps`` steps, 2 no convergence in ``max_programs``, 3 a
+    singular Newton system on the shift; on 1-3 the caller takes the general path.
     """
     n, m = P.shape[0], A.shape[0]
     r = 2 * Jt.shape[0]
     b = b0.copy()
     for j in range(r):
         b[row0 + j] += shift[j]
-    x, s, z, residual, _, _, _ = refine(P, q, A, b, blocks, x, s, z, warm_steps,
-                                        refine_tolerance, floor, order)
+    x, s, z, residual, _, objective, _ = refine(P, q, A, b, blocks, x, s, z, warm_steps,
+                                                refine_tolerance, floor, order)
     programs = 1
     if not residual <= kkt_tolerance:
-        return x, s, z, residual, shift, programs, 1
+        return x, s, z, residual, shift, programs, 1, objective
     best = np.inf
     identity = np.arange(r)
     for _ in range(max_programs):
@@ -1057,14 +1199,10 @@ def coulomb_fixed_point(P, q, A, b0, blocks, order, row0, nq, Jt, cols, mu, stic
         for j in range(r):
             size = max(size, abs(update[j]))
         if size <= tolerance:
-            return x, s, z, residual, shift, programs, 0
+            return x, s, z, residual, shift, programs, 0, objective
         if size < best:
-            K, factors, singular = kkt_factor(P, A, blocks, s, z, order)
-            scale = 1e-300
-            for i in range(m):
-                scale = max(scale, abs(s[i]), abs(z[i]))
-            if min_eigenvalue(blocks, s + z) <= degeneracy_tolerance * scale:
-                singular = True
+            K, factors, singular, _ = kkt_factor_checked(P, A, blocks, s, z, order,
+                                                         degeneracy_tolerance)
             rhs_x = np.zeros((n, r))
             rhs_b = np.zeros((m, r))
             for j in range(r):
@@ -1079,7 +1217,7 @@ def coulomb_fixed_point(P, q, A, b0, blocks, order, row0, nq, Jt, cols, mu, stic
                     jac[a, c] = acc - (1.0 if a == c else 0.0)
             jac_factors, _, jac_singular = lu_factor(jac, identity)
             if jac_singular:
-                return x, s, z, residual, shift, programs, 3
+                return x, s, z, residual, shift, programs, 3, objective
             rhs = np.empty((r, 1))
             rhs[:, 0] = update
             step = lu_solve(jac_factors, rhs, False)
@@ -1090,12 +1228,12 @@ def coulomb_fixed_point(P, q, A, b0, blocks, order, row0, nq, Jt, cols, mu, stic
         b = b0.copy()
         for j in range(r):
             b[row0 + j] += shift[j]
-        x, s, z, residual, _, _, _ = refine(P, q, A, b, blocks, x, s, z, warm_steps,
-                                            refine_tolerance, floor, order)
+        x, s, z, residual, _, objective, _ = refine(P, q, A, b, blocks, x, s, z,
+                                                    warm_steps, refine_tolerance, floor, order)
         programs += 1
         if not residual <= kkt_tolerance:
-            return x, s, z, residual, shift, programs, 1
-    return x, s, z, residual, shift, programs, 2
+            return x, s, z, residual, shift, programs, 1, objective
+    return x, s, z, residual, shift, programs, 2, objective
 
 
 @njit(cache=True)
@@ -1117,3 +1255,120 @@ def anitescu_shift_derivatives(Jt, dJt, cols, v, mu, stick_speed, nq):
                 d_config[2 * i, cols[i, b]] = mu * sign * acc
                 d_config[2 * i + 1, cols[i, b]] = mu * sign * acc
     return shift, d_velocity, d_config
+
+
+@njit(cache=True)
+def dense_solve(M, R):
+    """``R <- M^{-1} R`` in place by LU with partial pivoting (``M`` is overwritten);
+    False, with ``R`` undefined, if a pivot is exactly zero."""
+    n = M.shape[0]
+    c = R.shape[1]
+    for k in range(n):
+        piv = k
+        big = abs(M[k, k])
+        for i in range(k + 1, n):
+            if abs(M[i, k]) > big:
+                big = abs(M[i, k])
+                piv = i
+        if big == 0.0:
+            return False
+        if piv != k:
+            for j in range(n):
+                M[k, j], M[piv, j] = M[piv, j], M[k, j]
+            for j in range(c):
+                R[k, j], R[piv, j] = R[piv, j], R[k, j]
+        inv = 1.0 / M[k, k]
+        for i in range(k + 1, n):
+            f = M[i, k] * inv
+            if f != 0.0:
+                M[i, k] = f
+                for j in range(k + 1, n):
+                    M[i, j] -= f * M[k, j]
+                for j in range(c):
+                    R[i, j] -= f * R[k, j]
+    for k in range(n - 1, -1, -1):
+        for j in range(c):
+            acc = R[k, j]
+            for p in range(k + 1, n):
+                acc -= M[k, p] * R[p, j]
+            R[k, j] = acc / M[k, k]
+    return True
+
+
+@njit(cache=True)
+def coulomb_chain(K, factors, singular, A, blocks, z, rhs_x, rhs_b, row0, nq, Jt, dJt, cols, v,
+                  mu, stick_speed):
+    r"""``dv/dtheta`` (nq, p) through Coulomb's fixed point on polyhedral contact rows:
+    :meth:`bilevel.OptimizationDynamics._compiled_chain` in one call.
+
+    The data directions (``rhs_x``, ``rhs_b`` (n, p), (m, p) as for :func:`solve_reduced`)
+    and the unit directions of the ``2N`` shifted rows from ``row0`` are solved together on
+    the factored ``K``; with the shift's derivatives ``c_v``, ``c_q``
+    (:func:`anitescu_shift_derivatives` at ``v``) the chain rule is
+    ``(I - S_c c_v) dv = S_theta + S_c [c_q, 0]``. Returns ``(dv, ok)``: ``ok`` False where
+    ``I - S_c c_v`` is exactly singular (the caller then takes the numpy chain).
+    """
+    n, m = A.shape[1], A.shape[0]
+    p = rhs_x.shape[1]
+    _, d_velocity, d_config = anitescu_shift_derivatives(Jt, dJt, cols, v, mu, stick_speed, nq)
+    r = d_velocity.shape[0]
+    sliding = False
+    for a in range(r):
+        for j in range(nq):
+            if d_velocity[a, j] != 0.0 or d_config[a, j] != 0.0:
+                sliding = True
+    if not sliding:  # every point sticks or is apart: the shift is constant
+        dx, _, _ = solve_reduced(K, factors, singular, A, blocks, z, rhs_x, rhs_b)
+        return np.ascontiguousarray(dx[:nq]), True
+    both_x = np.zeros((n, p + r))
+    both_b = np.zeros((m, p + r))
+    for i in range(n):
+        for c in range(p):
+            both_x[i, c] = rhs_x[i, c]
+    for i in range(m):
+        for c in range(p):
+            both_b[i, c] = rhs_b[i, c]
+    for j in range(r):
+        both_b[row0 + j, p + j] = 1.0
+    dx, _, _ = solve_reduced(K, factors, singular, A, blocks, z, both_x, both_b)
+    lhs = np.zeros((nq, nq))
+    rhs = np.empty((nq, p))
+    for i in range(nq):
+        lhs[i, i] = 1.0
+        for c in range(p):
+            rhs[i, c] = dx[i, c]
+        for a in range(r):
+            w = dx[i, p + a]
+            if w != 0.0:
+                for j in range(nq):
+                    lhs[i, j] -= w * d_velocity[a, j]
+                    rhs[i, j] += w * d_config[a, j]  # the shift depends on q only
+    ok = dense_solve(lhs, rhs)
+    return rhs, ok
+
+
+@njit(cache=True)
+def central_coulomb_chain(P, q, A, b, blocks, order, x, s, z, kappa, max_steps, tolerance,
+                          floor, degeneracy_tolerance, p, dP_r, dP_c, dP_k, dP_v, dq, dA_r,
+                          dA_c, dA_k, dA_v, db, row0, nq, Jt, dJt, cols, v, mu, stick_speed):
+    """The step Jacobian's compiled path in one call: the central-path point at ``kappa``
+    (:func:`central_point`; ``kappa = 0``: the point as given), the factored KKT matrix
+    there (:func:`kkt_factor_checked`), the data directions (:func:`contract`) and the
+    Coulomb chain rule (:func:`coulomb_chain`). Returns ``(dv, ok, steps, residual,
+    fill_central, fill_kkt)``: ``ok`` as for :func:`coulomb_chain`; ``steps`` and
+    ``residual`` of the central point (0 and 0.0 for ``kappa = 0``) for the caller's check.
+    """
+    n, m = P.shape[0], A.shape[0]
+    steps = 0
+    residual = 0.0
+    fill_central = 0
+    if kappa > 0:
+        x, s, z, steps, residual, fill_central = central_point(
+            P, q, A, b, blocks, x, s, z, kappa, max_steps, tolerance, floor, order)
+    K, factors, singular, fill_kkt = kkt_factor_checked(P, A, blocks, s, z, order,
+                                                        degeneracy_tolerance)
+    rhs_x, rhs_b = contract(p, n, m, x, z, dP_r, dP_c, dP_k, dP_v, dq, dA_r, dA_c, dA_k,
+                            dA_v, db)
+    dv, ok = coulomb_chain(K, factors, singular, A, blocks, z, rhs_x, rhs_b, row0, nq, Jt, dJt,
+                           cols, v, mu, stick_speed)
+    return dv, ok, steps, residual, fill_central, fill_kkt

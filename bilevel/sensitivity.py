@@ -567,10 +567,11 @@ class KKTSystem:
             P, A = _dense(program)
             self._A = A
             self._zc = _f(z)
-            K, factors, singular = _kernels().kkt_factor(P, A, layout.blocks, _f(s), self._zc,
-                                                         _order(program, P, A))
-            _note_fill(program, P, A, factors[3].shape[0] + factors[6].shape[0])
-            singular = bool(singular) or _not_strictly_complementary(layout, s, z)
+            K, factors, singular, fill = _kernels().kkt_factor_checked(
+                P, A, layout.blocks, _f(s), self._zc, _order(program, P, A),
+                DEGENERACY_TOLERANCE)
+            _note_fill(program, P, A, fill)
+            singular = bool(singular)
             self._K = K
             self._factors = (K, factors, singular)
             self.degenerate = singular
@@ -796,22 +797,26 @@ class SparseDirections:
 
         return cls(p, coo(dP), dq, coo(dA), db)
 
+    def kernel_arrays(self) -> tuple[np.ndarray, ...]:
+        """The directions as the compiled kernels take them: ``dP`` (rows, cols, direction,
+        values), ``dq``, ``dA`` (the same four), ``db``; (0, 0) arrays for absent ones."""
+        def ints(a):
+            return np.ascontiguousarray(a, dtype=np.int64)
+
+        dP = self.dP or (_NO_INT, _NO_INT, _NO_INT, _NO_FLOAT)
+        dA = self.dA or (_NO_INT, _NO_INT, _NO_INT, _NO_FLOAT)
+        dq = _NO_MATRIX if self.dq is None else np.ascontiguousarray(self.dq, dtype=float)
+        db = _NO_MATRIX if self.db is None else np.ascontiguousarray(self.db, dtype=float)
+        return (ints(dP[0]), ints(dP[1]), ints(dP[2]), _f(dP[3]), dq, ints(dA[0]),
+                ints(dA[1]), ints(dA[2]), _f(dA[3]), db)
+
     def contract(
         self, x: np.ndarray, z: np.ndarray, n: int, m: int
     ) -> tuple[np.ndarray, np.ndarray]:
         """``(rhs_x, rhs_b)`` at the point ``(x, z)`` (see the class docstring)."""
         p = self.p
         if compiled_enabled():
-            def ints(a):
-                return np.ascontiguousarray(a, dtype=np.int64)
-
-            dP = self.dP or (_NO_INT, _NO_INT, _NO_INT, _NO_FLOAT)
-            dA = self.dA or (_NO_INT, _NO_INT, _NO_INT, _NO_FLOAT)
-            dq = _NO_MATRIX if self.dq is None else np.ascontiguousarray(self.dq, dtype=float)
-            db = _NO_MATRIX if self.db is None else np.ascontiguousarray(self.db, dtype=float)
-            return _kernels().contract(
-                p, n, m, _f(x), _f(z), ints(dP[0]), ints(dP[1]), ints(dP[2]), _f(dP[3]), dq,
-                ints(dA[0]), ints(dA[1]), ints(dA[2]), _f(dA[3]), db)
+            return _kernels().contract(p, n, m, _f(x), _f(z), *self.kernel_arrays())
         rhs_x = np.zeros((n, p)) if self.dq is None else -np.asarray(self.dq, dtype=float)
         rhs_b = np.zeros((m, p)) if self.db is None else np.array(self.db, dtype=float)
         if self.dP is not None:
@@ -1117,7 +1122,7 @@ def coulomb_fixed_point(
     tolerance: float,
     max_steps: int,
     kkt_tolerance: float,
-) -> tuple[np.ndarray, np.ndarray, np.ndarray, float, np.ndarray, int] | None:
+) -> tuple[np.ndarray, np.ndarray, np.ndarray, float, np.ndarray, int, float] | None:
     r"""Coulomb's fixed point of polyhedral contact rows in one compiled call.
 
     ``base``'s rows ``first_row + 2i, + 1`` (Anitescu's two rows of point ``i``) get ``b``
@@ -1126,8 +1131,8 @@ def coulomb_fixed_point(
     ``c(v(c)) - c`` with ``dv/dc`` from the KKT derivative, the plain update after one that
     did not help, every program polished (:func:`refine`, at most ``max_steps`` steps) from
     the solution of the one before, the first from ``start = (x, s, z)`` with the shift
-    ``shift`` (2N,). Returns ``(x, s, z, kkt residual, shift, programs)``, or None where that
-    does not finish: the program is not on the compiled path, a polish misses
+    ``shift`` (2N,). Returns ``(x, s, z, kkt residual, shift, programs, objective)``, or
+    None where that does not finish: the program is not on the compiled path, a polish misses
     ``kkt_tolerance``, ``max_programs`` do not converge, or the Newton system on the shift is
     singular (the caller then takes a general loop).
     """
@@ -1136,7 +1141,7 @@ def coulomb_fixed_point(
     P, A = _dense(base)
     q, b = _vectors(base)
     x, s, z = start
-    x, s, z, residual, shift, programs, status = _kernels().coulomb_fixed_point(
+    x, s, z, residual, shift, programs, status, objective = _kernels().coulomb_fixed_point(
         P, q, A, b, base.layout.blocks, _order(base, P, A), int(first_row), int(nq),
         np.ascontiguousarray(Jt, dtype=float), np.ascontiguousarray(cols, dtype=np.int64),
         float(mu), float(stick_speed), _f(x), _f(s), _f(z), _f(shift), int(max_programs),
@@ -1144,7 +1149,7 @@ def coulomb_fixed_point(
         DEGENERACY_TOLERANCE)
     if status != 0:
         return None
-    return x, s, z, float(residual), shift, int(programs)
+    return x, s, z, float(residual), shift, int(programs), float(objective)
 
 
 def coulomb_shift_derivatives(
@@ -1160,6 +1165,67 @@ def coulomb_shift_derivatives(
         np.ascontiguousarray(cols, dtype=np.int64), _f(v), float(mu), float(stick_speed),
         int(nq))
     return d_velocity, d_config
+
+
+def coulomb_chain(
+    system: KKTSystem, rhs_x: np.ndarray, rhs_b: np.ndarray, first_row: int, nq: int,
+    Jt: np.ndarray, dJt: np.ndarray, cols: np.ndarray, v: np.ndarray, mu: float,
+    stick_speed: float,
+) -> np.ndarray | None:
+    r"""``dv/dtheta`` (nq, p) through Coulomb's fixed point on polyhedral contact rows, in one
+    compiled call on a factored compiled-path ``system``: the data directions ``rhs_x``,
+    ``rhs_b`` (as :meth:`KKTSystem.solve_reduced`) and the shifted rows' unit directions
+    solved together, the shift's derivatives (:func:`coulomb_shift_derivatives` at ``v``)
+    and the chain rule ``(I - S_c c_v) dv = S_theta + S_c [c_q, 0]`` solved by dense LU.
+    None where ``I - S_c c_v`` is exactly singular (callers take the numpy chain)."""
+    K, factors, singular = system._factors
+    dv, ok = _kernels().coulomb_chain(
+        K, factors, singular, system._A, system.program.layout.blocks, system._zc,
+        np.ascontiguousarray(rhs_x, dtype=float), np.ascontiguousarray(rhs_b, dtype=float),
+        int(first_row), int(nq), np.ascontiguousarray(Jt, dtype=float),
+        np.ascontiguousarray(dJt, dtype=float), np.ascontiguousarray(cols, dtype=np.int64),
+        _f(v), float(mu), float(stick_speed))
+    return dv if ok else None
+
+
+def central_coulomb_chain(
+    program: ConeProgram, x: np.ndarray, s: np.ndarray, z: np.ndarray, kappa: float,
+    directions: SparseDirections, first_row: int, nq: int, Jt: np.ndarray, dJt: np.ndarray,
+    cols: np.ndarray, v: np.ndarray, mu: float, stick_speed: float, *, max_steps: int = 50,
+    tolerance: float = 1e-13,
+) -> np.ndarray | None:
+    r"""``dv/dtheta`` through Coulomb's fixed point at the central-path point of a solved
+    step, in one compiled call: :func:`central_point` (``kappa > 0``; ``kappa = 0`` the
+    solution itself), the factored :class:`KKTSystem` there and :func:`coulomb_chain` along
+    ``directions``, with the same results and errors as those calls one after the other.
+
+    None where the program is not on the compiled path or the chain's small system is
+    exactly singular (callers take the general route).
+
+    Raises
+    ------
+    SolverError
+        ``"centering_failed"``, as :func:`central_point`.
+    """
+    if not kappa >= 0:
+        raise InvalidInputError("kappa", f"must be >= 0, got {kappa}")
+    if _path(program) != "compiled":
+        return None
+    P, A = _dense(program)
+    q, b = _vectors(program)
+    dv, ok, steps, res, fill_central, fill_kkt = _kernels().central_coulomb_chain(
+        P, q, A, b, program.layout.blocks, _order(program, P, A), _f(x), _f(s), _f(z),
+        float(kappa), int(max_steps), float(tolerance), RELATIVE_FLOOR, DEGENERACY_TOLERANCE,
+        int(directions.p), *directions.kernel_arrays(), int(first_row), int(nq),
+        np.ascontiguousarray(Jt, dtype=float), np.ascontiguousarray(dJt, dtype=float),
+        np.ascontiguousarray(cols, dtype=np.int64), _f(v), float(mu), float(stick_speed))
+    if kappa > 0:
+        _note_fill(program, P, A, fill_central)
+        if not (res <= tolerance or (steps == max_steps and res <= 1e3 * tolerance)):
+            raise SolverError("centering_failed",
+                              f"central path at kappa={kappa} not reached: {res:.2e}")
+    _note_fill(program, P, A, fill_kkt)
+    return dv if ok else None
 
 
 def continued_refine(

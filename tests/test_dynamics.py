@@ -1,5 +1,7 @@
 """The box-rotation dynamics: Jacobians, physics, an independent cvxpy step, bad input."""
 
+import math
+
 import cvxpy as cp
 import numpy as np
 import pytest
@@ -442,6 +444,30 @@ def test_bad_state_and_control_raise_naming_the_argument():
         make_dynamics("not a mapping")
 
 
+@pytest.mark.parametrize("value", [np.inf, -np.inf, np.nan])
+@pytest.mark.parametrize("where", ["x", "u"])
+def test_non_finite_entries_are_caught_wherever_they_are(value, where):
+    """An inf or NaN anywhere, alone or beside values so large that x'x overflows, is
+    caught and named; huge finite values are not an input error."""
+    dyn = make_dynamics(MODELS["fdlc2"])
+    for big in (1.0, 1e200):
+        x, u = dyn.x0.copy(), np.zeros(dyn.nu)
+        arr = x if where == "x" else u
+        arr[:] = big
+        arr[-1] = value
+        with pytest.raises(InvalidInputError, match=f"^{where}.*non-finite"):
+            dyn.step(x, u)
+    # finite but with x'x = inf: not an input error
+    huge = np.full(dyn.nu, 1e200)
+    assert not math.isfinite(huge @ huge)
+    try:
+        dyn.step(dyn.x0, huge)
+    except InvalidInputError as exc:  # pragma: no cover - the failure this test looks for
+        pytest.fail(f"finite input rejected: {exc}")
+    except SolverError:
+        pass  # a lower level that cannot solve such a program may say so
+
+
 # --------------------------------------------------------------------------- smoothed friction
 def test_smoothed_friction_is_viscous_below_eps_and_coulomb_above():
     eps = 1e-3  # corner speed [m/s]
@@ -468,7 +494,9 @@ def test_smoothed_friction_is_viscous_below_eps_and_coulomb_above():
     np.testing.assert_allclose(B, B_fd, atol=2e-6 * max(1, np.abs(B_fd).max()))
     assert abs(B[0]).max() > 1e-4  # the smoothed model responds where the exact one sticks
     exact = make_dynamics(MODELS["point"])
-    assert exact.smoothed(0.0).step(x, u)[0] == exact.step(x, u)[0] == 0.0
+    stuck = exact.step(x, u)[0]
+    assert exact.smoothed(0.0).step(x, u)[0] == stuck
+    assert abs(stuck) <= 1e-20  # the box sticks (to the rounding of the polish)
 
 
 def test_smoothed_program_stays_a_qp():

@@ -533,6 +533,61 @@ def test_backward_pass_clamped_dimensions_get_zero_feedback():
     assert np.all(us + bp.k <= upper) and np.all(us + bp.k >= lower)
 
 
+def _random_lqr(seed, T=12, nx=5, nu=4):
+    rng = np.random.default_rng(seed)
+    As = np.eye(nx) + 0.2 * rng.standard_normal((T, nx, nx))
+    Bs = 0.3 * rng.standard_normal((T, nx, nu))
+
+    def spd(n, k):
+        M = rng.standard_normal((k, n, n))
+        return M @ M.transpose(0, 2, 1) + 0.1 * np.eye(n)
+
+    d = CostDerivatives(lx=rng.standard_normal((T + 1, nx)), lu=rng.standard_normal((T, nu)),
+                        lxx=spd(nx, T + 1), luu=spd(nu, T),
+                        lux=0.3 * rng.standard_normal((T, nu, nx)))
+    return As, Bs, d, rng.standard_normal((T, nu))
+
+
+def _passes(As, Bs, d, us, lower, upper, mu):
+    from bilevel import sensitivity
+    from bilevel.optimizers.ilqr.lqr import plain_backward_pass
+
+    with sensitivity.use_compiled(True):
+        compiled = backward_pass(As, Bs, d, us, lower, upper, mu)
+    return compiled, plain_backward_pass(As, Bs, d, us, lower, upper, mu)
+
+
+@pytest.mark.parametrize("seed", range(4))
+@pytest.mark.parametrize("bounds", ["none", "wide", "active"])
+def test_compiled_backward_pass_agrees_with_plain(seed, bounds):
+    """The compiled pass (every feedforward inside the box) and the numpy pass agree to
+    1e-12; where the box is active the compiled pass hands over to the numpy one (box QP)."""
+    As, Bs, d, us = _random_lqr(seed)
+    nu = us.shape[1]
+    limit = {"none": np.inf, "wide": 1e3, "active": 0.6}[bounds]
+    lower, upper = -limit * np.ones(nu), limit * np.ones(nu)
+    us = np.clip(us, lower, upper)
+    compiled, plain = _passes(As, Bs, d, us, lower, upper, 1e-6)
+    assert compiled.ok and plain.ok
+    for field in ("k", "K", "dV"):
+        want = getattr(plain, field)
+        np.testing.assert_allclose(getattr(compiled, field), want, rtol=0,
+                                   atol=1e-12 * max(1.0, np.abs(want).max()))
+    assert compiled.gradient_norm == pytest.approx(plain.gradient_norm, rel=1e-12)
+    np.testing.assert_array_equal(compiled.clamped, plain.clamped)
+    assert compiled.clamped.any() == (bounds == "active")
+
+
+def test_compiled_backward_pass_fails_where_the_plain_pass_fails():
+    """An indefinite Q_uu without a box: both fail at the same time step."""
+    As, Bs, d, us = _random_lqr(0)
+    d.luu[7] = -10.0 * np.eye(us.shape[1])
+    unbounded = np.full(us.shape[1], np.inf)
+    compiled, plain = _passes(As, Bs, d, us, -unbounded, unbounded, 1e-6)
+    assert not compiled.ok and not plain.ok
+    assert compiled.failed_at == plain.failed_at
+
+
 def test_progress_callback_every_iteration():
     A, B, Q, R, Q_T, x0, u0 = lti_problem()
     calls = []

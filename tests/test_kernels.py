@@ -199,3 +199,73 @@ def test_single_threaded_blas_limits_and_restores():
     with S.single_threaded_blas():
         assert all(n == 1 for n in blas_threads())
     assert blas_threads() == before
+
+
+@pytest.mark.parametrize("seed", range(6))
+def test_dense_and_sparse_lu_give_the_same_factorization(seed):
+    """Up to DENSE_LU_MAX rows the LU is computed densely: same pivots, same singularity
+    verdict, and solutions (plain and transposed) that agree to rounding, on sparse, badly
+    scaled and singular matrices in random column orders."""
+    kernels = pytest.importorskip("bilevel.kernels")
+    rng = np.random.default_rng(seed)
+    singular_seen = 0
+    for _ in range(60):
+        N = int(rng.integers(1, kernels.DENSE_LU_MAX + 1))
+        M = rng.standard_normal((N, N)) * (rng.random((N, N)) < 0.4)
+        M += np.diag(rng.standard_normal(N)) * (rng.random() < 0.8)
+        M *= np.exp(rng.uniform(-8, 8, (N, 1)))  # rows over 7 decades
+        if rng.random() < 0.2:
+            M[int(rng.integers(N))] = 0.0  # a structurally singular matrix
+        order = rng.permutation(N).astype(np.int64)
+        dense, info_d, singular_d = kernels._dense_lu_factor(M, order)
+        sparse, info_s, singular_s = kernels._sparse_lu_factor(M, order)
+        assert (info_d, singular_d) == (info_s, singular_s)
+        singular_seen += singular_d
+        if info_d:
+            continue
+        np.testing.assert_array_equal(dense[0], sparse[0])  # the same pivot rows
+        rhs = rng.standard_normal((N, 3))
+        for trans in (False, True):
+            want = kernels.lu_solve(sparse, rhs, trans)
+            got = kernels.lu_solve(dense, rhs, trans)
+            np.testing.assert_allclose(got, want, rtol=0,
+                                       atol=1e-11 * max(1.0, np.abs(want).max()))
+    assert singular_seen > 0
+
+
+def _sliding_step(model, n_points):
+    cfg = {"contact_model": {"name": model}}
+    if n_points:
+        cfg["contact_model"]["n_points"] = n_points
+    dyn = bilevel.make_dynamics(cfg)
+    u = np.tile([2.0, 8.0], dyn.n_points)  # pushing and sliding along the face
+    x = dyn.step(dyn.step(dyn.x0, u), u)
+    return dyn, x, u
+
+
+@pytest.mark.parametrize(("model", "n_points"), [("point", None), ("fdlc", 2), ("fdlc", 32)])
+@pytest.mark.parametrize("kappa", [0.0, 1e-5])
+def test_fused_step_jacobians_agree_with_plain(model, n_points, kappa, monkeypatch):
+    """The Jacobians of a Coulomb step in one compiled call (central point, KKT factor,
+    directions and the fixed point's chain rule) reproduce the plain numpy route."""
+    import bilevel.dynamics as D
+
+    dyn, x, u = _sliding_step(model, n_points)
+    fused = []
+
+    def spy(*args, **kwargs):
+        fused.append(S.central_coulomb_chain(*args, **kwargs))
+        return fused[-1]
+
+    monkeypatch.setattr(D, "central_coulomb_chain", spy)
+    results = []
+    for compiled in (True, False):
+        with S.use_compiled(compiled):
+            dyn.clear_cache()
+            step = dyn.solved_step(x, u)
+            results.append(dyn.jacobians(x, u, kappa=kappa))
+    assert step.coulomb and len(fused) == 1 and fused[0] is not None
+    shift = dyn.task.coulomb_shift(step.data, step.solution.x[: dyn.nq], True, False)
+    assert shift.d_velocity.any()  # a sliding point: the chain rule is not the identity
+    for a, b in zip(*results):
+        _close(a, b, TOL["compiled"])

@@ -35,6 +35,11 @@ function uses the unregularized ``Q``:
 and the expected decrease of a step ``alpha`` is
 ``Delta(alpha) = -alpha sum_t k_t' Q_u - alpha^2 / 2 sum_t k_t' Q_uu k_t``. The pass fails
 (``ok = False``) when ``\tilde Q_{uu}`` (or its free block) is not positive definite.
+
+With the compiled kernels on (:func:`bilevel.use_compiled`, the default) the pass runs as one
+compiled loop (:mod:`~bilevel.optimizers.ilqr.lqr_kernels`) as long as every feedforward
+stays inside the box; otherwise, and with them off, as the numpy loop below. The two agree
+to rounding (tests: 1e-12).
 """
 
 from __future__ import annotations
@@ -117,6 +122,45 @@ def backward_pass(
     BackwardPass
         See the module docstring for the recursion.
     """
+    kernels = _compiled_kernels()
+    if kernels is not None:
+        f = np.ascontiguousarray
+        status, _, k, K, dV = kernels.free_backward_pass(
+            f(As, dtype=float), f(Bs, dtype=float), f(d.lx, dtype=float),
+            f(d.lxx, dtype=float), f(d.lu, dtype=float), f(d.luu, dtype=float),
+            f(d.lux, dtype=float), f(lower - us, dtype=float), f(upper - us, dtype=float),
+            float(mu), bool(np.any(np.isfinite(lower)) or np.any(np.isfinite(upper))))
+        if status == kernels.OK:
+            return BackwardPass(k, K, dV, True, None, _gradient_norm(k, us),
+                                np.zeros(us.shape, dtype=bool))
+    return plain_backward_pass(As, Bs, d, us, lower, upper, mu, k_warm)
+
+
+def _compiled_kernels():
+    from bilevel.sensitivity import compiled_enabled
+
+    if not compiled_enabled():
+        return None
+    from bilevel.optimizers.ilqr import lqr_kernels
+
+    return lqr_kernels
+
+
+def _gradient_norm(k: np.ndarray, us: np.ndarray) -> float:
+    return float(np.mean(np.max(np.abs(k) / (np.abs(us) + 1.0), axis=1)))
+
+
+def plain_backward_pass(
+    As: np.ndarray,
+    Bs: np.ndarray,
+    d: CostDerivatives,
+    us: np.ndarray,
+    lower: np.ndarray,
+    upper: np.ndarray,
+    mu: float,
+    k_warm: np.ndarray | None = None,
+) -> BackwardPass:
+    """:func:`backward_pass` as a numpy loop (the reference, and the path with the box QP)."""
     T, nu = us.shape
     nx = As.shape[1]
     k = np.zeros((T, nu))
@@ -174,5 +218,4 @@ def backward_pass(
         Vx = Qx + KtQuu @ kt + Kt.T @ Qu + Qux.T @ kt
         Vxx = Qxx + KtQuu @ Kt + Kt.T @ Qux + Qux.T @ Kt
         Vxx = 0.5 * (Vxx + Vxx.T)
-    gnorm = float(np.mean(np.max(np.abs(k) / (np.abs(us) + 1.0), axis=1)))
-    return BackwardPass(k, K, dV, True, None, gnorm, clamped)
+    return BackwardPass(k, K, dV, True, None, _gradient_norm(k, us), clamped)
