@@ -46,13 +46,15 @@ from typing import Any
 
 import numpy as np
 
+from bilevel._checks import all_finite
 from bilevel.cone_program import ConeProgram
 from bilevel.config import Config, resolve
 from bilevel.errors import InvalidInputError, SolverError
 from bilevel.sensitivity import (
+    CoulombRows,
     KKTSystem,
     SparseDirections,
-    central_coulomb_chain,
+    central_derivative,
     central_point,
     compiled_enabled,
     coulomb_chain,
@@ -227,9 +229,9 @@ class OptimizationDynamics:
             raise InvalidInputError("x", f"must have shape ({self.nx},), got {x.shape}")
         if u.shape != (self.nu,):
             raise InvalidInputError("u", f"must have shape ({self.nu},), got {u.shape}")
-        if not np.isfinite(x).all():
+        if not all_finite(x):
             raise InvalidInputError("x", "contains non-finite values")
-        if not np.isfinite(u).all():
+        if not all_finite(u):
             raise InvalidInputError("u", "contains non-finite values")
         return x, u
 
@@ -474,8 +476,8 @@ class OptimizationDynamics:
     def _velocity_derivative(self, x: np.ndarray, u: np.ndarray, t: int | None,
                              kappa: float) -> np.ndarray:
         step = self._solve(x, u, t)
-        if step.coulomb and self._compiled_coulomb and compiled_enabled():
-            dv = self._fused_chain(step, kappa)
+        if compiled_enabled() and (not step.coulomb or self._compiled_coulomb):
+            dv = self._fused_derivative(step, kappa)
             if dv is not None:
                 return dv
         system = self.kkt_system(step, kappa)
@@ -488,19 +490,22 @@ class OptimizationDynamics:
                 return chain.forward(system, directions, chain.shift.d_theta)
         return system.jacobian(directions)[0][: self.nq]
 
-    def _fused_chain(self, step: SolvedStep, kappa: float) -> np.ndarray | None:
-        """:meth:`kkt_system` and :meth:`_compiled_chain` in one compiled call
-        (:func:`bilevel.sensitivity.central_coulomb_chain`); None where it does not apply."""
+    def _fused_derivative(self, step: SolvedStep, kappa: float) -> np.ndarray | None:
+        """``dv/dtheta`` by :func:`bilevel.sensitivity.central_derivative`: what
+        :meth:`kkt_system` with ``system.jacobian`` (or :meth:`_compiled_chain` for a
+        Coulomb step) compute, in one compiled call; None where it does not apply."""
         nq, sol = self.nq, step.solution
-        rows = self.task.contact_rows
-        geometry = self.task.contact_geometry(step.data.q, True)
-        if rows.stop - rows.start != 2 * geometry.n_points:
-            return None
-        return central_coulomb_chain(
-            step.program, sol.x, sol.s, sol.z, kappa,
-            self.task.data_derivatives(step.data, self.velocity), rows.start, nq,
-            geometry.Jt, geometry.dJt, geometry.cols, sol.x[:nq], self.task.table.mu_pusher,
-            STICK_SPEED)
+        coulomb = None
+        if step.coulomb:
+            rows = self.task.contact_rows
+            geometry = self.task.contact_geometry(step.data.q, True)
+            if rows.stop - rows.start != 2 * geometry.n_points:
+                return None
+            coulomb = CoulombRows(rows.start, geometry.Jt, geometry.dJt, geometry.cols,
+                                  sol.x[:nq], self.task.table.mu_pusher, STICK_SPEED)
+        return central_derivative(step.program, sol.x, sol.s, sol.z, kappa,
+                                  self.task.data_derivatives(step.data, self.velocity), nq,
+                                  coulomb)
 
     def _compiled_chain(self, step: SolvedStep, system: KKTSystem,
                         directions: SparseDirections) -> np.ndarray:

@@ -1286,12 +1286,15 @@ def dense_solve(M, R):
                     M[i, j] -= f * M[k, j]
                 for j in range(c):
                     R[i, j] -= f * R[k, j]
-    for k in range(n - 1, -1, -1):
+    for k in range(n - 1, -1, -1):  # row by row, so the inner loops run along rows of R
+        for p in range(k + 1, n):
+            mkp = M[k, p]
+            if mkp != 0.0:
+                for j in range(c):
+                    R[k, j] -= mkp * R[p, j]
+        pivot = M[k, k]
         for j in range(c):
-            acc = R[k, j]
-            for p in range(k + 1, n):
-                acc -= M[k, p] * R[p, j]
-            R[k, j] = acc / M[k, k]
+            R[k, j] /= pivot
     return True
 
 
@@ -1348,15 +1351,16 @@ def coulomb_chain(K, factors, singular, A, blocks, z, rhs_x, rhs_b, row0, nq, Jt
 
 
 @njit(cache=True)
-def central_coulomb_chain(P, q, A, b, blocks, order, x, s, z, kappa, max_steps, tolerance,
-                          floor, degeneracy_tolerance, p, dP_r, dP_c, dP_k, dP_v, dq, dA_r,
-                          dA_c, dA_k, dA_v, db, row0, nq, Jt, dJt, cols, v, mu, stick_speed):
+def central_derivative(P, q, A, b, blocks, order, x, s, z, kappa, max_steps, tolerance, floor,
+                       degeneracy_tolerance, p, dP_r, dP_c, dP_k, dP_v, dq, dA_r, dA_c, dA_k,
+                       dA_v, db, nq, coulomb, row0, Jt, dJt, cols, v, mu, stick_speed):
     """The step Jacobian's compiled path in one call: the central-path point at ``kappa``
     (:func:`central_point`; ``kappa = 0``: the point as given), the factored KKT matrix
-    there (:func:`kkt_factor_checked`), the data directions (:func:`contract`) and the
-    Coulomb chain rule (:func:`coulomb_chain`). Returns ``(dv, ok, steps, residual,
-    fill_central, fill_kkt)``: ``ok`` as for :func:`coulomb_chain`; ``steps`` and
-    ``residual`` of the central point (0 and 0.0 for ``kappa = 0``) for the caller's check.
+    there (:func:`kkt_factor_checked`), the data directions (:func:`contract`) and, with
+    ``coulomb``, the fixed point's chain rule (:func:`coulomb_chain`; else the program's own
+    ``dx[:nq]``). Returns ``(dv, ok, steps, residual, fill_central, fill_kkt)``: ``ok`` as
+    for :func:`coulomb_chain`; ``steps`` and ``residual`` of the central point (0 and 0.0
+    for ``kappa = 0``) for the caller's check.
     """
     n, m = P.shape[0], A.shape[0]
     steps = 0
@@ -1369,6 +1373,9 @@ def central_coulomb_chain(P, q, A, b, blocks, order, x, s, z, kappa, max_steps, 
                                                         degeneracy_tolerance)
     rhs_x, rhs_b = contract(p, n, m, x, z, dP_r, dP_c, dP_k, dP_v, dq, dA_r, dA_c, dA_k,
                             dA_v, db)
+    if not coulomb:
+        dx, _, _ = solve_reduced(K, factors, singular, A, blocks, z, rhs_x, rhs_b)
+        return np.ascontiguousarray(dx[:nq]), True, steps, residual, fill_central, fill_kkt
     dv, ok = coulomb_chain(K, factors, singular, A, blocks, z, rhs_x, rhs_b, row0, nq, Jt, dJt,
                            cols, v, mu, stick_speed)
     return dv, ok, steps, residual, fill_central, fill_kkt

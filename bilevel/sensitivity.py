@@ -1188,16 +1188,16 @@ def coulomb_chain(
     return dv if ok else None
 
 
-def central_coulomb_chain(
+def central_derivative(
     program: ConeProgram, x: np.ndarray, s: np.ndarray, z: np.ndarray, kappa: float,
-    directions: SparseDirections, first_row: int, nq: int, Jt: np.ndarray, dJt: np.ndarray,
-    cols: np.ndarray, v: np.ndarray, mu: float, stick_speed: float, *, max_steps: int = 50,
-    tolerance: float = 1e-13,
+    directions: SparseDirections, nq: int, coulomb: CoulombRows | None = None, *,
+    max_steps: int = 50, tolerance: float = 1e-13,
 ) -> np.ndarray | None:
-    r"""``dv/dtheta`` through Coulomb's fixed point at the central-path point of a solved
-    step, in one compiled call: :func:`central_point` (``kappa > 0``; ``kappa = 0`` the
-    solution itself), the factored :class:`KKTSystem` there and :func:`coulomb_chain` along
-    ``directions``, with the same results and errors as those calls one after the other.
+    r"""``dx[:nq]/dtheta`` along ``directions`` at the central-path point of a solution, in
+    one compiled call: :func:`central_point` (``kappa > 0``; ``kappa = 0`` the solution
+    itself), the factored :class:`KKTSystem` there and :meth:`KKTSystem.jacobian`, or with
+    ``coulomb`` :func:`coulomb_chain` (the derivative through Coulomb's fixed point on
+    those rows), with the same results and errors as those calls one after the other.
 
     None where the program is not on the compiled path or the chain's small system is
     exactly singular (callers take the general route).
@@ -1213,12 +1213,11 @@ def central_coulomb_chain(
         return None
     P, A = _dense(program)
     q, b = _vectors(program)
-    dv, ok, steps, res, fill_central, fill_kkt = _kernels().central_coulomb_chain(
+    rows = _NO_COULOMB if coulomb is None else coulomb.kernel_arguments()
+    dv, ok, steps, res, fill_central, fill_kkt = _kernels().central_derivative(
         P, q, A, b, program.layout.blocks, _order(program, P, A), _f(x), _f(s), _f(z),
         float(kappa), int(max_steps), float(tolerance), RELATIVE_FLOOR, DEGENERACY_TOLERANCE,
-        int(directions.p), *directions.kernel_arrays(), int(first_row), int(nq),
-        np.ascontiguousarray(Jt, dtype=float), np.ascontiguousarray(dJt, dtype=float),
-        np.ascontiguousarray(cols, dtype=np.int64), _f(v), float(mu), float(stick_speed))
+        int(directions.p), *directions.kernel_arrays(), int(nq), coulomb is not None, *rows)
     if kappa > 0:
         _note_fill(program, P, A, fill_central)
         if not (res <= tolerance or (steps == max_steps and res <= 1e3 * tolerance)):
@@ -1226,6 +1225,31 @@ def central_coulomb_chain(
                               f"central path at kappa={kappa} not reached: {res:.2e}")
     _note_fill(program, P, A, fill_kkt)
     return dv if ok else None
+
+
+@dataclass(frozen=True)
+class CoulombRows:
+    """Polyhedral contact rows under Coulomb's correction, for :func:`central_derivative`:
+    two rows per point from ``first_row``, shifted by ``mu |J_t,i v|`` (``J_t`` (N, k) over
+    the coordinates ``cols`` (N, k), its derivative ``dJt`` over them, at velocity ``v``)."""
+
+    first_row: int
+    Jt: np.ndarray
+    dJt: np.ndarray
+    cols: np.ndarray
+    v: np.ndarray
+    mu: float
+    stick_speed: float
+
+    def kernel_arguments(self) -> tuple[Any, ...]:
+        return (int(self.first_row), np.ascontiguousarray(self.Jt, dtype=float),
+                np.ascontiguousarray(self.dJt, dtype=float),
+                np.ascontiguousarray(self.cols, dtype=np.int64), _f(self.v), float(self.mu),
+                float(self.stick_speed))
+
+
+_NO_COULOMB = (0, np.zeros((0, 0)), np.zeros((0, 0, 0)), np.zeros((0, 0), dtype=np.int64),
+               np.zeros(0), 0.0, 0.0)
 
 
 def continued_refine(

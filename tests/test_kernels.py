@@ -233,8 +233,8 @@ def test_dense_and_sparse_lu_give_the_same_factorization(seed):
     assert singular_seen > 0
 
 
-def _sliding_step(model, n_points):
-    cfg = {"contact_model": {"name": model}}
+def _sliding_step(model, n_points, law="coulomb"):
+    cfg = {"contact_model": {"name": model}, "task": {"contact_friction": law}}
     if n_points:
         cfg["contact_model"]["n_points"] = n_points
     dyn = bilevel.make_dynamics(cfg)
@@ -243,29 +243,33 @@ def _sliding_step(model, n_points):
     return dyn, x, u
 
 
-@pytest.mark.parametrize(("model", "n_points"), [("point", None), ("fdlc", 2), ("fdlc", 32)])
+@pytest.mark.parametrize(("model", "n_points", "law"), [
+    ("point", None, "coulomb"), ("fdlc", 2, "coulomb"), ("fdlc", 32, "coulomb"),
+    ("fdlc", 2, "anitescu")])
 @pytest.mark.parametrize("kappa", [0.0, 1e-5])
-def test_fused_step_jacobians_agree_with_plain(model, n_points, kappa, monkeypatch):
-    """The Jacobians of a Coulomb step in one compiled call (central point, KKT factor,
-    directions and the fixed point's chain rule) reproduce the plain numpy route."""
+def test_fused_step_jacobians_agree_with_plain(model, n_points, law, kappa, monkeypatch):
+    """The Jacobians of a step in one compiled call (central point, KKT factor, directions
+    and, for Coulomb's law, the fixed point's chain rule) reproduce the plain numpy route."""
     import bilevel.dynamics as D
 
-    dyn, x, u = _sliding_step(model, n_points)
+    dyn, x, u = _sliding_step(model, n_points, law)
     fused = []
 
     def spy(*args, **kwargs):
-        fused.append(S.central_coulomb_chain(*args, **kwargs))
+        fused.append(S.central_derivative(*args, **kwargs))
         return fused[-1]
 
-    monkeypatch.setattr(D, "central_coulomb_chain", spy)
+    monkeypatch.setattr(D, "central_derivative", spy)
     results = []
     for compiled in (True, False):
         with S.use_compiled(compiled):
             dyn.clear_cache()
             step = dyn.solved_step(x, u)
             results.append(dyn.jacobians(x, u, kappa=kappa))
-    assert step.coulomb and len(fused) == 1 and fused[0] is not None
-    shift = dyn.task.coulomb_shift(step.data, step.solution.x[: dyn.nq], True, False)
-    assert shift.d_velocity.any()  # a sliding point: the chain rule is not the identity
+    assert len(fused) == 1 and fused[0] is not None
+    assert step.coulomb == (law == "coulomb")
+    if step.coulomb:  # a sliding point: the chain rule is not the identity
+        shift = dyn.task.coulomb_shift(step.data, step.solution.x[: dyn.nq], True, False)
+        assert shift.d_velocity.any()
     for a, b in zip(*results):
         _close(a, b, TOL["compiled"])

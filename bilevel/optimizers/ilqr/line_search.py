@@ -43,6 +43,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from bilevel._checks import all_finite
 from bilevel.errors import BilevelError, InvalidInputError
 from bilevel.optimizers.base import Cost
 
@@ -135,8 +136,9 @@ def rollout(
     J = 0.0
     step, stage = dynamics.step, (None if cost is None else cost.stage)
     if feedback is not None:
-        xs_bar, k, K = feedback.xs, feedback.k, feedback.K
-    maximum, minimum, isfinite = np.maximum, np.minimum, np.isfinite
+        xs_bar, K = feedback.xs, feedback.K
+        feedforward = us + alpha * feedback.k  # u_bar_t + alpha k_t, all t at once
+    maximum, minimum = np.maximum, np.minimum
 
     def failed(message: str, t: int, status: str) -> Trial:
         return Trial(alpha, None, None, math.inf, message, t, status)
@@ -145,7 +147,7 @@ def rollout(
         if feedback is None:
             u = us[t]
         else:  # clip(u_bar + alpha k + K (x - x_bar), lower, upper)
-            u = minimum(maximum(us[t] + alpha * k[t] + K[t] @ (x - xs_bar[t]), lower), upper)
+            u = minimum(maximum(feedforward[t] + K[t] @ (x - xs_bar[t]), lower), upper)
             us_new[t] = u
         if stage is not None:
             J += stage(x, u, t)
@@ -166,7 +168,7 @@ def rollout(
                 "dynamics", f"step returned shape {x_next.shape}, expected {x.shape}"
             )
         x = x_next
-        if not isfinite(x).all():
+        if not all_finite(x):
             return failed(f"non-finite state at t={t}", t, "nonfinite")
         xs_new[t + 1] = x
     if cost is not None:
