@@ -292,7 +292,7 @@ class BoxRotation(Task):
 
     def _program_compiled(self, q, v_prev, u):
         a = self._kernel_args
-        ok, P, qvec, A, b = kernels.box_rotation_program(
+        ok, P, qvec, A, b, phi, Jn, Jt = kernels.box_rotation_program(
             q, v_prev, u, a["inertia"], a["point_mass"], self.h, a["tau_limit"],
             a["viscous_coef"], a["half"], a["radius"], a["mu"], a["n_links"], a["stiffness"],
             a["damping"], a["rest_length"], self.n, self.m, self.sigma, a["viscous"])
@@ -300,7 +300,9 @@ class BoxRotation(Task):
             raise ConfigError("state", "FDLC points coincide")
         program = ConeProgram(P, qvec, A, b, self.cones, structure=self.structure,
                               validate=False)
-        return program, StepData(q, v_prev, u, None)
+        # the geometry the program was built from: what contact_geometry(q) would give
+        geometry = PointGeometry(phi, self._cols, Jn, Jt, None, None, None)
+        return program, StepData(q, v_prev, u, None, geometry)
 
     # ------------------------------------------------------------------ calc_diff
     def data_derivatives(self, data: StepData, velocity: bool) -> SparseDirections:

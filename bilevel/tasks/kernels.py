@@ -199,7 +199,8 @@ def chain_springs(points, h, stiffness, damping, rest_length, derivatives):
 def box_rotation_program(q, v_prev, u, inertia, point_mass, h, tau_limit, viscous_coef,
                          half, radius, mu, n_links, stiffness, damping, rest_length,
                          n, m, sigma, viscous):
-    """The box-rotation step's ``P, q, A, b`` (dense), and ``ok`` (False: points coincide).
+    """The box-rotation step's ``P, q, A, b`` (dense), ``ok`` (False: points coincide) and
+    the contact geometry ``phi, Jn, Jt`` it was built from (:func:`square_geometry`).
 
     Variables ``[v (1 + 2N), sigma, (a)]``; rows ``[friction (2), contact (2N)]``.
     """
@@ -249,7 +250,7 @@ def box_rotation_program(q, v_prev, u, inertia, point_mass, h, tau_limit, viscou
             A[row, 1 + 2 * i] = -G[2 * i + r, 1]
             A[row, 2 + 2 * i] = -G[2 * i + r, 2]
             b[row] = g[2 * i + r]
-    return ok, P, qv, A, b
+    return ok, P, qv, A, b, phi, Jn, Jt
 
 
 @njit(cache=True)
@@ -325,7 +326,8 @@ def box_signed_distance(q, half, radius, derivatives):
 def planar_push_program(q, v_prev, u, masses, h, friction_cost, corners, corner_model, c,
                         eps, block, half, radius, mu, n_links, stiffness, damping,
                         rest_length, n, m):
-    """The planar-push step's ``P, q, A, b`` (dense), and ``ok`` (False: points coincide).
+    """The planar-push step's ``P, q, A, b`` (dense), ``ok`` (False: points coincide) and
+    the contact geometry ``phi, Jn, Jt`` it was built from (:func:`square_geometry`).
 
     Variables ``[v (3 + 2N), t (4 corners or 1)]``; rows ``[friction blocks, contact (2N)]``
     as in :meth:`bilevel.tasks.planar_push.PlanarPush.program`.
@@ -386,7 +388,7 @@ def planar_push_program(q, v_prev, u, masses, h, friction_cost, corners, corner_
             A[row, 3 + 2 * i] = -G[src, 3]
             A[row, 4 + 2 * i] = -G[src, 4]
             b[row] = g[src]
-    return ok, P, qv, A, b
+    return ok, P, qv, A, b, phi, Jn, Jt
 
 
 @njit(cache=True)

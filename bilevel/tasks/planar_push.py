@@ -330,7 +330,7 @@ class PlanarPush(Task):
 
     def _program_compiled(self, q, v_prev, u):
         a = self._kernel_args
-        ok, P, qvec, A, b = kernels.planar_push_program(
+        ok, P, qvec, A, b, phi, Jn, Jt = kernels.planar_push_program(
             q, v_prev, u, a["masses"], self.h, a["friction_cost"], a["corners"],
             a["corner_model"], a["c"], self.friction_smoothing, self.block, a["half"],
             a["radius"], a["mu"], a["n_links"], a["stiffness"], a["damping"],
@@ -339,7 +339,9 @@ class PlanarPush(Task):
             raise ConfigError("state", "FDLC points coincide")
         program = ConeProgram(P, qvec, A, b, self.cones, structure=self.structure,
                               validate=False)
-        return program, StepData(q, v_prev, u, None)
+        # the geometry the program was built from: what contact_geometry(q) would give
+        geometry = PointGeometry(phi, self._cols, Jn, Jt, None, None, None)
+        return program, StepData(q, v_prev, u, None, geometry)
 
     # ------------------------------------------------------------------ calc_diff
     def data_derivatives(self, data: StepData, velocity: bool) -> SparseDirections:
