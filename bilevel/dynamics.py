@@ -57,7 +57,6 @@ from bilevel.sensitivity import (
     central_derivative,
     central_point,
     compiled_enabled,
-    coulomb_chain,
     coulomb_fixed_point,
     coulomb_shift_derivatives,
 )
@@ -511,9 +510,8 @@ class OptimizationDynamics:
                         directions: SparseDirections) -> np.ndarray:
         """:meth:`FixedPointChain.forward` for the default Coulomb correction of polyhedral
         rows: the data directions and the shifted rows' unit directions in one reduced
-        solve, the shift's derivatives and the chain rule in the same compiled call
-        (:func:`bilevel.sensitivity.coulomb_chain`; the numpy chain below where its small
-        system is exactly singular)."""
+        solve, the shift's derivatives by a compiled kernel, the chain rule by numpy (where
+        :meth:`_fused_derivative` found its small system exactly singular)."""
         program, nq = step.program, self.nq
         n, m = program.n, program.m
         rhs_x, rhs_b = directions.contract(system.x, system.z, n, m)
@@ -521,11 +519,6 @@ class OptimizationDynamics:
         rows = self.task.contact_rows
         r = rows.stop - rows.start
         geometry = self.task.contact_geometry(step.data.q, True)
-        dv = coulomb_chain(system, rhs_x, rhs_b, rows.start, nq, geometry.Jt, geometry.dJt,
-                           geometry.cols, step.solution.x[:nq], self.task.table.mu_pusher,
-                           STICK_SPEED)
-        if dv is not None:
-            return dv
         d_velocity, d_config = coulomb_shift_derivatives(
             geometry.Jt, geometry.dJt, geometry.cols, step.solution.x[:nq],
             self.task.table.mu_pusher, nq, STICK_SPEED)

@@ -871,11 +871,17 @@ def kkt_matrix(P, A, blocks, s, z):
 
 
 @njit(cache=True)
-def kkt_factor(P, A, blocks, s, z, order):
-    """``K`` and its LU factors (columns in ``order``): ``(K, factors, singular)``."""
+def kkt_factor(P, A, blocks, s, z, order, degeneracy_tolerance):
+    """``K`` and its LU factors (columns in ``order``): ``(K, factors, singular, fill)``;
+    with ``degeneracy_tolerance >= 0`` ``singular`` is also True at a point that is not
+    strictly complementary (:func:`not_strictly_complementary`); ``fill``: the factors'
+    nonzeros."""
     K = kkt_matrix(P, A, blocks, s, z)
     factors, _, singular = lu_factor(K, order)
-    return K, factors, singular
+    if (not singular and degeneracy_tolerance >= 0
+            and not_strictly_complementary(blocks, s, z, degeneracy_tolerance)):
+        singular = True
+    return K, factors, singular, factors[3].shape[0] + factors[6].shape[0]
 
 
 @njit(cache=True)
@@ -886,16 +892,6 @@ def not_strictly_complementary(blocks, s, z, tolerance):
     for i in range(s.shape[0]):
         scale = max(scale, abs(s[i]), abs(z[i]))
     return min_eigenvalue(blocks, s + z) <= tolerance * scale
-
-
-@njit(cache=True)
-def kkt_factor_checked(P, A, blocks, s, z, order, degeneracy_tolerance):
-    """:func:`kkt_factor` with ``singular`` also True at a point that is not strictly
-    complementary; returns ``(K, factors, singular, fill)``."""
-    K, factors, singular = kkt_factor(P, A, blocks, s, z, order)
-    if not singular and not_strictly_complementary(blocks, s, z, degeneracy_tolerance):
-        singular = True
-    return K, factors, singular, factors[3].shape[0] + factors[6].shape[0]
 
 
 @njit(cache=True)
@@ -1086,8 +1082,7 @@ def _newton(P, q, A, b, blocks, x, s, z, kappa, identity, order):
         if blocks[bl, 0] == ZERO:
             for i in range(blocks[bl, 1], blocks[bl, 1] + blocks[bl, 2]):
                 r3[i] = s[i]
-    K, factors, singular = kkt_factor(P, A, blocks, s, z, order)
-    fill = factors[3].shape[0] + factors[6].shape[0]
+    K, factors, singular, fill = kkt_factor(P, A, blocks, s, z, order, -1.0)
     zr2 = arrow_times(blocks, z, r2.reshape(m, 1), True)
     rhs = np.empty((n + m, 1))
     for i in range(n):
@@ -1201,8 +1196,8 @@ def coulomb_fixed_point(P, q, A, b0, blocks, order, row0, nq, Jt, cols, mu, stic
         if size <= tolerance:
             return x, s, z, residual, shift, programs, 0, objective
         if size < best:
-            K, factors, singular, _ = kkt_factor_checked(P, A, blocks, s, z, order,
-                                                         degeneracy_tolerance)
+            K, factors, singular, _ = kkt_factor(P, A, blocks, s, z, order,
+                                                 degeneracy_tolerance)
             rhs_x = np.zeros((n, r))
             rhs_b = np.zeros((m, r))
             for j in range(r):
@@ -1356,7 +1351,7 @@ def central_derivative(P, q, A, b, blocks, order, x, s, z, kappa, max_steps, tol
                        dA_v, db, nq, coulomb, row0, Jt, dJt, cols, v, mu, stick_speed):
     """The step Jacobian's compiled path in one call: the central-path point at ``kappa``
     (:func:`central_point`; ``kappa = 0``: the point as given), the factored KKT matrix
-    there (:func:`kkt_factor_checked`), the data directions (:func:`contract`) and, with
+    there (:func:`kkt_factor`, degeneracy tested), the data directions (:func:`contract`) and, with
     ``coulomb``, the fixed point's chain rule (:func:`coulomb_chain`; else the program's own
     ``dx[:nq]``). Returns ``(dv, ok, steps, residual, fill_central, fill_kkt)``: ``ok`` as
     for :func:`coulomb_chain`; ``steps`` and ``residual`` of the central point (0 and 0.0
@@ -1369,8 +1364,8 @@ def central_derivative(P, q, A, b, blocks, order, x, s, z, kappa, max_steps, tol
     if kappa > 0:
         x, s, z, steps, residual, fill_central = central_point(
             P, q, A, b, blocks, x, s, z, kappa, max_steps, tolerance, floor, order)
-    K, factors, singular, fill_kkt = kkt_factor_checked(P, A, blocks, s, z, order,
-                                                        degeneracy_tolerance)
+    K, factors, singular, fill_kkt = kkt_factor(P, A, blocks, s, z, order,
+                                                degeneracy_tolerance)
     rhs_x, rhs_b = contract(p, n, m, x, z, dP_r, dP_c, dP_k, dP_v, dq, dA_r, dA_c, dA_k,
                             dA_v, db)
     if not coulomb:

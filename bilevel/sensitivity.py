@@ -567,7 +567,7 @@ class KKTSystem:
             P, A = _dense(program)
             self._A = A
             self._zc = _f(z)
-            K, factors, singular, fill = _kernels().kkt_factor_checked(
+            K, factors, singular, fill = _kernels().kkt_factor(
                 P, A, layout.blocks, _f(s), self._zc, _order(program, P, A),
                 DEGENERACY_TOLERANCE)
             _note_fill(program, P, A, fill)
@@ -1167,27 +1167,6 @@ def coulomb_shift_derivatives(
     return d_velocity, d_config
 
 
-def coulomb_chain(
-    system: KKTSystem, rhs_x: np.ndarray, rhs_b: np.ndarray, first_row: int, nq: int,
-    Jt: np.ndarray, dJt: np.ndarray, cols: np.ndarray, v: np.ndarray, mu: float,
-    stick_speed: float,
-) -> np.ndarray | None:
-    r"""``dv/dtheta`` (nq, p) through Coulomb's fixed point on polyhedral contact rows, in one
-    compiled call on a factored compiled-path ``system``: the data directions ``rhs_x``,
-    ``rhs_b`` (as :meth:`KKTSystem.solve_reduced`) and the shifted rows' unit directions
-    solved together, the shift's derivatives (:func:`coulomb_shift_derivatives` at ``v``)
-    and the chain rule ``(I - S_c c_v) dv = S_theta + S_c [c_q, 0]`` solved by dense LU.
-    None where ``I - S_c c_v`` is exactly singular (callers take the numpy chain)."""
-    K, factors, singular = system._factors
-    dv, ok = _kernels().coulomb_chain(
-        K, factors, singular, system._A, system.program.layout.blocks, system._zc,
-        np.ascontiguousarray(rhs_x, dtype=float), np.ascontiguousarray(rhs_b, dtype=float),
-        int(first_row), int(nq), np.ascontiguousarray(Jt, dtype=float),
-        np.ascontiguousarray(dJt, dtype=float), np.ascontiguousarray(cols, dtype=np.int64),
-        _f(v), float(mu), float(stick_speed))
-    return dv if ok else None
-
-
 def central_derivative(
     program: ConeProgram, x: np.ndarray, s: np.ndarray, z: np.ndarray, kappa: float,
     directions: SparseDirections, nq: int, coulomb: CoulombRows | None = None, *,
@@ -1196,8 +1175,9 @@ def central_derivative(
     r"""``dx[:nq]/dtheta`` along ``directions`` at the central-path point of a solution, in
     one compiled call: :func:`central_point` (``kappa > 0``; ``kappa = 0`` the solution
     itself), the factored :class:`KKTSystem` there and :meth:`KKTSystem.jacobian`, or with
-    ``coulomb`` :func:`coulomb_chain` (the derivative through Coulomb's fixed point on
-    those rows), with the same results and errors as those calls one after the other.
+    ``coulomb`` the chain rule through Coulomb's fixed point on those rows,
+    ``(I - S_c c_v) dv = S_theta + S_c [c_q, 0]`` (``S`` the program's derivative, ``c`` the
+    shift): the same results and errors as those steps one after the other.
 
     None where the program is not on the compiled path or the chain's small system is
     exactly singular (callers take the general route).
