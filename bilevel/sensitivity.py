@@ -295,8 +295,19 @@ def _vectors(program: ConeProgram) -> tuple[np.ndarray, np.ndarray]:
 
 
 def _f(v: np.ndarray) -> np.ndarray:
-    """A float64 contiguous 1-D copy-free view where possible."""
-    return np.ascontiguousarray(v, dtype=float)
+    """``v`` as a float64 C-contiguous writable array, copied only where it is not one.
+
+    numba compiles a kernel per argument type and types a read-only array as another type
+    than a writable one (a broadcast or a flagged array reaching a kernel would compile it
+    once more), so every array the kernels take is normalized here or by :func:`_i`."""
+    a = np.ascontiguousarray(v, dtype=float)
+    return a if a.flags.writeable else a.copy()
+
+
+def _i(v: np.ndarray) -> np.ndarray:
+    """:func:`_f` for int64 arrays."""
+    a = np.ascontiguousarray(v, dtype=np.int64)
+    return a if a.flags.writeable else a.copy()
 
 
 # --------------------------------------------------------------------------- residual
@@ -800,15 +811,12 @@ class SparseDirections:
     def kernel_arrays(self) -> tuple[np.ndarray, ...]:
         """The directions as the compiled kernels take them: ``dP`` (rows, cols, direction,
         values), ``dq``, ``dA`` (the same four), ``db``; (0, 0) arrays for absent ones."""
-        def ints(a):
-            return np.ascontiguousarray(a, dtype=np.int64)
-
         dP = self.dP or (_NO_INT, _NO_INT, _NO_INT, _NO_FLOAT)
         dA = self.dA or (_NO_INT, _NO_INT, _NO_INT, _NO_FLOAT)
-        dq = _NO_MATRIX if self.dq is None else np.ascontiguousarray(self.dq, dtype=float)
-        db = _NO_MATRIX if self.db is None else np.ascontiguousarray(self.db, dtype=float)
-        return (ints(dP[0]), ints(dP[1]), ints(dP[2]), _f(dP[3]), dq, ints(dA[0]),
-                ints(dA[1]), ints(dA[2]), _f(dA[3]), db)
+        dq = _NO_MATRIX if self.dq is None else _f(self.dq)
+        db = _NO_MATRIX if self.db is None else _f(self.db)
+        return (_i(dP[0]), _i(dP[1]), _i(dP[2]), _f(dP[3]), dq, _i(dA[0]), _i(dA[1]),
+                _i(dA[2]), _f(dA[3]), db)
 
     def contract(
         self, x: np.ndarray, z: np.ndarray, n: int, m: int

@@ -670,5 +670,23 @@ def _run_parallel(runs: list[RunSpec], store: _RunFiles, executor: Any, seed: in
 
     tasks = [Task(spec.id, _payload(spec)) for spec in runs]
     progress.runs_done(0, len(runs))
+    todo = [spec for spec in runs if not (resume and store.has(store.digests[spec.id]))]
+    _warm_up(executor, todo, seed)
     run_tasks(_run_task, tasks, executor=executor, root_seed=seed, store=store, resume=resume,
               progress=progress.runs_done)
+
+
+def _warm_up(executor: Any, runs: list[RunSpec], seed: int) -> None:
+    """With local worker processes, compile the kernels' two parts in two of them before
+    the runs (:mod:`bilevel.warmup`: halves a new machine's first compilation; with a warm
+    cache it only loads what the workers' first runs would load)."""
+    from bilevel.executors import LocalExecutor, task_seed
+    from bilevel.warmup import PARTS, warm_up
+
+    if not runs or not isinstance(executor, LocalExecutor) or executor.workers < 2:
+        return
+    config = runs[0].config.to_dict()
+    jobs = [(f"warmup-{part}", {"part": part, "config": config},
+             task_seed(seed, f"warmup-{part}")) for part in PARTS]
+    for _ in executor.run(warm_up, jobs):
+        pass

@@ -124,12 +124,12 @@ def backward_pass(
     """
     kernels = _compiled_kernels()
     if kernels is not None:
-        f = np.ascontiguousarray
+        from bilevel.sensitivity import _f  # float64, C-contiguous, writable: one signature
+
         status, _, k, K, dV = kernels.free_backward_pass(
-            f(As, dtype=float), f(Bs, dtype=float), f(d.lx, dtype=float),
-            f(d.lxx, dtype=float), f(d.lu, dtype=float), f(d.luu, dtype=float),
-            f(d.lux, dtype=float), f(lower - us, dtype=float), f(upper - us, dtype=float),
-            float(mu), bool(np.any(np.isfinite(lower)) or np.any(np.isfinite(upper))))
+            _f(As), _f(Bs), _f(d.lx), _f(d.lxx), _f(d.lu), _f(d.luu), _f(d.lux),
+            _f(lower - us), _f(upper - us), float(mu),
+            bool(np.any(np.isfinite(lower)) or np.any(np.isfinite(upper))))
         if status == kernels.OK:
             return BackwardPass(k, K, dV, True, None, _gradient_norm(k, us),
                                 np.zeros(us.shape, dtype=bool))
