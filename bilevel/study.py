@@ -671,22 +671,31 @@ def _run_parallel(runs: list[RunSpec], store: _RunFiles, executor: Any, seed: in
     tasks = [Task(spec.id, _payload(spec)) for spec in runs]
     progress.runs_done(0, len(runs))
     todo = [spec for spec in runs if not (resume and store.has(store.digests[spec.id]))]
-    _warm_up(executor, todo, seed)
+    seconds = _warm_up(executor, todo, seed)
+    if seconds > WARM_UP_NOTE_S:
+        progress.note(f"compiled the numba kernels in {seconds:.0f} s (once per machine: "
+                      "they are cached)")
     run_tasks(_run_task, tasks, executor=executor, root_seed=seed, store=store, resume=resume,
               progress=progress.runs_done)
 
 
-def _warm_up(executor: Any, runs: list[RunSpec], seed: int) -> None:
+#: a warm-up longer than this [s] compiled something, and the progress says so
+WARM_UP_NOTE_S = 5.0
+
+
+def _warm_up(executor: Any, runs: list[RunSpec], seed: int) -> float:
     """With local worker processes, compile the kernels' two parts in two of them before
     the runs (:mod:`bilevel.warmup`: halves a new machine's first compilation; with a warm
-    cache it only loads what the workers' first runs would load)."""
+    cache it only loads what the workers' first runs would load); returns its seconds."""
     from bilevel.executors import LocalExecutor, task_seed
     from bilevel.warmup import PARTS, warm_up
 
     if not runs or not isinstance(executor, LocalExecutor) or executor.workers < 2:
-        return
+        return 0.0
+    started = time.perf_counter()
     config = runs[0].config.to_dict()
     jobs = [(f"warmup-{part}", {"part": part, "config": config},
              task_seed(seed, f"warmup-{part}")) for part in PARTS]
     for _ in executor.run(warm_up, jobs):
         pass
+    return time.perf_counter() - started
