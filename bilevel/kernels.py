@@ -4,10 +4,14 @@ The same algorithms as the plain numpy code in :mod:`bilevel.sensitivity` and
 :mod:`bilevel.cone_algebra`, written as loops over a cone layout given as a small int array
 ``blocks`` (n_blocks, 3) of rows ``[kind, first row, dim]`` (kind 0 zero, 1 orthant, 2 SOC;
 :attr:`bilevel.ConeLayout.blocks`). They allocate little, call no BLAS (so no thread pool is
-ever woken for these small solves) and exploit zeros: the LU factorization (left-looking,
-partial pivoting, in a fill-reducing column order computed once per structure) and its
-triangular solves run over the nonzeros only, so the block-diagonal cone parts and the
-banded task programs cost what their nonzeros cost.
+ever woken for these small solves) and exploit zeros: above :data:`DENSE_LU_MAX` rows the LU
+factorization (left-looking, partial pivoting, in a fill-reducing column order computed once
+per structure) and its triangular solves run over the nonzeros only, so the block-diagonal
+cone parts and the banded task programs cost what their nonzeros cost; below it a dense
+elimination with the same pivots is cheaper than that bookkeeping. Some kernels fuse a whole
+step of the hot path (:func:`coulomb_fixed_point`, :func:`central_derivative`): one call
+from Python instead of several, at the price of a longer first compilation
+(:mod:`bilevel.warmup` compiles them in parallel before a study's runs).
 
 Nothing here is public API: :mod:`bilevel.sensitivity` dispatches to these functions for
 dense programs (see :func:`bilevel.sensitivity.compiled`). The first call of each kernel
