@@ -1319,7 +1319,7 @@ def coulomb_chain(K, factors, singular, A, blocks, z, rhs_x, rhs_b, row0, nq, Jt
         for j in range(nq):
             if d_velocity[a, j] != 0.0 or d_config[a, j] != 0.0:
                 sliding = True
-    if not sliding:  # every point sticks or is apart: the shift is constant
+    if not sliding:  # every point sticks or is apart (or no rows): the shift is constant
         dx, _, _ = solve_reduced(K, factors, singular, A, blocks, z, rhs_x, rhs_b)
         return np.ascontiguousarray(dx[:nq]), True
     both_x = np.zeros((n, p + r))
@@ -1352,14 +1352,14 @@ def coulomb_chain(K, factors, singular, A, blocks, z, rhs_x, rhs_b, row0, nq, Jt
 @njit(cache=True)
 def central_derivative(P, q, A, b, blocks, order, x, s, z, kappa, max_steps, tolerance, floor,
                        degeneracy_tolerance, p, dP_r, dP_c, dP_k, dP_v, dq, dA_r, dA_c, dA_k,
-                       dA_v, db, nq, coulomb, row0, Jt, dJt, cols, v, mu, stick_speed):
+                       dA_v, db, nq, row0, Jt, dJt, cols, v, mu, stick_speed):
     """The step Jacobian's compiled path in one call: the central-path point at ``kappa``
     (:func:`central_point`; ``kappa = 0``: the point as given), the factored KKT matrix
-    there (:func:`kkt_factor`, degeneracy tested), the data directions (:func:`contract`) and, with
-    ``coulomb``, the fixed point's chain rule (:func:`coulomb_chain`; else the program's own
-    ``dx[:nq]``). Returns ``(dv, ok, steps, residual, fill_central, fill_kkt)``: ``ok`` as
-    for :func:`coulomb_chain`; ``steps`` and ``residual`` of the central point (0 and 0.0
-    for ``kappa = 0``) for the caller's check.
+    there (:func:`kkt_factor`, degeneracy tested), the data directions (:func:`contract`) and
+    the fixed point's chain rule on the Coulomb rows ``Jt`` (:func:`coulomb_chain`; with no
+    rows, ``Jt`` (0, 0), the program's own ``dx[:nq]``). Returns ``(dv, ok, steps,
+    residual, fill_central, fill_kkt)``: ``ok`` as for :func:`coulomb_chain`; ``steps`` and
+    ``residual`` of the central point (0 and 0.0 for ``kappa = 0``) for the caller's check.
     """
     n, m = P.shape[0], A.shape[0]
     steps = 0
@@ -1372,9 +1372,6 @@ def central_derivative(P, q, A, b, blocks, order, x, s, z, kappa, max_steps, tol
                                                 degeneracy_tolerance)
     rhs_x, rhs_b = contract(p, n, m, x, z, dP_r, dP_c, dP_k, dP_v, dq, dA_r, dA_c, dA_k,
                             dA_v, db)
-    if not coulomb:
-        dx, _, _ = solve_reduced(K, factors, singular, A, blocks, z, rhs_x, rhs_b)
-        return np.ascontiguousarray(dx[:nq]), True, steps, residual, fill_central, fill_kkt
     dv, ok = coulomb_chain(K, factors, singular, A, blocks, z, rhs_x, rhs_b, row0, nq, Jt, dJt,
                            cols, v, mu, stick_speed)
     return dv, ok, steps, residual, fill_central, fill_kkt

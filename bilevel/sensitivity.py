@@ -274,40 +274,34 @@ def _dense(program: ConeProgram) -> tuple[np.ndarray, np.ndarray]:
     """``(P, A)`` as C-contiguous float arrays (converted copies are kept on the program)."""
     P, A = program.P, program.A
     if (type(P) is np.ndarray and type(A) is np.ndarray and P.dtype == np.float64
-            and A.dtype == np.float64 and P.flags.c_contiguous and A.flags.c_contiguous):
+            and A.dtype == np.float64 and P.flags.c_contiguous and A.flags.c_contiguous
+            and P.flags.writeable and A.flags.writeable):
         return P, A
     cached = program.__dict__.get("_dense_c")
     if cached is None or cached[0] is not P or cached[1] is not A:
         Pd, Ad = program.dense()
-        cached = (P, A, np.ascontiguousarray(Pd, dtype=float),
-                  np.ascontiguousarray(Ad, dtype=float))
+        cached = (P, A, _f(Pd), _f(Ad))
         program.__dict__["_dense_c"] = cached
     return cached[2], cached[3]
 
 
 def _vectors(program: ConeProgram) -> tuple[np.ndarray, np.ndarray]:
-    q, b = program.q, program.b
-    if type(q) is not np.ndarray or q.dtype != np.float64:
-        q = np.asarray(q, dtype=float)
-    if type(b) is not np.ndarray or b.dtype != np.float64:
-        b = np.asarray(b, dtype=float)
-    return q, b
+    return _f(program.q), _f(program.b)
 
 
-def _f(v: np.ndarray) -> np.ndarray:
-    """``v`` as a float64 C-contiguous writable array, copied only where it is not one.
+def _f(v: np.ndarray, dtype: Any = np.float64) -> np.ndarray:
+    """``v`` as a C-contiguous writable array of ``dtype``, copied only where it is not one.
 
     numba compiles a kernel per argument type and types a read-only array as another type
     than a writable one (a broadcast or a flagged array reaching a kernel would compile it
-    once more), so every array the kernels take is normalized here or by :func:`_i`."""
-    a = np.ascontiguousarray(v, dtype=float)
+    once more), so every array the kernels take goes through here (or :func:`_i`)."""
+    a = np.ascontiguousarray(v, dtype=dtype)
     return a if a.flags.writeable else a.copy()
 
 
 def _i(v: np.ndarray) -> np.ndarray:
     """:func:`_f` for int64 arrays."""
-    a = np.ascontiguousarray(v, dtype=np.int64)
-    return a if a.flags.writeable else a.copy()
+    return _f(v, np.int64)
 
 
 # --------------------------------------------------------------------------- residual
@@ -625,7 +619,7 @@ class KKTSystem:
     def _solve(self, rhs: np.ndarray, trans: bool = False) -> np.ndarray:
         if self.path == "compiled":
             vector = rhs.ndim == 1
-            r = np.ascontiguousarray(rhs.reshape(-1, 1) if vector else rhs, dtype=float)
+            r = _f(rhs.reshape(-1, 1) if vector else rhs)
             out = _kernels().kkt_solve(*self._factors, r, trans)
             return out[:, 0] if vector else out
         if self._lu is not None:
@@ -643,8 +637,8 @@ class KKTSystem:
         """
         if self.path == "compiled":
             vector = rhs_x.ndim == 1
-            rx = np.ascontiguousarray(rhs_x.reshape(-1, 1) if vector else rhs_x, dtype=float)
-            rb = np.ascontiguousarray(rhs_b.reshape(-1, 1) if vector else rhs_b, dtype=float)
+            rx = _f(rhs_x.reshape(-1, 1) if vector else rhs_x)
+            rb = _f(rhs_b.reshape(-1, 1) if vector else rhs_b)
             dx, dz, ds = _kernels().solve_reduced(*self._factors, self._A,
                                                   self.program.layout.blocks, self._zc, rx, rb)
             if vector:
@@ -663,7 +657,7 @@ class KKTSystem:
     def _zt_times(self, v: np.ndarray) -> np.ndarray:
         if self.path == "compiled":
             return _kernels().arrow_times(self.program.layout.blocks, self._zc,
-                                          np.ascontiguousarray(v.reshape(-1, 1)), True)[:, 0]
+                                          _f(v.reshape(-1, 1)), True)[:, 0]
         return self._Zt @ v
 
     def jacobian(
@@ -1150,9 +1144,8 @@ def coulomb_fixed_point(
     q, b = _vectors(base)
     x, s, z = start
     x, s, z, residual, shift, programs, status, objective = _kernels().coulomb_fixed_point(
-        P, q, A, b, base.layout.blocks, _order(base, P, A), int(first_row), int(nq),
-        np.ascontiguousarray(Jt, dtype=float), np.ascontiguousarray(cols, dtype=np.int64),
-        float(mu), float(stick_speed), _f(x), _f(s), _f(z), _f(shift), int(max_programs),
+        P, q, A, b, base.layout.blocks, _order(base, P, A), int(first_row), int(nq), _f(Jt),
+        _i(cols), float(mu), float(stick_speed), _f(x), _f(s), _f(z), _f(shift), int(max_programs),
         float(tolerance), int(max_steps), 1e-13, RELATIVE_FLOOR, float(kkt_tolerance),
         DEGENERACY_TOLERANCE)
     if status != 0:
@@ -1169,8 +1162,7 @@ def coulomb_shift_derivatives(
     / d q[cols[i, b]]``): two dense (2N, nq) arrays, compiled (0 at a sticking point,
     ``|J_t v| <= stick_speed``, where ``|.|`` has its kink)."""
     _, d_velocity, d_config = _kernels().anitescu_shift_derivatives(
-        np.ascontiguousarray(Jt, dtype=float), np.ascontiguousarray(dJt, dtype=float),
-        np.ascontiguousarray(cols, dtype=np.int64), _f(v), float(mu), float(stick_speed),
+        _f(Jt), _f(dJt), _i(cols), _f(v), float(mu), float(stick_speed),
         int(nq))
     return d_velocity, d_config
 
@@ -1205,7 +1197,7 @@ def central_derivative(
     dv, ok, steps, res, fill_central, fill_kkt = _kernels().central_derivative(
         P, q, A, b, program.layout.blocks, _order(program, P, A), _f(x), _f(s), _f(z),
         float(kappa), int(max_steps), float(tolerance), RELATIVE_FLOOR, DEGENERACY_TOLERANCE,
-        int(directions.p), *directions.kernel_arrays(), int(nq), coulomb is not None, *rows)
+        int(directions.p), *directions.kernel_arrays(), int(nq), *rows)
     if kappa > 0:
         _note_fill(program, P, A, fill_central)
         if not (res <= tolerance or (steps == max_steps and res <= 1e3 * tolerance)):
@@ -1230,10 +1222,8 @@ class CoulombRows:
     stick_speed: float
 
     def kernel_arguments(self) -> tuple[Any, ...]:
-        return (int(self.first_row), np.ascontiguousarray(self.Jt, dtype=float),
-                np.ascontiguousarray(self.dJt, dtype=float),
-                np.ascontiguousarray(self.cols, dtype=np.int64), _f(self.v), float(self.mu),
-                float(self.stick_speed))
+        return (int(self.first_row), _f(self.Jt), _f(self.dJt), _i(self.cols), _f(self.v),
+                float(self.mu), float(self.stick_speed))
 
 
 _NO_COULOMB = (0, np.zeros((0, 0)), np.zeros((0, 0, 0)), np.zeros((0, 0), dtype=np.int64),

@@ -60,6 +60,38 @@ def _cholesky_solve(L, R):
 
 
 @njit(cache=True)
+def _times(M, N, out):
+    """``out = M N``."""
+    for i in range(M.shape[0]):
+        for j in range(N.shape[1]):
+            acc = 0.0
+            for p in range(M.shape[1]):
+                acc += M[i, p] * N[p, j]
+            out[i, j] = acc
+
+
+@njit(cache=True)
+def _plus_transposed_times(C, M, N, out):
+    """``out = C + M' N``."""
+    for i in range(M.shape[1]):
+        for j in range(N.shape[1]):
+            acc = C[i, j]
+            for p in range(M.shape[0]):
+                acc += M[p, i] * N[p, j]
+            out[i, j] = acc
+
+
+@njit(cache=True)
+def _plus_transposed_times_vector(c, M, v, out):
+    """``out = c + M' v``."""
+    for i in range(M.shape[1]):
+        acc = c[i]
+        for p in range(M.shape[0]):
+            acc += M[p, i] * v[p]
+        out[i] = acc
+
+
+@njit(cache=True)
 def free_backward_pass(As, Bs, lx, lxx, lu, luu, lux, lo, hi, mu, bounded):
     """The Gauss-Newton backward pass with every feedforward inside its box.
 
@@ -88,42 +120,13 @@ def free_backward_pass(As, Bs, lx, lxx, lu, luu, lux, lo, hi, mu, bounded):
     QuuK_Qux = np.empty((nu, nx))
     for t in range(T - 1, -1, -1):
         A, B = As[t], Bs[t]
-        for i in range(nx):
-            for j in range(nx):
-                acc = 0.0
-                for p in range(nx):
-                    acc += Vxx[i, p] * A[p, j]
-                VxxA[i, j] = acc
-            for j in range(nu):
-                acc = 0.0
-                for p in range(nx):
-                    acc += Vxx[i, p] * B[p, j]
-                VxxB[i, j] = acc
-        for i in range(nx):
-            acc = lx[t, i]
-            for p in range(nx):
-                acc += A[p, i] * Vx[p]
-            Qx[i] = acc
-            for j in range(nx):
-                acc = lxx[t, i, j]
-                for p in range(nx):
-                    acc += A[p, i] * VxxA[p, j]
-                Qxx[i, j] = acc
-        for i in range(nu):
-            acc = lu[t, i]
-            for p in range(nx):
-                acc += B[p, i] * Vx[p]
-            Qu[i] = acc
-            for j in range(nu):
-                acc = luu[t, i, j]
-                for p in range(nx):
-                    acc += B[p, i] * VxxB[p, j]
-                Quu[i, j] = acc
-            for j in range(nx):
-                acc = lux[t, i, j]
-                for p in range(nx):
-                    acc += B[p, i] * VxxA[p, j]
-                Qux[i, j] = acc
+        _times(Vxx, A, VxxA)
+        _times(Vxx, B, VxxB)
+        _plus_transposed_times_vector(lx[t], A, Vx, Qx)  # Q_x = l_x + A'V_x
+        _plus_transposed_times(lxx[t], A, VxxA, Qxx)  # Q_xx = l_xx + A'V_xx A
+        _plus_transposed_times_vector(lu[t], B, Vx, Qu)  # Q_u = l_u + B'V_x
+        _plus_transposed_times(luu[t], B, VxxB, Quu)  # Q_uu = l_uu + B'V_xx B
+        _plus_transposed_times(lux[t], B, VxxA, Qux)  # Q_ux = l_ux + B'V_xx A
         for i in range(nu):
             for j in range(i + 1):
                 sym = 0.5 * (Quu[i, j] + Quu[j, i])
