@@ -26,7 +26,8 @@ separately, ``first_call``). Per contact model (point, FDLC N = 2):
 
 Then: ``ilqr``, per backend, the FDLC 20-degree plan's wall time (``ilqr_s``) and
 ``lower_level_solves`` with the default (Coulomb) contact and, for Clarabel, with
-Anitescu's cone throughout; ``point_count``, step + ``A, B`` for FDLC with N = 2, 4, 8, 16,
+Anitescu's cone throughout, and ``ilqr.profile``, where the Clarabel plan's time goes
+(:func:`plan_profile`); ``point_count``, step + ``A, B`` for FDLC with N = 2, 4, 8, 16,
 32 points; ``horizon``, the FDLC 20-degree plan for T = 26, 52, 104 (time, solves,
 iterations, time per iteration and step).
 """
@@ -34,6 +35,9 @@ iterations, time per iteration and step).
 from __future__ import annotations
 
 import argparse
+import collections
+import contextlib
+import functools
 import json
 import os
 import statistics
@@ -270,6 +274,85 @@ def _plan(cfg: dict[str, Any]) -> dict[str, Any]:
             "horizon": spec.config.task.horizon}
 
 
+@contextlib.contextmanager
+def _timers(targets: list[tuple[Any, str, str]], totals: dict[str, float],
+            calls: dict[str, int]):
+    """``cls.name`` of every ``(cls, name, bucket)`` timed into ``totals[bucket]`` (seconds)
+    and ``calls[bucket]`` while the block runs; the methods are restored afterwards."""
+    saved = [(cls, name, cls.__dict__[name]) for cls, name, _ in targets]
+
+    def timed(function, bucket):
+        @functools.wraps(function)
+        def wrapper(*args, **kwargs):
+            t0 = time.perf_counter()
+            try:
+                return function(*args, **kwargs)
+            finally:
+                totals[bucket] += time.perf_counter() - t0
+                calls[bucket] += 1
+        return wrapper
+
+    try:
+        for (cls, name, bucket), (_, _, function) in zip(targets, saved):
+            setattr(cls, name, timed(function, bucket))
+        yield
+    finally:
+        for cls, name, function in saved:
+            setattr(cls, name, function)
+
+
+def plan_profile(cfg: dict[str, Any]) -> dict[str, Any]:
+    """Where one plan's wall time goes: ``dynamics.step`` (every rollout step, its backend
+    calls included), ``jacobians``, the cost terms (``SumCost``'s values and derivatives),
+    the LQR backward passes, and ``other_s`` for the rest (the line search's own work, the
+    upper level's bookkeeping). The backend calls (programs the backend solved, wherever)
+    are split into ``first`` (no earlier solution of that time step in that model: a
+    stage's first rollout) and ``missed`` (the warm-started Newton steps from an earlier
+    solution missed the tolerance). Timers add about a microsecond per call."""
+    from bilevel.costs import SumCost
+    from bilevel.dynamics import OptimizationDynamics
+    from bilevel.optimizers.ilqr.solver import StageSolver
+    from bilevel.study import plan_runs, run_one
+
+    totals: dict[str, float] = collections.defaultdict(float)
+    calls: dict[str, int] = collections.defaultdict(int)
+    solve_program = OptimizationDynamics._solve_program
+
+    def counted_solve_program(self, program, x, u, t, start=None):
+        before = self.solve_count - self.warm_count
+        t0 = time.perf_counter()
+        try:
+            return solve_program(self, program, x, u, t, start)
+        finally:
+            if self.solve_count - self.warm_count > before:
+                bucket = "backend_first" if start is None else "backend_missed"
+                totals[bucket] += time.perf_counter() - t0
+                calls[bucket] += 1
+
+    targets = [(OptimizationDynamics, "step", "step"),
+               (OptimizationDynamics, "jacobians", "jacobians"),
+               (StageSolver, "backward_pass", "backward_pass")]
+    targets += [(SumCost, name, "cost") for name in
+                ("stage", "terminal", "stage_derivatives_batch", "terminal_derivatives")]
+    spec = plan_runs(cfg)[0]
+    OptimizationDynamics._solve_program = counted_solve_program
+    try:
+        with _timers(targets, totals, calls):
+            t0 = time.perf_counter()
+            row, _, _ = run_one(spec)
+            wall = time.perf_counter() - t0
+    finally:
+        OptimizationDynamics._solve_program = solve_program
+    out: dict[str, Any] = {"wall_s": wall, "lower_level_solves": row["lower_level_solves"]}
+    for bucket in ("step", "jacobians", "cost", "backward_pass", "backend_first",
+                   "backend_missed"):
+        out[f"{bucket}_s"] = totals[bucket]
+        out[f"{bucket}_calls"] = calls[bucket]
+    out["other_s"] = wall - sum(totals[b] for b in ("step", "jacobians", "cost",
+                                                     "backward_pass"))
+    return out
+
+
 #: Anitescu's cone throughout: one program per step, the study as the issue's targets state it
 ANITESCU = {"task": {"contact_friction": "anitescu"},
             "optimizer": {"kappa_schedule": [1e-3, 1e-5, 1e-7],
@@ -292,6 +375,8 @@ def _ilqr_table(backends: list[str], quick: bool) -> dict[str, Any]:
                 out["clarabel (anitescu)"] = _plan({**base, **ANITESCU, "optimizer": opt})
         except Exception as exc:
             out[name] = {"error": str(exc)}
+    if "clarabel" in backends:
+        out["profile"] = plan_profile(base)
     return out
 
 
@@ -418,7 +503,7 @@ def format_table(result: dict[str, Any]) -> str:
     if result["ilqr"]:
         lines.append("plan fdlc 20 deg:")
         for name, row in result["ilqr"].items():
-            if name == "run":
+            if name in ("run", "profile"):
                 continue
             if "ilqr_s" in row:
                 lines.append(f"  {name:<22} {row['ilqr_s']:7.2f} s {row['lower_level_solves']:7d}"
@@ -427,6 +512,18 @@ def format_table(result: dict[str, Any]) -> str:
                              f"{row['final_error_deg']:+.4f} deg")
             else:
                 lines.append(f"  {name:<22} {row.get('skipped') or row.get('error')}")
+    profile = result["ilqr"].get("profile") if result["ilqr"] else None
+    if profile:
+        wall = profile["wall_s"]
+        lines.append(f"  where the clarabel plan's {wall:.2f} s go (timed once more):")
+        for bucket in ("step", "backend_first", "backend_missed", "jacobians", "cost",
+                       "backward_pass"):
+            seconds, n = profile[f"{bucket}_s"], profile[f"{bucket}_calls"]
+            lines.append(f"    {bucket:<15} {seconds:6.3f} s {100 * seconds / wall:5.1f}% "
+                         f"{n:7d} calls {1e6 * seconds / max(1, n):7.1f} us each")
+        lines.append(f"    {'other':<15} {profile['other_s']:6.3f} s "
+                     f"{100 * profile['other_s'] / wall:5.1f}%  (backend calls are inside "
+                     "step and jacobians)")
     if result["horizon"]:
         lines.append("horizon (fdlc 20 deg, clarabel):")
         for T, row in result["horizon"].items():

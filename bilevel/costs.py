@@ -163,8 +163,10 @@ class QuadraticCost:
         return u if ur is None else u - ur
 
     def stage(self, x, u, t):
-        dx = np.asarray(x, dtype=float) - self._xr(t)
-        du = self._du(u, t)
+        # the same products as stage_derivatives' (x, u are float arrays on the hot path)
+        dx = (x if type(x) is np.ndarray else np.asarray(x, dtype=float)) - (
+            self.x_goal if self.x_ref is None else self._xr(t))
+        du = (u if type(u) is np.ndarray and self.u_ref is None else self._du(u, t))
         return float(dx @ self.Q @ dx + du @ self.R @ du)
 
     def stage_derivatives(self, x, u, t):
@@ -265,7 +267,9 @@ class SignedDistancePenalty:
 
     def _eval(self, x):
         x = np.asarray(x, dtype=float)
-        d = np.atleast_1d(np.asarray(self.phi(x), dtype=float))
+        d = self.phi(x)
+        if type(d) is not np.ndarray or d.dtype != np.float64 or d.ndim != 1:
+            d = np.atleast_1d(np.asarray(d, dtype=float))
         if d.ndim != 1:
             raise InvalidInputError("phi", f"must return shape (N,), got {d.shape}")
         return x, d
@@ -351,7 +355,10 @@ class SumCost:
         self.nonnegative = all(getattr(c, "nonnegative", False) for c in self.costs)
 
     def stage(self, x, u, t):
-        return float(sum(c.stage(x, u, t) for c in self.costs))
+        total = 0.0  # the parts in order, as sum() would add them (a loop is faster)
+        for c in self.costs:
+            total += c.stage(x, u, t)
+        return float(total)
 
     def stage_derivatives(self, x, u, t):
         ds = [c.stage_derivatives(x, u, t) for c in self.costs]
@@ -378,7 +385,10 @@ class SumCost:
         return StageDerivatives(**tot)
 
     def terminal(self, x):
-        return float(sum(c.terminal(x) for c in self.costs))
+        total = 0.0
+        for c in self.costs:
+            total += c.terminal(x)
+        return float(total)
 
     def terminal_derivatives(self, x):
         ds = [c.terminal_derivatives(x) for c in self.costs]

@@ -48,3 +48,31 @@ def test_reaches_goal_within_half_a_degree(model, goal_deg):
     assert not result.info["stages"][-1]["own_dynamics"]
     assert dyn.options.contact_friction == "coulomb"
     np.testing.assert_allclose(row["artefact_impulse"], 0.0, atol=1e-12)
+
+
+def test_the_bench_plan_profile_accounts_for_the_plan():
+    """``bilevel bench``'s plan profile: the timed parts (steps, Jacobians, cost terms,
+    backward passes) add up to at most the wall time, every backend call is a stage's
+    first solve of its time step or a missed warm start, the first rollout has no earlier
+    solution at any time step, and the timed methods are restored afterwards."""
+    from bilevel.bench import plan_profile
+    from bilevel.costs import SumCost
+    from bilevel.dynamics import OptimizationDynamics
+
+    originals = (OptimizationDynamics.step, OptimizationDynamics.jacobians,
+                 OptimizationDynamics._solve_program, SumCost.stage)
+    T = 8
+    profile = plan_profile({"study": {"goals_deg": [20.0], "contact_models": ["fdlc"]},
+                            "task": {"horizon": T},
+                            "optimizer": {"max_iterations": 3, "goal_retries": 0}})
+    parts = sum(profile[f"{b}_s"] for b in ("step", "jacobians", "cost", "backward_pass"))
+    assert 0.0 < parts <= profile["wall_s"]
+    assert profile["other_s"] == pytest.approx(profile["wall_s"] - parts)
+    backend = profile["backend_first_calls"] + profile["backend_missed_calls"]
+    assert T <= profile["backend_first_calls"] and backend <= profile["lower_level_solves"]
+    assert (profile["backend_first_s"] + profile["backend_missed_s"]
+            <= profile["step_s"] + profile["jacobians_s"])
+    assert profile["cost_calls"] >= profile["step_calls"] >= 2 * T  # a value per step
+    assert profile["jacobians_calls"] >= T and profile["backward_pass_calls"] >= 1
+    assert originals == (OptimizationDynamics.step, OptimizationDynamics.jacobians,
+                         OptimizationDynamics._solve_program, SumCost.stage)
