@@ -614,7 +614,7 @@ class OptimizationDynamics:
         """(n_points,) signed distance of each point's surface from the object [m]."""
         if type(x) is not np.ndarray or x.dtype != np.float64:
             x = np.asarray(x, dtype=float)
-        return self.task.signed_distance(x[: self.nq] if self.velocity else x)[0]
+        return self.task.signed_distance(x[: self.nq])[0]
 
     def signed_distance_jacobian(self, x: Any) -> np.ndarray:
         """(n_points, nx) derivative of :meth:`signed_distance`."""
