@@ -195,6 +195,16 @@ def test_unknown_setting_is_named(name):
     assert info.value.field == "solver.settings.no_such_setting"
 
 
+@pytest.mark.parametrize("value", [-1, 2**40, 1.5, "ten"])
+def test_a_bad_clarabel_setting_value_is_named_with_its_type(value):
+    """Values Clarabel's settings cannot hold (a negative or too large iteration count, which
+    its Rust side rejects with an OverflowError, a float, a string) are an input error naming
+    the setting and the expected type, never a traceback (the config fuzzer found -1)."""
+    with pytest.raises(InvalidInputError, match="must be a non-negative integer") as info:
+        make_backend("clarabel", max_iter=value)
+    assert info.value.field == "solver.settings.max_iter"
+
+
 @pytest.mark.parametrize(
     ("name", "settings"),
     [("proxsuite", {"max_iter": 1}), ("qpsolvers:osqp", {"max_iter": 1}),

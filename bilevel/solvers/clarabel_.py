@@ -67,9 +67,13 @@ def _settings(overrides: dict[str, Any]) -> clarabel.DefaultSettings:
             )
         try:
             setattr(settings, key, value)
-        except (TypeError, ValueError) as exc:
+        except Exception as exc:  # noqa: BLE001 - any conversion failure (OverflowError, ...)
+            default = getattr(clarabel.DefaultSettings(), key)
+            expected = ("a non-negative integer" if type(default) is int
+                        else f"a {type(default).__name__}")
             raise InvalidInputError(
-                f"solver.settings.{key}", f"bad value {value!r}: {exc}"
+                f"solver.settings.{key}",
+                f"bad value {value!r}: must be {expected} (the default is {default!r}); {exc}",
             ) from None
     return settings
 
