@@ -205,6 +205,18 @@ def test_a_bad_clarabel_setting_value_is_named_with_its_type(value):
     assert info.value.field == "solver.settings.max_iter"
 
 
+@pytest.mark.parametrize("value", [-1e-8, -1, float("nan"), float("-inf")])
+def test_a_negative_clarabel_tolerance_is_an_input_error(value):
+    """Clarabel itself takes tol_feas = -1 without complaint (and then can report no better
+    than AlmostSolved: a 2-variable QP it solves in 14 iterations); every
+    real-valued setting is a tolerance, scaling, step or time, so a negative or NaN one is
+    bad input. inf (a time limit) and 0 are allowed."""
+    with pytest.raises(InvalidInputError, match=">= 0") as info:
+        make_backend("clarabel", tol_feas=value)
+    assert info.value.field == "solver.settings.tol_feas"
+    make_backend("clarabel", time_limit=float("inf"), tol_feas=0.0)
+
+
 @pytest.mark.parametrize(
     ("name", "settings"),
     [("proxsuite", {"max_iter": 1}), ("qpsolvers:osqp", {"max_iter": 1}),

@@ -65,10 +65,16 @@ def _settings(overrides: dict[str, Any]) -> clarabel.DefaultSettings:
                 f"solver.settings.{key}",
                 f"not a Clarabel setting; allowed: {', '.join(allowed)}",
             )
+        default = getattr(settings, key)
+        if (type(default) is float and isinstance(value, (int, float))
+                and not isinstance(value, bool) and not value >= 0):
+            # every real-valued setting is a tolerance, scaling, step or time: never below 0
+            raise InvalidInputError(f"solver.settings.{key}",
+                                    f"bad value {value!r}: must be a number >= 0 (inf allowed; "
+                                    f"the default is {default!r})")
         try:
             setattr(settings, key, value)
         except Exception as exc:  # noqa: BLE001 - any conversion failure (OverflowError, ...)
-            default = getattr(clarabel.DefaultSettings(), key)
             expected = ("a non-negative integer" if type(default) is int
                         else f"a {type(default).__name__}")
             raise InvalidInputError(
