@@ -275,13 +275,19 @@ def _plan(cfg: dict[str, Any]) -> dict[str, Any]:
 
 
 @contextlib.contextmanager
-def _timers(targets: list[tuple[Any, str, str]], totals: dict[str, float],
-            calls: dict[str, int]):
-    """``cls.name`` of every ``(cls, name, bucket)`` timed into ``totals[bucket]`` (seconds)
-    and ``calls[bucket]`` while the block runs; the methods are restored afterwards."""
-    saved = [(cls, name, cls.__dict__[name]) for cls, name, _ in targets]
+def _replaced(cls: Any, name: str, make: Any):
+    """``cls.name`` replaced by ``make(original)`` while the block runs, then restored."""
+    original = cls.__dict__[name]
+    setattr(cls, name, make(original))
+    try:
+        yield
+    finally:
+        setattr(cls, name, original)
 
-    def timed(function, bucket):
+
+def _timed(bucket: str, totals: dict[str, float], calls: dict[str, int]) -> Any:
+    """A wrapper factory: the call timed into ``totals[bucket]`` and counted in ``calls``."""
+    def make(function):
         @functools.wraps(function)
         def wrapper(*args, **kwargs):
             t0 = time.perf_counter()
@@ -291,14 +297,7 @@ def _timers(targets: list[tuple[Any, str, str]], totals: dict[str, float],
                 totals[bucket] += time.perf_counter() - t0
                 calls[bucket] += 1
         return wrapper
-
-    try:
-        for (cls, name, bucket), (_, _, function) in zip(targets, saved):
-            setattr(cls, name, timed(function, bucket))
-        yield
-    finally:
-        for cls, name, function in saved:
-            setattr(cls, name, function)
+    return make
 
 
 def plan_profile(cfg: dict[str, Any]) -> dict[str, Any]:
@@ -316,33 +315,33 @@ def plan_profile(cfg: dict[str, Any]) -> dict[str, Any]:
 
     totals: dict[str, float] = collections.defaultdict(float)
     calls: dict[str, int] = collections.defaultdict(int)
-    solve_program = OptimizationDynamics._solve_program
 
-    def counted_solve_program(self, program, x, u, t, start=None):
-        before = self.solve_count - self.warm_count
-        t0 = time.perf_counter()
-        try:
-            return solve_program(self, program, x, u, t, start)
-        finally:
-            if self.solve_count - self.warm_count > before:
-                bucket = "backend_first" if start is None else "backend_missed"
-                totals[bucket] += time.perf_counter() - t0
-                calls[bucket] += 1
-
-    targets = [(OptimizationDynamics, "step", "step"),
-               (OptimizationDynamics, "jacobians", "jacobians"),
-               (StageSolver, "backward_pass", "backward_pass")]
-    targets += [(SumCost, name, "cost") for name in
-                ("stage", "terminal", "stage_derivatives_batch", "terminal_derivatives")]
-    spec = plan_runs(cfg)[0]
-    OptimizationDynamics._solve_program = counted_solve_program
-    try:
-        with _timers(targets, totals, calls):
+    def counted_backend_calls(solve_program):
+        def wrapper(self, program, x, u, t, start=None):
+            before = self.solve_count - self.warm_count
             t0 = time.perf_counter()
-            row, _, _ = run_one(spec)
-            wall = time.perf_counter() - t0
-    finally:
-        OptimizationDynamics._solve_program = solve_program
+            try:
+                return solve_program(self, program, x, u, t, start)
+            finally:
+                if self.solve_count - self.warm_count > before:
+                    bucket = "backend_first" if start is None else "backend_missed"
+                    totals[bucket] += time.perf_counter() - t0
+                    calls[bucket] += 1
+        return wrapper
+
+    replacements = [(OptimizationDynamics, "_solve_program", counted_backend_calls)]
+    replacements += [(cls, name, _timed(bucket, totals, calls)) for cls, name, bucket in (
+        (OptimizationDynamics, "step", "step"), (OptimizationDynamics, "jacobians", "jacobians"),
+        (StageSolver, "backward_pass", "backward_pass"), (SumCost, "stage", "cost"),
+        (SumCost, "terminal", "cost"), (SumCost, "stage_derivatives_batch", "cost"),
+        (SumCost, "terminal_derivatives", "cost"))]
+    spec = plan_runs(cfg)[0]
+    with contextlib.ExitStack() as stack:
+        for cls, name, make in replacements:
+            stack.enter_context(_replaced(cls, name, make))
+        t0 = time.perf_counter()
+        row, _, _ = run_one(spec)
+        wall = time.perf_counter() - t0
     out: dict[str, Any] = {"wall_s": wall, "lower_level_solves": row["lower_level_solves"]}
     for bucket in ("step", "jacobians", "cost", "backward_pass", "backend_first",
                    "backend_missed"):
