@@ -254,6 +254,40 @@ def test_proxsuite_warm_start_per_key():
     np.testing.assert_allclose(sol.x, cold[0].x, atol=1e-8)
 
 
+def _proxqp_answers(name: str, allocation_seed: int, **options) -> np.ndarray:
+    """x of 60 ProxQP solves on three keys (warm-started per key where the backend does
+    that), with a seeded pattern of allocations in between (what differs between two
+    processes running one plan)."""
+    base = random_program(3, n=20, polyhedral_only=True).program
+    data_rng, junk_rng = np.random.default_rng(0), np.random.default_rng(allocation_seed)
+    backend = make_backend(name, **options)
+    kept, answers = [], []
+    for i in range(60):
+        program = base.replace(q=base.q + 0.3 * data_rng.normal(size=base.n),
+                               b=base.b + 0.05 * data_rng.normal(size=base.m))
+        kept.append([np.empty(int(k)) for k in junk_rng.integers(1, 200, junk_rng.integers(0, 4))])
+        answers.append(backend.solve_raw(program, key=i % 3).x)
+    return np.array(answers)
+
+
+@pytest.mark.parametrize("name", ["proxsuite", "qpsolvers:proxqp"])
+def test_proxqp_answers_do_not_depend_on_the_allocator(name):
+    """The same programs give the same bits whatever was allocated in between. ProxQP's
+    PrimalDualLDLT dense backend (its ``Automatic`` choice here) fails this for
+    ``proxsuite`` when warm-started, by up to 2e-10 in x in runs here, which made that
+    backend's plans differ from run to run; the default ``dense_backend="PrimalLDLT"``
+    passes it. ``qpsolvers:proxqp`` uses ProxQP's sparse solver by default (its dense
+    ``proxqp.dense.solve``, a fresh solver per call, gave two different answers in eight
+    replays of a plan's calls: experiments/proxsuite_determinism.py)."""
+    reference = _proxqp_answers(name, 0)
+    for seed in range(1, 6):
+        np.testing.assert_array_equal(_proxqp_answers(name, seed), reference)
+    if name == "proxsuite":
+        with pytest.raises(InvalidInputError,
+                           match=r"solver\.settings\.dense_backend.*PrimalLDLT"):
+            make_backend(name, dense_backend="ldlt")
+
+
 def test_polyhedral_form_signs():
     cones = (bilevel.ZeroCone(1), bilevel.NonnegativeCone(1), bilevel.SecondOrderCone(2),
              bilevel.SecondOrderCone(1))

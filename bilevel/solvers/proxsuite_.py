@@ -10,8 +10,18 @@ time step as ``key`` and each step restarts from its own last answer. A failed s
 its slot, so the next one starts cold.
 
 Settings are fields of ``proxsuite.proxqp.Settings`` (``eps_abs``, ``max_iter``, ...; enum
-fields also take their member name as a string), plus two backend options: ``warm_start``
-(default ``True``) and ``cache_size`` (slots kept, least recently used dropped; 1024).
+fields also take their member name as a string), plus three backend options: ``warm_start``
+(default ``True``), ``cache_size`` (slots kept, least recently used dropped; 1024) and
+``dense_backend`` (``"PrimalLDLT"``, the default, ``"PrimalDualLDLT"`` or ``"Automatic"``).
+
+Why ``PrimalLDLT``: ProxQP's ``Automatic`` choice for these programs is ``PrimalDualLDLT``,
+whose solves on an updated or warm-started QP depend on where the process's allocator put
+ProxQP's work buffers (in the AVX2 build), so the same sequence of programs gave different
+bits run to run and a plan drifted apart after a few dozen solves. Replaying one plan's 312
+backend calls with different allocations in between: ``PrimalDualLDLT`` gave five different
+answers in five runs (warm-started) and two in five (updated, cold); ``PrimalLDLT`` (and a
+fresh QP per solve) gave one. ``PrimalLDLT`` takes more of ProxQP's iterations on these small
+programs (about 1.3x the time per call), which buys the same numbers for the same config.
 
 ProxQP does not detect unbounded programs (it stops at ``max_iter``); the backend then checks
 whether the diverging iterate is a ray of unboundedness and reports ``DUAL_INFEASIBLE`` if so.
@@ -61,7 +71,8 @@ def _settings(overrides: dict[str, Any]) -> dict[str, Any]:
         if key not in allowed:
             raise InvalidInputError(
                 f"solver.settings.{key}",
-                "not a ProxQP setting; allowed: warm_start, cache_size, " + ", ".join(allowed),
+                "not a ProxQP setting; allowed: warm_start, cache_size, dense_backend, "
+                + ", ".join(allowed),
             )
         current = getattr(probe, key)
         members = getattr(type(current), "__members__", None)
@@ -97,7 +108,14 @@ class ProxsuiteBackend:
 
     name = "proxsuite"
 
-    def __init__(self, *, warm_start: bool = True, cache_size: int = 1024, **settings: Any):
+    def __init__(
+        self,
+        *,
+        warm_start: bool = True,
+        cache_size: int = 1024,
+        dense_backend: str = "PrimalLDLT",
+        **settings: Any,
+    ):
         if not isinstance(warm_start, bool):
             raise InvalidInputError(
                 "solver.settings.warm_start", f"must be a bool, got {warm_start!r}"
@@ -106,6 +124,14 @@ class ProxsuiteBackend:
             raise InvalidInputError(
                 "solver.settings.cache_size", f"must be an int >= 1, got {cache_size!r}"
             )
+        backends = proxqp.dense.DenseBackend.__members__
+        if not isinstance(dense_backend, str) or dense_backend not in backends:
+            raise InvalidInputError(
+                "solver.settings.dense_backend",
+                f"bad value {dense_backend!r}; allowed: {', '.join(backends)}",
+            )
+        self.dense_backend = dense_backend
+        self._dense_backend = backends[dense_backend]
         self._settings = _settings(settings)
         self._user_guess = "initial_guess" in settings
         self.warm_start = warm_start
@@ -121,7 +147,7 @@ class ProxsuiteBackend:
             self._slots.pop(key, None)
 
     def _new_qp(self, dims: tuple[int, int, int]) -> Any:
-        qp = proxqp.dense.QP(*dims)
+        qp = proxqp.dense.QP(*dims, dense_backend=self._dense_backend)
         for key, value in self._settings.items():
             setattr(qp.settings, key, value)
         return qp

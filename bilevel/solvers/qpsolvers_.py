@@ -5,7 +5,8 @@ Polyhedral programs only (zero cones, orthants, SOC(1), SOC(2); see
 equalities ``A x = b`` (the zero-cone rows) and inequalities ``G x <= h``, solved by
 ``qpsolvers.solve_problem``; the cone dual is mapped back from the ``Solution``'s ``y``
 (equalities) and ``z`` (inequalities). Sparse-only solvers get CSC matrices, the others
-dense arrays.
+dense arrays; ProxQP gets its sparse solver (``backend = "sparse"``, reproducible, unlike its
+dense one: see ``_DEFAULTS``).
 
 Statuses come from the sub-solver's own status where qpsolvers passes it on (``extras``:
 OSQP, ProxQP, PIQP, Clarabel, SCS, ECOS). qpsolvers drops DAQP's exit flag, so a failed DAQP
@@ -53,7 +54,10 @@ _DEFAULTS: dict[str, dict[str, Any]] = {
     # ADMM: tight tolerances so refinement starts close; no polishing (it prints to stdout)
     "osqp": {"eps_abs": 1e-8, "eps_rel": 0.0, "max_iter": 100_000, "raise_error": False},
     "scs": {"eps_abs": 1e-9, "eps_rel": 1e-9, "max_iters": 100_000},
-    "proxqp": {"eps_abs": 1e-9, "eps_rel": 0.0},
+    # ProxQP's sparse solver: its dense one (Automatic -> PrimalDualLDLT; proxqp.dense.solve
+    # takes no dense_backend) gives answers that depend on the allocator's addresses
+    # (experiments/proxsuite_determinism.py); bilevel's own "proxsuite" backend is the fast one
+    "proxqp": {"eps_abs": 1e-9, "eps_rel": 0.0, "backend": "sparse"},
     "highs": {"output_flag": False},
     # interior point on an SOCP reformulation: its defaults (1e-8) leave x off by ~5e-5
     "ecos": {"abstol": 1e-10, "reltol": 1e-10, "feastol": 1e-10},
@@ -176,8 +180,9 @@ class QpsolversBackend:
             )
         self.solver = solver
         self.name = f"qpsolvers:{solver}"
-        self._sparse = solver not in qpsolvers.dense_solvers
         self._settings = {**_DEFAULTS.get(solver, {}), **settings}
+        self._sparse = (solver not in qpsolvers.dense_solvers
+                        or (solver == "proxqp" and self._settings.get("backend") == "sparse"))
         if settings:
             self._check_settings(settings)
 
