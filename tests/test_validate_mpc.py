@@ -210,7 +210,9 @@ def test_mpc_settings_reject_bad_values():
                          ({"stages": ((1e-3, 0.0, "yes"),)}, "mpc.stages.relaxed"),
                          ({"stages": ((1e-3, -1.0),)}, "mpc.stages.eps"),
                          ({"stages": ((1e-3, 0.0), (1e-5, 0.0)), "iterations": 1},
-                          "mpc.iterations")]:
+                          "mpc.iterations"),
+                         ({"extra_steps": -1}, "mpc.extra_steps"),
+                         ({"extra_steps": 1.5}, "mpc.extra_steps")]:
         with pytest.raises(InvalidInputError) as err:
             MPCSettings(**kwargs)
         assert err.value.field == name
@@ -273,6 +275,49 @@ def test_mpc_corrects_a_wrong_friction_that_open_loop_does_not(mujoco):
     assert summary["friction_scale"][-1] == pytest.approx(1.3, abs=0.1)
     assert summary["timing"]["replans"] == plan.horizon
     assert summary["effort"] > float(np.sum(plan.controls**2))  # it pushed harder
+
+
+def test_extra_steps_finish_what_the_horizon_left_short(mujoco):
+    """Two iterations per replan leave the stiffer box 3.4 deg short at the plan's end; three
+    planner steps more, asking for the goal at every one (HoldGoalCost), turn it there."""
+    from bilevel.validate import execute_plan
+
+    plan = turning_plan()
+    stiff = PerturbationSample(mu_surface_scale=1.3)
+    short = execute_plan(plan, "admittance", "point", sample=stiff,
+                         policy=MPCController(SETTINGS))
+    assert math.degrees(short.final_yaw) - plan.goal_deg < -3.0
+    longer = execute_plan(plan, "admittance", "point", sample=stiff,
+                          policy=MPCController(MPCSettings(iterations=2, extra_steps=3)))
+    assert abs(math.degrees(longer.final_yaw) - plan.goal_deg) < 0.5
+    summary = longer.controller
+    assert summary["timing"]["replans"] == plan.horizon + 3
+    assert summary["measured"].shape == (plan.horizon + 3, plan.states.shape[1])
+    # the execution ran the added steps before settling: 3 planner steps more recorded
+    assert longer.time[-1] - short.time[-1] == pytest.approx(3 * plan.task.time_step)
+
+
+def test_hold_goal_cost_adds_the_terminal_term_from_its_start():
+    from bilevel.validate.feedback import HoldGoalCost, extended_plan, planner_model
+
+    plan = turning_plan()
+    _, cost, _ = planner_model(extended_plan(plan, 2))
+    held = HoldGoalCost(cost, plan.horizon)
+    x, u = plan.states[3] + 0.01, plan.controls[3]
+    T = plan.horizon
+    assert held.stage(x, u, T - 1) == cost.stage(x, u, T - 1)
+    assert held.stage(x, u, T + 1) == pytest.approx(cost.stage(x, u, T + 1) + cost.terminal(x))
+    d, d0 = held.stage_derivatives(x, u, T), cost.stage_derivatives(x, u, T)
+    lx, lxx = cost.terminal_derivatives(x)
+    np.testing.assert_allclose(d.lx, d0.lx + lx)
+    np.testing.assert_allclose(d.lxx, d0.lxx + lxx)
+    np.testing.assert_array_equal(d.lu, d0.lu)
+    assert held.terminal(x) == cost.terminal(x)
+    # the extended plan: zero controls and the last state held over the added steps
+    ext = extended_plan(plan, 2)
+    assert ext.horizon == T + 2 and not ext.controls[T:].any()
+    np.testing.assert_array_equal(ext.states[T:], np.repeat(plan.states[-1:], 3, axis=0))
+    assert extended_plan(plan, 0) is plan
 
 
 def test_planar_mpc_corrects_a_wrong_support_friction(mujoco):
@@ -418,10 +463,11 @@ def test_cli_parses_stages_and_face_options():
     from bilevel.validate.command import _mpc_settings
 
     args = argparse.Namespace(mpc_stage=["1e-3:5e-3:relaxed", "1e-5"], mpc_iterations=3,
-                              mpc_face_margin=1e6, mpc_face_clearance=1e-3)
+                              mpc_face_margin=1e6, mpc_face_clearance=1e-3, mpc_extra_steps=4)
     settings = _mpc_settings(args)
     assert settings.stages == ((1e-3, 5e-3, True), (1e-5, 0.0, False))
     assert (settings.face_margin, settings.face_clearance, settings.iterations) == (1e6, 1e-3, 3)
+    assert settings.extra_steps == 4
 
 
 def test_cli_mpc_options_and_errors(mujoco, tmp_path, capsys):

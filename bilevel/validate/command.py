@@ -128,6 +128,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     mpc.add_argument("--mpc-face-clearance", type=float, default=None, metavar="M",
                      help="extra distance [m] from the face's end that --mpc-face-margin keeps "
                      "(default 0)")
+    mpc.add_argument("--mpc-extra-steps", type=int, default=None, metavar="K",
+                     help="planner steps the controller keeps correcting after the plan's "
+                     "last one (default 0); the execution runs T + K steps")
     mpc.add_argument("--mpc-set", action="append", default=None, metavar="KEY=VALUE",
                      help="override a key of the plan's configuration for the controller's "
                      "model and cost (TOML value, as bilevel run --set), repeatable, e.g. "
@@ -188,7 +191,8 @@ def _mpc_settings(args: argparse.Namespace) -> Any:
                       ("mpc_time_limit", "time_limit"), ("mpc_track", "track_pusher"),
                       ("mpc_friction_smoothing", "friction_smoothing"),
                       ("mpc_face_margin", "face_margin"),
-                      ("mpc_face_clearance", "face_clearance")):
+                      ("mpc_face_clearance", "face_clearance"),
+                      ("mpc_extra_steps", "extra_steps")):
         v = getattr(args, opt, None)
         if v is not None:
             changes[name] = v

@@ -390,8 +390,10 @@ def execute_plan(
     if noise.shape != (T, 2):
         raise InvalidInputError("sample.force_noise", f"has shape {noise.shape}, expected "
                                 f"({T}, 2)")
+    extra = int(getattr(policy, "extra_steps", 0))  # a controller that keeps going
+    steps = T + extra
     n_settle = int(round(sim.settle_time / sim.physics_dt))
-    n_total = T * n_sub + n_settle
+    n_total = steps * n_sub + n_settle
     stride = sim.record_stride
     k = n_total // stride + 1
     rec_t = np.empty(k)
@@ -422,8 +424,8 @@ def execute_plan(
             counter["row"] += 1
 
     pad_yaw = scene.pad_yaw_qpos if scene.pusher.yaw else None
-    for t in range(T):
-        d.qfrc_applied[p] = noise[t]
+    for t in range(steps):
+        d.qfrc_applied[p] = noise[t % T]
         for j in range(n_sub):
             state = ControlInput(time=float(d.time), step=t, substep=j, index=t * n_sub + j,
                                  box=task_scene.read(scene, d), pusher=np.array(d.qpos[p]),

@@ -72,6 +72,12 @@ two changes that the measurements on the box task asked for
   then hangs over the corner, slides off and the box stops turning (most failed MPC trials
   of the point plans on the box task did this). A penalty on the pad's reach past the face's
   end keeps it on the face.
+- *Extra steps* (``extra_steps``, :class:`HoldGoalCost`): the controller keeps running for
+  that many planner steps after the plan's last one, on the cost built for the longer
+  horizon with the terminal term added to every added stage. Without them the shrinking
+  window leaves any correction to the last step (the terminal weight is what asks for the
+  goal), whose outcome then decides the trial; with them the goal is asked for at every
+  added step, and reached and held where the pusher can.
 
 Each replan is one iLQR stage at ``kappa`` = 1e-5 with 10 step lengths (the study's): with 4
 step lengths (the phase-1 default) a replan from a sticking box finds no acceptable step,
@@ -95,9 +101,9 @@ from bilevel.validate.execute import _commands, _pad_width
 from bilevel.validate.plans import Plan
 from bilevel.validate.scenes import BoxState
 
-__all__ = ["FaceMarginCost", "FrictionEstimator", "MPCController", "MPCSettings",
-           "Measurement", "check_plan", "face_margin_cost", "measured_state", "planner_model",
-           "touch_off_shift", "tracking_cost"]
+__all__ = ["FaceMarginCost", "FrictionEstimator", "HoldGoalCost", "MPCController",
+           "MPCSettings", "Measurement", "check_plan", "extended_plan", "face_margin_cost",
+           "measured_state", "planner_model", "touch_off_shift", "tracking_cost"]
 
 
 @dataclass(frozen=True)
@@ -150,6 +156,15 @@ class MPCSettings:
         ``KEY=VALUE`` overrides (TOML values, as ``bilevel run --set``) of the plan's
         configuration for the controller's model and cost, e.g. ``cost.yaw_reference=true``
         or ``task.mu_pusher=0.35``; empty: the planner's own.
+    extra_steps : int
+        Planner steps the controller keeps running after the plan's last one (0: none).
+        The controller's problem then has horizon ``T + extra_steps``: the task's cost
+        built for that horizon with its terminal term added to every added stage
+        (:class:`HoldGoalCost`), zero controls as the first guess of the added steps, and
+        the plan's last state as the added steps' reference of ``track_pusher`` and
+        ``face_margin``. The execution runs
+        ``T + extra_steps`` steps before it settles, the added ones with the trial's force
+        noise of steps ``0, 1, ...`` again.
     """
 
     iterations: int = 4
@@ -165,6 +180,7 @@ class MPCSettings:
     face_margin: float = 0.0
     face_clearance: float = 0.0
     model_set: tuple[str, ...] = ()
+    extra_steps: int = 0
 
     def __post_init__(self) -> None:
         def integer(name: str, value: Any, low: int) -> None:
@@ -186,6 +202,7 @@ class MPCSettings:
                                         f"{f' ({unit})' if unit else ''}, got {value!r}")
 
         integer("iterations", self.iterations, 1)
+        integer("extra_steps", self.extra_steps, 0)
         number("friction_smoothing", self.friction_smoothing, 0.0, 1.0, "m/s")
         integer("line_search_steps", self.line_search_steps, 1)
         if self.horizon is not None:
@@ -220,6 +237,49 @@ class MPCSettings:
 
     def as_dict(self) -> dict[str, Any]:
         return dataclasses.asdict(self)
+
+
+def extended_plan(plan: Plan, extra_steps: int) -> Plan:
+    """``plan`` with ``extra_steps`` more steps: zero controls, the last state repeated (the
+    problem :class:`MPCController` solves with :attr:`MPCSettings.extra_steps`)."""
+    if extra_steps == 0:
+        return plan
+    k = int(extra_steps)
+    return dataclasses.replace(
+        plan,
+        states=np.vstack([plan.states, np.repeat(plan.states[-1:], k, axis=0)]),
+        controls=np.vstack([plan.controls, np.zeros((k, plan.controls.shape[1]))]),
+        contact_forces=np.concatenate(
+            [plan.contact_forces, np.zeros((k, *plan.contact_forces.shape[1:]))]),
+    )
+
+
+class HoldGoalCost:
+    r"""``cost`` with its terminal term added to every stage from ``start`` on:
+    :math:`l_t(x, u) + l_T(x)` for :math:`t \ge` ``start``. The steps a controller runs past
+    the plan's end (:attr:`MPCSettings.extra_steps`) then ask for the goal at once and for
+    holding it, instead of for a last-step correction."""
+
+    def __init__(self, cost: Any, start: int):
+        self.cost, self.start = cost, int(start)
+        self.nonnegative = bool(getattr(cost, "nonnegative", False))
+
+    def stage(self, x: np.ndarray, u: np.ndarray, t: int) -> float:
+        value = self.cost.stage(x, u, t)
+        return value + self.cost.terminal(x) if t >= self.start else value
+
+    def stage_derivatives(self, x: np.ndarray, u: np.ndarray, t: int) -> Any:
+        d = self.cost.stage_derivatives(x, u, t)
+        if t < self.start:
+            return d
+        lx, lxx = self.cost.terminal_derivatives(x)
+        return dataclasses.replace(d, lx=d.lx + lx, lxx=d.lxx + lxx)
+
+    def terminal(self, x: np.ndarray) -> float:
+        return self.cost.terminal(x)
+
+    def terminal_derivatives(self, x: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        return self.cost.terminal_derivatives(x)
 
 
 def check_plan(plan: Plan) -> None:
@@ -627,6 +687,8 @@ class MPCController:
     settings : MPCSettings, optional
     model : (dynamics, cost), optional
         The planner's model and cost; default rebuilt from the plan (:func:`planner_model`).
+        With :attr:`MPCSettings.extra_steps` the given cost must define the stages up to
+        ``T + extra_steps``.
 
     After a run, :attr:`mpc` holds the replans' records; :meth:`summary` returns the
     timing summary and per-step arrays; :attr:`measured` the measured states.
@@ -648,8 +710,8 @@ class MPCController:
     # ------------------------------------------------------------------ loop hooks
     def start(self, context: ExecutionContext) -> None:
         """Bind to a scene and reset the MPC with the plan's controls as the warm start."""
-        plan = context.plan
         s = self.settings
+        plan = extended_plan(context.plan, s.extra_steps)  # the controller's problem
         options: dict[str, Any] = {"line_search_steps": s.line_search_steps}
         if self.model is None:
             dynamics, cost, cfg = planner_model(plan, s.model_set)
@@ -672,6 +734,8 @@ class MPCController:
             width = self._pad_width if context.scene.pad.kind == "flat" else 0.0
             cost = face_margin_cost(cost, plan, dynamics.layout, width, s.face_margin,
                                     s.face_clearance)
+        if s.extra_steps:
+            cost = HoldGoalCost(cost, context.plan.horizon)
         self._stage_models: dict[tuple[int, float, bool], Any] = {}
         schedule = self._schedule(dynamics)
         self.mpc = MPC(dynamics, cost, horizon=s.horizon, max_iterations=s.iterations,
@@ -686,6 +750,11 @@ class MPCController:
         self.measured, self.applied, self.predicted = [], [], []
         self._commands = None
         self._hold = None
+
+    @property
+    def extra_steps(self) -> int:
+        """Planner steps the execution runs after the plan's last (:class:`MPCSettings`)."""
+        return self.settings.extra_steps
 
     def command(self, state: ControlInput) -> np.ndarray:
         ctx = self.context
