@@ -269,6 +269,7 @@ def _cmd_list(args: argparse.Namespace) -> int:
 
 
 def _cmd_plot(args: argparse.Namespace) -> int:
+    from bilevel.executors import LocalExecutor
     from bilevel.io import DirectoryLock
     from bilevel.plots import plot_study
     from bilevel.study import check_results
@@ -278,8 +279,14 @@ def _cmd_plot(args: argparse.Namespace) -> int:
         raise _UsageError(f"{results}: results directory not found")
     check_results(results)  # one study's files only
     figures = Path(args.out) if args.out else results / "figures"
-    with DirectoryLock(figures, "bilevel plot"):
-        paths = plot_study(results, figures)
+    workers = args.workers or os.cpu_count() or 1
+    executor = LocalExecutor(workers) if workers > 1 else None
+    try:
+        with DirectoryLock(figures, "bilevel plot"):
+            paths = plot_study(results, figures, executor=executor)
+    finally:
+        if executor is not None:
+            executor.close()
     for path in paths:
         print(path)
     return 0
@@ -454,6 +461,9 @@ def build_parser() -> argparse.ArgumentParser:
     plot = sub.add_parser("plot", help="redraw the figures of a results directory")
     plot.add_argument("results", help="results directory written by `bilevel run`")
     plot.add_argument("--out", help="figure directory (default: RESULTS/figures)")
+    plot.add_argument("--workers", type=_positive_int, default=None,
+                      help="worker processes drawing the figures (default: the CPU count; "
+                      "1 draws them in this process)")
     plot.set_defaults(func=_cmd_plot)
 
     check = sub.add_parser(

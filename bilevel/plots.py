@@ -65,7 +65,7 @@ import os
 import re
 import warnings
 import zipfile
-from collections.abc import Callable, Iterable, Mapping
+from collections.abc import Callable, Iterable, Mapping, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import TYPE_CHECKING, Any, BinaryIO
@@ -909,6 +909,12 @@ class _Scene:
         ax.set_aspect("equal")
         ax.tick_params(labelsize=7)
 
+    def moving(self) -> list[Any]:
+        """The artists that :meth:`update` changes, in the order a full draw draws them."""
+        artists = [self.box, self.axis, self.trace, self.spring, *self.discs, self.ax.title]
+        order = {id(a): i for i, a in enumerate(self.ax.get_children())}
+        return sorted(artists, key=lambda a: (a.get_zorder(), order.get(id(a), len(order))))
+
     def update(self, k: int) -> None:
         run = self.run
         theta = float(run.state_layout.yaw_of(run.states[k]))
@@ -953,9 +959,14 @@ def _snapshots_figure(study: StudyData, run: RunData, dpi: int) -> Figure:
     return fig
 
 
-def _save_gif(study: StudyData, run: RunData, path: Path, dpi: int) -> Path:
-    from PIL import Image
+def _gif_frames(study: StudyData, run: RunData, dpi: int, *, blit: bool = True) -> list[np.ndarray]:
+    """RGB frames (every step) of a run's animation.
 
+    The first frame is drawn in full and fixes the layout; with ``blit`` every later frame
+    restores the static background (axes, ticks, goal outline) drawn once and redraws only
+    the artists that move (:meth:`_Scene.moving`), in their drawing order. ``blit=False``
+    redraws the whole figure per frame (the reference the test compares with).
+    """
     label, color = _label_of(study, run)
     fig = _new_figure(3.2, 3.4, dpi)
     ax = fig.subplots()
@@ -963,15 +974,34 @@ def _save_gif(study: StudyData, run: RunData, path: Path, dpi: int) -> Path:
     ax.set_xlabel("x [mm]", fontsize=7)
     ax.set_ylabel("y [mm]", fontsize=7)
     fig.suptitle(f"{label}, goal {_goal_text(run.goal)} (dashed)", fontsize=9)
-    frames = []
-    for k in range(run.horizon + 1):
-        scene.update(k)
+    scene.update(0)
+    fig.canvas.draw()
+    fig.set_layout_engine("none")  # freeze the layout of the first frame
+    frames = [np.asarray(fig.canvas.buffer_rgba())[..., :3].copy()]
+    moving = scene.moving()
+    background = None
+    if blit:
+        for artist in moving:
+            artist.set_animated(True)  # left out of full draws: the background alone
         fig.canvas.draw()
-        if k == 0:
-            fig.set_layout_engine("none")  # freeze the layout of the first frame
-        rgba = np.asarray(fig.canvas.buffer_rgba())
-        frames.append(Image.fromarray(rgba[..., :3].copy()).convert(
-            "P", palette=Image.Palette.ADAPTIVE, colors=64))
+        background = fig.canvas.copy_from_bbox(fig.bbox)
+    for k in range(1, run.horizon + 1):
+        scene.update(k)
+        if background is None:
+            fig.canvas.draw()
+        else:
+            fig.canvas.restore_region(background)
+            for artist in moving:
+                fig.draw_artist(artist)
+        frames.append(np.asarray(fig.canvas.buffer_rgba())[..., :3].copy())
+    return frames
+
+
+def _save_gif(study: StudyData, run: RunData, path: Path, dpi: int) -> Path:
+    from PIL import Image
+
+    frames = [Image.fromarray(rgb).convert("P", palette=Image.Palette.ADAPTIVE, colors=64)
+              for rgb in _gif_frames(study, run, dpi)]
     durations = [max(20, round(run.time_step * 1000))] * len(frames)
     durations[-1] = 1200
     return _atomic_write(path, lambda fh: frames[0].save(
@@ -984,7 +1014,7 @@ def _save_gif(study: StudyData, run: RunData, path: Path, dpi: int) -> Path:
 
 def plot_study(results_dir: str | os.PathLike[str],
                out_dir: str | os.PathLike[str] | None = None, *,
-               animate: bool = True, dpi: int = 120) -> list[Path]:
+               animate: bool = True, dpi: int = 120, executor: Any = None) -> list[Path]:
     """Draw the study's figures from a results directory.
 
     Parameters
@@ -998,6 +1028,9 @@ def plot_study(results_dir: str | os.PathLike[str],
         Also write an animated ``snapshots_<id>.gif`` (every step) per run.
     dpi : int, optional
         Resolution of the PNGs.
+    executor : bilevel.executors.LocalExecutor, optional
+        Draw the figures in its worker processes (one job per study figure and one per
+        run), when it has more than one; the files are the same as drawn here.
 
     Returns
     -------
@@ -1030,26 +1063,73 @@ def plot_study(results_dir: str | os.PathLike[str],
 
     out = Path(out_dir) if out_dir is not None else study.root / "figures"
     out.mkdir(parents=True, exist_ok=True)
-    builders: list[tuple[str, Callable[[StudyData, int], Figure]]] = [
-        ("control_inputs.png", _control_inputs_figure),
-        ("control_effort.png", _control_effort_figure),
-        ("travel_distance.png", _travel_distance_figure),
-        ("yaw_and_force.png", _yaw_and_force_figure),
-    ]
+    groups = _figure_groups(study, animate)
+    from bilevel.executors import LocalExecutor
+
+    if not isinstance(executor, LocalExecutor) or executor.workers < 2:
+        return [path for names in groups for path in _draw_figures(study, names, out, dpi)]
+    from bilevel.executors import TaskError
+
+    payload = {"root": str(study.root), "out": str(out), "dpi": dpi}
+    jobs = [(f"figures-{i}", {**payload, "names": names}, None)
+            for i, names in enumerate(groups)]
+    drawn: dict[str, list[str]] = {}
+    try:
+        for key, paths in executor.run(_draw_task, jobs):
+            drawn[key] = paths
+    except TaskError as exc:  # the error a serial drawing would have raised
+        raise (exc.__cause__ or exc) from None
+    return [Path(p) for key, _, _ in jobs for p in drawn[key]]
+
+
+def _figure_groups(study: StudyData, animate: bool) -> list[list[str]]:
+    """The files to draw, in :func:`plot_study`'s order, grouped into independent jobs:
+    each study figure alone, each run's snapshots (PNG and GIF) together."""
+    names = ["control_inputs.png", "control_effort.png", "travel_distance.png",
+             "yaw_and_force.png"]
     if study.multi_point_series:
-        builders.append(("force_distribution.png", _force_distribution_figure))
+        names.append("force_distribution.png")
     if any(_is_number(run.row.get("artefact_impulse")) for run in study.runs):
-        builders.append(("contact_artefact.png", _contact_artefact_figure))
+        names.append("contact_artefact.png")
     if study.translating:
-        builders.append(("box_position.png", _box_position_figure))
-    written: list[Path] = []
-    for name, build in builders:
-        written.append(_save_png(build(study, dpi), out / name, dpi))
+        names.append("box_position.png")
+    groups = [[name] for name in names]
     for run in study.runs:
-        written.append(_save_png(_snapshots_figure(study, run, dpi),
-                                 out / f"snapshots_{run.id}.png", dpi))
-        if animate:
-            written.append(_save_gif(study, run, out / f"snapshots_{run.id}.gif",
-                                     max(80, 2 * dpi // 3)))
+        groups.append([f"snapshots_{run.id}.png"]
+                      + ([f"snapshots_{run.id}.gif"] if animate else []))
+    return groups
+
+
+_STUDY_FIGURES: dict[str, Callable[[StudyData, int], Figure]] = {
+    "control_inputs.png": _control_inputs_figure,
+    "control_effort.png": _control_effort_figure,
+    "travel_distance.png": _travel_distance_figure,
+    "yaw_and_force.png": _yaw_and_force_figure,
+    "force_distribution.png": _force_distribution_figure,
+    "contact_artefact.png": _contact_artefact_figure,
+    "box_position.png": _box_position_figure,
+}
+
+
+def _draw_figures(study: StudyData, names: Sequence[str], out: Path, dpi: int) -> list[Path]:
+    runs = {run.id: run for run in study.runs}
+    written = []
+    for name in names:
+        if name in _STUDY_FIGURES:
+            written.append(_save_png(_STUDY_FIGURES[name](study, dpi), out / name, dpi))
+            continue
+        run_id, suffix = name.removeprefix("snapshots_").rsplit(".", 1)
+        run = runs[run_id]
+        if suffix == "png":
+            written.append(_save_png(_snapshots_figure(study, run, dpi), out / name, dpi))
+        else:
+            written.append(_save_gif(study, run, out / name, max(80, 2 * dpi // 3)))
     return written
 
+
+def _draw_task(payload: dict[str, Any], seed: Any = None) -> list[str]:
+    """Executor task of :func:`plot_study`: draw ``payload["names"]`` of a results
+    directory (validated by the caller) into ``payload["out"]``; returns the paths."""
+    study = load_study(payload["root"])
+    return [str(p) for p in _draw_figures(study, payload["names"], Path(payload["out"]),
+                                          payload["dpi"])]

@@ -177,6 +177,33 @@ def test_plot_study_writes_every_expected_file(results: Path, tmp_path: Path):
     assert not (results / "figures").exists()
 
 
+def test_blitted_animation_frames_equal_full_redraws(results: Path):
+    """The GIF redraws only the moving artists over a saved background: every frame must
+    be the full redraw's, pixel for pixel (a missing or misordered artist changes pixels)."""
+    from bilevel.plots import _gif_frames
+
+    study = load_study(results)
+    for run in study.runs:
+        blitted = _gif_frames(study, run, 80)
+        full = _gif_frames(study, run, 80, blit=False)
+        assert len(blitted) == len(full) == run.horizon + 1
+        for a, b in zip(blitted, full):
+            np.testing.assert_array_equal(a, b)
+        assert not np.array_equal(blitted[0], blitted[-1])  # the scene does move
+
+
+def test_figures_drawn_by_workers_are_the_same_files(results: Path, tmp_path: Path):
+    from bilevel.executors import LocalExecutor
+
+    serial = plot_study(results, tmp_path / "serial")
+    with LocalExecutor(2) as executor:
+        parallel = plot_study(results, tmp_path / "parallel", executor=executor)
+    assert [p.name for p in parallel] == [p.name for p in serial]   # the same order
+    assert {p.parent for p in parallel} == {tmp_path / "parallel"}
+    for a, b in zip(serial, parallel):
+        assert a.read_bytes() == b.read_bytes(), a.name
+
+
 def test_default_out_dir_and_png_only(results: Path):
     written = plot_study(results, animate=False)
     assert {p.parent for p in written} == {results / "figures"}
