@@ -126,12 +126,22 @@ def main() -> None:
                    "every goal")
     p.add_argument("--mpc-iterations", type=int, default=None)
     p.add_argument("--mpc-horizon", type=int, default=None)
+    p.add_argument("--mpc-extra-steps", type=int, default=None)
+    p.add_argument("--mpc-face-margin", type=float, default=None)
+    p.add_argument("--mpc-set", action="append", default=None, metavar="KEY=VALUE",
+                   help="as bilevel validate's --mpc-set, repeatable")
     args = p.parse_args()
     changes: dict[str, Any] = {}
     if args.mpc_iterations is not None:
         changes["iterations"] = args.mpc_iterations
     if args.mpc_horizon is not None:
         changes["horizon"] = args.mpc_horizon or None
+    if args.mpc_extra_steps is not None:
+        changes["extra_steps"] = args.mpc_extra_steps
+    if args.mpc_face_margin is not None:
+        changes["face_margin"] = args.mpc_face_margin
+    if args.mpc_set:
+        changes["model_set"] = tuple(args.mpc_set)
     doc = sweep(args.results_dir, args.out, args.amplitudes, args.trials, args.goal,
                 args.controller or ["admittance", "mpc"], MPCSettings(**changes), args.seed,
                 args.workers, args.stop, args.pad)
