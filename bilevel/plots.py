@@ -1028,9 +1028,10 @@ def plot_study(results_dir: str | os.PathLike[str],
         Also write an animated ``snapshots_<id>.gif`` (every step) per run.
     dpi : int, optional
         Resolution of the PNGs.
-    executor : bilevel.executors.LocalExecutor, optional
-        Draw the figures in its worker processes (one job per study figure and one per
-        run), when it has more than one; the files are the same as drawn here.
+    executor : bilevel.executors.Executor, optional
+        A :class:`~bilevel.executors.LocalExecutor` with more than one worker draws the
+        figures in its processes (one job per study figure and one per run); the files are
+        the same as drawn here. Any other executor (or None) draws them in this process.
 
     Returns
     -------
@@ -1064,12 +1065,11 @@ def plot_study(results_dir: str | os.PathLike[str],
     out = Path(out_dir) if out_dir is not None else study.root / "figures"
     out.mkdir(parents=True, exist_ok=True)
     groups = _figure_groups(study, animate)
-    from bilevel.executors import LocalExecutor
+    from bilevel.executors import LocalExecutor, TaskError
 
+    # only local workers: the workers of a Dask cluster may not see out_dir
     if not isinstance(executor, LocalExecutor) or executor.workers < 2:
         return [path for names in groups for path in _draw_figures(study, names, out, dpi)]
-    from bilevel.executors import TaskError
-
     payload = {"root": str(study.root), "out": str(out), "dpi": dpi}
     jobs = [(f"figures-{i}", {**payload, "names": names}, None)
             for i, names in enumerate(groups)]
@@ -1085,15 +1085,11 @@ def plot_study(results_dir: str | os.PathLike[str],
 def _figure_groups(study: StudyData, animate: bool) -> list[list[str]]:
     """The files to draw, in :func:`plot_study`'s order, grouped into independent jobs:
     each study figure alone, each run's snapshots (PNG and GIF) together."""
-    names = ["control_inputs.png", "control_effort.png", "travel_distance.png",
-             "yaw_and_force.png"]
-    if study.multi_point_series:
-        names.append("force_distribution.png")
-    if any(_is_number(run.row.get("artefact_impulse")) for run in study.runs):
-        names.append("contact_artefact.png")
-    if study.translating:
-        names.append("box_position.png")
-    groups = [[name] for name in names]
+    optional = {"force_distribution.png": bool(study.multi_point_series),
+                "contact_artefact.png": any(_is_number(run.row.get("artefact_impulse"))
+                                            for run in study.runs),
+                "box_position.png": bool(study.translating)}
+    groups = [[name] for name in FIGURE_NAMES if optional.get(name, True)]
     for run in study.runs:
         groups.append([f"snapshots_{run.id}.png"]
                       + ([f"snapshots_{run.id}.gif"] if animate else []))

@@ -657,11 +657,7 @@ def run_study(
             from bilevel.plots import plot_study  # drawn from the saved files only
 
             t0 = time.perf_counter()
-            from bilevel.executors import LocalExecutor
-
-            # local workers draw them in parallel (a Dask cluster may not see out_dir)
-            drawn = plot_study(out, executor=executor if isinstance(
-                executor, LocalExecutor) else None)
+            drawn = plot_study(out, executor=executor)  # in parallel on local workers
             figures_time = time.perf_counter() - t0
             progress.note(f"figures: {len(drawn)} files in {figures_time:.1f} s")
     return {**summary, "figures_time_s": figures_time,
