@@ -31,6 +31,7 @@ import numpy as np
 
 from bilevel.executors import atomic_write_bytes, atomic_write_text, make_executor
 from bilevel.validate import MPCSettings, Perturbations, SimConfig, load_results, validate_plans
+from bilevel.validate.command import add_mpc_arguments, mpc_settings
 
 
 def sweep(results_dir: str, out: Path, amplitudes: list[float], trials: int,
@@ -124,26 +125,10 @@ def main() -> None:
     p.add_argument("--stop", type=float, default=0.5,
                    help="drop a model and controller once its success is below this at "
                    "every goal")
-    p.add_argument("--mpc-iterations", type=int, default=None)
-    p.add_argument("--mpc-horizon", type=int, default=None)
-    p.add_argument("--mpc-extra-steps", type=int, default=None)
-    p.add_argument("--mpc-face-margin", type=float, default=None)
-    p.add_argument("--mpc-set", action="append", default=None, metavar="KEY=VALUE",
-                   help="as bilevel validate's --mpc-set, repeatable")
+    add_mpc_arguments(p)  # the --mpc-* options of bilevel validate
     args = p.parse_args()
-    changes: dict[str, Any] = {}
-    if args.mpc_iterations is not None:
-        changes["iterations"] = args.mpc_iterations
-    if args.mpc_horizon is not None:
-        changes["horizon"] = args.mpc_horizon or None
-    if args.mpc_extra_steps is not None:
-        changes["extra_steps"] = args.mpc_extra_steps
-    if args.mpc_face_margin is not None:
-        changes["face_margin"] = args.mpc_face_margin
-    if args.mpc_set:
-        changes["model_set"] = tuple(args.mpc_set)
     doc = sweep(args.results_dir, args.out, args.amplitudes, args.trials, args.goal,
-                args.controller or ["admittance", "mpc"], MPCSettings(**changes), args.seed,
+                args.controller or ["admittance", "mpc"], mpc_settings(args), args.seed,
                 args.workers, args.stop, args.pad)
     args.out.mkdir(parents=True, exist_ok=True)
     clean = json.loads(json.dumps(doc, default=lambda v: None if isinstance(v, float)

@@ -40,6 +40,7 @@ from bilevel.validate import (
     execute_plan,
     load_results,
 )
+from bilevel.validate.command import add_mpc_arguments, mpc_settings
 from bilevel.validate.feedback import FrictionEstimator
 
 CLOCK = time.perf_counter
@@ -160,17 +161,11 @@ def main() -> None:
     p.add_argument("--controller", choices=("mpc", "mpc-position"), default="mpc")
     p.add_argument("--pad", default="flat")
     p.add_argument("--seed", type=int, default=0)
-    p.add_argument("--mpc-iterations", type=int, default=None)
-    p.add_argument("--mpc-horizon", type=int, default=None)
+    add_mpc_arguments(p)  # the --mpc-* options of bilevel validate
     p.add_argument("--out", default=None, help="JSON output file")
     args = p.parse_args()
-    changes: dict[str, Any] = {}
-    if args.mpc_iterations is not None:
-        changes["iterations"] = args.mpc_iterations
-    if args.mpc_horizon is not None:
-        changes["horizon"] = args.mpc_horizon or None
     result = run(args.results_dir, args.goal, args.trials, args.controller, args.pad,
-                 MPCSettings(**changes), args.seed)
+                 mpc_settings(args), args.seed)
     if args.out:
         from bilevel import io as bio
 

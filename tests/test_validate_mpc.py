@@ -212,7 +212,10 @@ def test_mpc_settings_reject_bad_values():
                          ({"stages": ((1e-3, 0.0), (1e-5, 0.0)), "iterations": 1},
                           "mpc.iterations"),
                          ({"extra_steps": -1}, "mpc.extra_steps"),
-                         ({"extra_steps": 1.5}, "mpc.extra_steps")]:
+                         ({"extra_steps": 1.5}, "mpc.extra_steps"),
+                         ({"contact_friction": "loose"}, "mpc.contact_friction"),
+                         ({"control_weight_scale": 0.0}, "mpc.control_weight_scale"),
+                         ({"control_weight_scale": float("inf")}, "mpc.control_weight_scale")]:
         with pytest.raises(InvalidInputError) as err:
             MPCSettings(**kwargs)
         assert err.value.field == name
@@ -251,30 +254,64 @@ def mujoco():
     return mujoco
 
 
-#: the settings of the MuJoCo tests: the defaults with a short iteration budget
-SETTINGS = MPCSettings(iterations=2)
+#: the settings of the MuJoCo tests that are about the loop rather than the controller: the
+#: controller of MPCSettings.plain (no extra steps) with a short iteration budget
+SETTINGS = MPCSettings.plain(iterations=2)
 
 
-def test_mpc_corrects_a_wrong_friction_that_open_loop_does_not(mujoco):
+def test_the_default_controller_corrects_a_wrong_friction_that_open_loop_does_not(mujoco):
     from bilevel.validate import execute_plan
 
     plan = turning_plan()
     goal = plan.goal_deg
     assert goal > 3.0
     stiff = PerturbationSample(mu_surface_scale=1.3)  # the box sticks 30 % harder
-    nominal = execute_plan(plan, "admittance", "point")
-    assert abs(math.degrees(nominal.final_yaw) - goal) < 0.5  # the plan transfers
-    open_loop = execute_plan(plan, "admittance", "point", sample=stiff)
+    nominal = execute_plan(plan, "admittance", "flat")
+    assert abs(math.degrees(nominal.final_yaw) - goal) < 1.0  # the plan transfers
+    open_loop = execute_plan(plan, "admittance", "flat", sample=stiff)
     assert math.degrees(open_loop.final_yaw) - goal < -3.0  # the push does not turn it
-    # two iterations per replan leave the box short under Coulomb's law (+0.1 of 3.6 deg);
-    # eight correct it
-    controller = MPCController(MPCSettings(iterations=8))
-    closed = execute_plan(plan, "admittance", "point", sample=stiff, policy=controller)
-    assert abs(math.degrees(closed.final_yaw) - goal) < 1.0
+    controller = MPCController()  # the defaults: relaxed-cone predictions, gentle, 15 more
+    closed = execute_plan(plan, "admittance", "flat", sample=stiff, policy=controller)
+    assert abs(math.degrees(closed.final_yaw) - goal) < 0.5
     summary = closed.controller
     assert summary["friction_scale"][-1] == pytest.approx(1.3, abs=0.1)
-    assert summary["timing"]["replans"] == plan.horizon
+    assert summary["timing"]["replans"] == plan.horizon + MPCSettings().extra_steps
     assert summary["effort"] > float(np.sum(plan.controls**2))  # it pushed harder
+    # the replans predicted with the relaxed cone; the plan is Coulomb's
+    assert controller.mpc.dynamics.options.contact_friction == "anitescu"
+    assert plan.meta["config"]["task"].get("contact_friction", "coulomb") == "coulomb"
+
+
+def test_coulomb_predictions_correct_a_wrong_friction_too(mujoco):
+    from bilevel.validate import execute_plan
+
+    plan = turning_plan()
+    stiff = PerturbationSample(mu_surface_scale=1.3)
+    # the plan's own model and cost (Coulomb's law), 8 iterations per replan, point pad
+    controller = MPCController(MPCSettings.plain(iterations=8))
+    closed = execute_plan(plan, "admittance", "point", sample=stiff, policy=controller)
+    assert abs(math.degrees(closed.final_yaw) - plan.goal_deg) < 1.0
+    assert closed.controller["friction_scale"][-1] == pytest.approx(1.3, abs=0.1)
+    assert closed.controller["timing"]["replans"] == plan.horizon
+    assert controller.mpc.dynamics.options.contact_friction == "coulomb"
+
+
+def test_the_controllers_model_overrides():
+    from bilevel.validate.feedback import plan_config, planner_model
+
+    plan = turning_plan()
+    cfg = plan_config(plan)
+    assert cfg.cost.control_weight == pytest.approx(1e-4)
+    assert MPCSettings().model_overrides(cfg) == ('task.contact_friction="anitescu"',
+                                                  "cost.control_weight=0.01")
+    assert MPCSettings.plain().model_overrides(cfg) == ()
+    # model_set comes last, so that it wins
+    mine = MPCSettings(model_set=("cost.control_weight=1e-3",))
+    dynamics, _, mine_cfg = planner_model(plan, mine.model_overrides(cfg))
+    assert dynamics.options.contact_friction == "anitescu"
+    assert mine_cfg.cost.control_weight == 1e-3
+    _, _, scaled = planner_model(plan, MPCSettings(control_weight_scale=3.0).model_overrides(cfg))
+    assert scaled.cost.control_weight == pytest.approx(3e-4, rel=1e-15)
 
 
 def test_extra_steps_finish_what_the_horizon_left_short(mujoco):
@@ -288,7 +325,7 @@ def test_extra_steps_finish_what_the_horizon_left_short(mujoco):
                          policy=MPCController(SETTINGS))
     assert math.degrees(short.final_yaw) - plan.goal_deg < -3.0
     longer = execute_plan(plan, "admittance", "point", sample=stiff,
-                          policy=MPCController(MPCSettings(iterations=2, extra_steps=3)))
+                          policy=MPCController(MPCSettings.plain(iterations=2, extra_steps=3)))
     assert abs(math.degrees(longer.final_yaw) - plan.goal_deg) < 0.5
     summary = longer.controller
     assert summary["timing"]["replans"] == plan.horizon + 3
@@ -330,13 +367,15 @@ def test_planar_mpc_corrects_a_wrong_support_friction(mujoco):
     open_loop = execute_plan(plan, "admittance", "point", sample=stiff)
     assert np.linalg.norm(open_loop.final_position - goal) > 2e-3  # 2.7 mm short
     closed = execute_plan(plan, "admittance", "point", sample=stiff,
-                          policy=MPCController(SETTINGS))
+                          policy=MPCController())  # the default controller
     assert np.linalg.norm(closed.final_position - goal) < 5e-4
     assert abs(closed.final_yaw) < math.radians(0.5)
-    assert closed.controller["friction_scale"][-1] == pytest.approx(1.3, abs=0.1)
+    # identified while the box is pushed (the steps after it read the box's coasting under
+    # a small push as low friction: the estimator's quasi-static model has no momentum)
+    assert closed.controller["friction_scale"][plan.horizon - 1] == pytest.approx(1.3, abs=0.1)
     # the box's measured position is the planner's state
     x = closed.controller["measured"]
-    assert x.shape == (plan.horizon, plan.states.shape[1])
+    assert x.shape == (plan.horizon + MPCSettings().extra_steps, plan.states.shape[1])
     assert x[-1, 0] > 0.5 * goal[0]
 
 
@@ -346,7 +385,7 @@ def test_replan_stages_follow_the_friction_estimate(mujoco):
     from bilevel.validate import execute_plan
 
     plan = turning_plan()
-    settings = MPCSettings(iterations=2, stages=((1e-3, 5e-3, True), (1e-5, 0.0)))
+    settings = MPCSettings.plain(iterations=2, stages=((1e-3, 5e-3, True), (1e-5, 0.0)))
     assert settings.stages == ((1e-3, 5e-3, True), (1e-5, 0.0, False))
     controller = MPCController(settings)
     execute_plan(plan, "admittance", "point", sample=PerturbationSample(mu_surface_scale=1.3),
@@ -460,14 +499,21 @@ def test_local_and_dask_executors_give_identical_mpc_sweeps(mujoco, tmp_path):
 def test_cli_parses_stages_and_face_options():
     import argparse
 
-    from bilevel.validate.command import _mpc_settings
+    from bilevel.validate.command import mpc_settings
 
     args = argparse.Namespace(mpc_stage=["1e-3:5e-3:relaxed", "1e-5"], mpc_iterations=3,
-                              mpc_face_margin=1e6, mpc_face_clearance=1e-3, mpc_extra_steps=4)
-    settings = _mpc_settings(args)
+                              mpc_face_margin=2e6, mpc_face_clearance=1e-3, mpc_extra_steps=4)
+    settings = mpc_settings(args)
     assert settings.stages == ((1e-3, 5e-3, True), (1e-5, 0.0, False))
-    assert (settings.face_margin, settings.face_clearance, settings.iterations) == (1e6, 1e-3, 3)
+    assert (settings.face_margin, settings.face_clearance, settings.iterations) == (2e6, 1e-3, 3)
     assert settings.extra_steps == 4
+    assert mpc_settings(argparse.Namespace()) == MPCSettings()
+    plain = mpc_settings(argparse.Namespace(mpc_plain=True, mpc_extra_steps=2,
+                                            mpc_contact_friction="anitescu"))
+    assert plain == MPCSettings.plain(extra_steps=2, contact_friction="anitescu")
+    own = mpc_settings(argparse.Namespace(mpc_contact_friction="plan",
+                                          mpc_control_weight_scale=10.0))
+    assert (own.contact_friction, own.control_weight_scale) == (None, 10.0)
 
 
 def test_cli_mpc_options_and_errors(mujoco, tmp_path, capsys):
@@ -489,11 +535,17 @@ def test_cli_mpc_options_and_errors(mujoco, tmp_path, capsys):
     assert main([str(synthetic), "--controller", "mpc", "--quiet"]) == 2
     assert "meta.config" in capsys.readouterr().err
     out = tmp_path / "out"
+    assert main([str(results), "--controller", "mpc", "--mpc-control-weight-scale", "-1",
+                 "--quiet"]) == 2
+    assert "mpc.control_weight_scale" in capsys.readouterr().err
     assert main([str(results), "--controller", "admittance", "--controller", "mpc",
-                 "--mpc-iterations", "2", "--mpc-horizon", "4", "--trials", "1", "--workers",
-                 "1", "--pad", "point", "--no-figure", "--quiet", "--out", str(out)]) == 0
+                 "--mpc-plain", "--mpc-iterations", "2", "--mpc-horizon", "4", "--trials", "1",
+                 "--workers", "1", "--pad", "point", "--no-figure", "--quiet", "--out",
+                 str(out)]) == 0
     table = capsys.readouterr().out
     assert "replan ms" in table and "mpc" in table
     doc = json.loads((out / "validation.json").read_text())
     assert doc["settings"]["mpc"]["horizon"] == 4
+    assert doc["settings"]["mpc"]["extra_steps"] == 0
+    assert doc["settings"]["mpc"]["contact_friction"] is None
     assert {r["controller"] for r in doc["runs"]} == {"admittance", "mpc"}

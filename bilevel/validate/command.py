@@ -25,7 +25,7 @@ from bilevel.executors import EXECUTORS, MissingDependencyError, TaskError, make
 if TYPE_CHECKING:
     from bilevel.validate.model import SimConfig
 
-__all__ = ["add_arguments", "run"]
+__all__ = ["add_arguments", "add_mpc_arguments", "mpc_settings", "run"]
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
@@ -93,9 +93,29 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                      "m/h with --box-damping I/h reproduces the quasi-dynamic planner's box)")
     sim.add_argument("--settle", type=float, default=None, metavar="S",
                      help="time simulated after the plan before reading the yaw (0.25 s)")
+    add_mpc_arguments(parser)
+    ex = parser.add_argument_group("execution")
+    ex.add_argument("--executor", choices=EXECUTORS, default="local",
+                    help="local processes (default) or Dask distributed")
+    ex.add_argument("--workers", type=int, default=None,
+                    help="worker processes (default: CPU count; 1 = serial)")
+    ex.add_argument("--address", default=None, metavar="tcp://HOST:PORT",
+                    help="Dask scheduler address (default: start a local Dask cluster)")
+    ex.add_argument("--no-resume", action="store_true",
+                    help="recompute trials already stored under OUT/tasks")
+    parser.add_argument("--no-figure", action="store_true", help="skip the PNG figure")
+    parser.add_argument("--quiet", action="store_true", help="no progress on stderr")
+
+
+def add_mpc_arguments(parser: argparse.ArgumentParser) -> None:
+    """Add the ``--mpc-*`` options (read back by :func:`mpc_settings`) to ``parser``."""
     mpc = parser.add_argument_group("closed loop (--controller mpc, mpc-position)")
     mpc.add_argument("--mpc-iterations", type=int, default=None, metavar="K",
                      help="iLQR iterations per replan (default 4)")
+    mpc.add_argument("--mpc-plain", action="store_true",
+                     help="start from the controller before the defaults of 2026-12-22 "
+                     "(MPCSettings.plain: the plan's own contact law and effort weight, no "
+                     "face margin, no extra steps); the other --mpc-* options apply on top")
     mpc.add_argument("--mpc-horizon", type=int, default=None, metavar="N",
                      help="receding window of N planner steps; 0 = shrinking to the plan's "
                      "end (default 0)")
@@ -124,31 +144,25 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                      "the replans' cost (default 0)")
     mpc.add_argument("--mpc-face-margin", type=float, default=None, metavar="W",
                      help="weight [1/m^2] of keeping the executed pad (nominal width) on the "
-                     "box's face in the controller's cost (default 0: none)")
+                     "box's face in the controller's cost (default 1e6; 0: none)")
     mpc.add_argument("--mpc-face-clearance", type=float, default=None, metavar="M",
                      help="extra distance [m] from the face's end that --mpc-face-margin keeps "
                      "(default 0)")
     mpc.add_argument("--mpc-extra-steps", type=int, default=None, metavar="K",
                      help="planner steps the controller keeps correcting after the plan's "
-                     "last one (default 0); the execution runs T + K steps")
+                     "last one (default 15); the execution runs T + K steps")
+    mpc.add_argument("--mpc-contact-friction", choices=("anitescu", "coulomb", "plan"),
+                     default=None, help="contact law of the controller's one-step "
+                     "predictions (default anitescu; plan: the plan's own)")
+    mpc.add_argument("--mpc-control-weight-scale", type=float, default=None, metavar="S",
+                     help="the controller's effort weight as S times the plan's (default 100)")
     mpc.add_argument("--mpc-set", action="append", default=None, metavar="KEY=VALUE",
                      help="override a key of the plan's configuration for the controller's "
                      "model and cost (TOML value, as bilevel run --set), repeatable, e.g. "
-                     "cost.yaw_reference=true")
+                     "cost.yaw_reference=true; applied last")
     mpc.add_argument("--mpc-cold-start", action="store_true",
                      help="start every replan from the open-loop plan instead of the previous "
                      "solution shifted by one step")
-    ex = parser.add_argument_group("execution")
-    ex.add_argument("--executor", choices=EXECUTORS, default="local",
-                    help="local processes (default) or Dask distributed")
-    ex.add_argument("--workers", type=int, default=None,
-                    help="worker processes (default: CPU count; 1 = serial)")
-    ex.add_argument("--address", default=None, metavar="tcp://HOST:PORT",
-                    help="Dask scheduler address (default: start a local Dask cluster)")
-    ex.add_argument("--no-resume", action="store_true",
-                    help="recompute trials already stored under OUT/tasks")
-    parser.add_argument("--no-figure", action="store_true", help="skip the PNG figure")
-    parser.add_argument("--quiet", action="store_true", help="no progress on stderr")
 
 
 def _progress(quiet: bool) -> Callable[[int, int], None] | None:
@@ -182,7 +196,9 @@ def _sim_config(args: argparse.Namespace) -> SimConfig:
     return SimConfig(**changes)
 
 
-def _mpc_settings(args: argparse.Namespace) -> Any:
+def mpc_settings(args: argparse.Namespace) -> Any:
+    """The :class:`~bilevel.validate.feedback.MPCSettings` of the options of
+    :func:`add_mpc_arguments` (absent options: the defaults)."""
     from bilevel.validate.feedback import MPCSettings
 
     changes: dict[str, Any] = {}
@@ -192,7 +208,8 @@ def _mpc_settings(args: argparse.Namespace) -> Any:
                       ("mpc_friction_smoothing", "friction_smoothing"),
                       ("mpc_face_margin", "face_margin"),
                       ("mpc_face_clearance", "face_clearance"),
-                      ("mpc_extra_steps", "extra_steps")):
+                      ("mpc_extra_steps", "extra_steps"),
+                      ("mpc_control_weight_scale", "control_weight_scale")):
         v = getattr(args, opt, None)
         if v is not None:
             changes[name] = v
@@ -216,12 +233,17 @@ def _mpc_settings(args: argparse.Namespace) -> Any:
                 raise InvalidInputError("mpc.stages", f"expected KAPPA[:EPS[:relaxed]], got "
                                         f"{item!r}") from None
         changes["stages"] = tuple(parsed)
+    law = getattr(args, "mpc_contact_friction", None)
+    if law is not None:
+        changes["contact_friction"] = None if law == "plan" else law
     if getattr(args, "mpc_no_estimate", False):
         changes["estimate_friction"] = False
     if getattr(args, "mpc_cold_start", False):
         changes["warm_start"] = False
     if getattr(args, "mpc_set", None):
         changes["model_set"] = tuple(args.mpc_set)
+    if getattr(args, "mpc_plain", False):
+        return MPCSettings.plain(**changes)
     return MPCSettings(**changes)
 
 
@@ -268,7 +290,7 @@ def run(args: argparse.Namespace) -> int:
         common = dict(
             trials=getattr(args, "trials", 100),
             controller=getattr(args, "controller", None) or "admittance",
-            mpc=_mpc_settings(args),
+            mpc=mpc_settings(args),
             perturb=perturb, sim=sim, seed=getattr(args, "seed", 0),
             resume=not getattr(args, "no_resume", False),
             figure=not getattr(args, "no_figure", False),

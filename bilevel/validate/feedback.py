@@ -49,8 +49,9 @@ its points are put where the planner's points sit on it.
 The controller's model (:class:`MPCSettings`)
 ---------------------------------------------
 The plan's own model and cost (``meta.config``, optionally changed by ``model_set``), with
-two changes that the measurements on the box task asked for
-(``bilevel validate --controller mpc``, README "Closed-loop execution (MPC)"):
+the changes that the measurements on the box task asked for
+(``bilevel validate --controller mpc``, README "Closed loop"; every one is on by default,
+:meth:`MPCSettings.plain` turns the last four off):
 
 - *Friction estimate* (``estimate_friction``, :class:`FrictionEstimator`): the box's
   support friction is re-identified after every step from the measured motion, and the
@@ -78,6 +79,13 @@ two changes that the measurements on the box task asked for
   window leaves any correction to the last step (the terminal weight is what asks for the
   goal), whose outcome then decides the trial; with them the goal is asked for at every
   added step, and reached and held where the pusher can.
+- *Gentle pulses* (``control_weight_scale`` = 100): the replan's prediction of a pulse is
+  off by 0.3-1.8x (10th-90th percentile) at the box's breakaway, so a large pulse overshoots
+  or stalls; with the effort weighted 100 times the plan's, each pulse is small and the
+  next replans add what it left (with 15 extra steps: 45 -> 74% of the box trials).
+- *Relaxed-cone predictions* (``contact_friction`` = ``"anitescu"``): one program per step
+  instead of Coulomb's fixed point, 1.6x faster replans, within the 50 ms planner step at
+  the median, and no fewer successes (74 -> 78.5%). The plans keep their own law.
 
 Each replan is one iLQR stage at ``kappa`` = 1e-5 with 10 step lengths (the study's): with 4
 step lengths (the phase-1 default) a replan from a sticking box finds no acceptable step,
@@ -152,10 +160,20 @@ class MPCSettings:
     face_clearance : float
         Extra distance [m] from the face's end that the face margin keeps, for a pad wider
         than its nominal width or a measured point that is off by the pad's compliance.
+    contact_friction : {"anitescu", "coulomb"} or None
+        Contact law of the controller's model (``task.contact_friction``); None: the plan's.
+        Default ``"anitescu"``: one program per step on the relaxed cone, which replans 1.6x
+        faster than Coulomb's fixed point and lands more trials (README, "Closed loop"). The
+        plans stay whatever they were planned with; only the one-step predictions of the
+        replans use this law, and the next measurement corrects their error.
+    control_weight_scale : float
+        The controller's effort weight as a multiple of the plan's (``cost.control_weight``),
+        > 0. Default 100: small pulses, each corrected by the next replan.
     model_set : tuple of str
         ``KEY=VALUE`` overrides (TOML values, as ``bilevel run --set``) of the plan's
         configuration for the controller's model and cost, e.g. ``cost.yaw_reference=true``
-        or ``task.mu_pusher=0.35``; empty: the planner's own.
+        or ``task.mu_pusher=0.35``, applied after ``contact_friction`` and
+        ``control_weight_scale`` (so they win); empty: none.
     extra_steps : int
         Planner steps the controller keeps running after the plan's last one (0: none).
         The controller's problem then has horizon ``T + extra_steps``: the task's cost
@@ -177,10 +195,37 @@ class MPCSettings:
     warm_start: bool = True
     estimate_friction: bool = True
     track_pusher: float = 0.0
-    face_margin: float = 0.0
+    face_margin: float = 1e6
     face_clearance: float = 0.0
+    contact_friction: str | None = "anitescu"
+    control_weight_scale: float = 100.0
     model_set: tuple[str, ...] = ()
-    extra_steps: int = 0
+    extra_steps: int = 15
+
+    @classmethod
+    def plain(cls, **changes: Any) -> MPCSettings:
+        """The controller before the defaults of 2026-12-22: the plan's own model and cost
+        (Coulomb's law, its effort weight), no face margin, no steps past the plan's end;
+        ``changes`` on top."""
+        base: dict[str, Any] = {"face_margin": 0.0, "contact_friction": None,
+                                "control_weight_scale": 1.0, "extra_steps": 0}
+        return cls(**{**base, **changes})
+
+    def model_overrides(self, config: Any) -> tuple[str, ...]:
+        """The ``KEY=VALUE`` changes of the plan's resolved configuration ``config`` that
+        make the controller's model and cost: ``contact_friction``, the scaled effort weight,
+        then ``model_set``."""
+        out: list[str] = []
+        if self.contact_friction is not None:
+            out.append(f'task.contact_friction="{self.contact_friction}"')
+        if self.control_weight_scale != 1.0:
+            weight = getattr(config.cost, "control_weight", None)
+            if weight is None:
+                raise InvalidInputError("mpc.control_weight_scale", f"the task "
+                                        f"{config.task.name!r} has no cost.control_weight to "
+                                        f"scale; use 1, got {self.control_weight_scale!r}")
+            out.append(f"cost.control_weight={float(weight) * self.control_weight_scale!r}")
+        return (*out, *self.model_set)
 
     def __post_init__(self) -> None:
         def integer(name: str, value: Any, low: int) -> None:
@@ -229,6 +274,11 @@ class MPCSettings:
         number("track_pusher", self.track_pusher, 0.0, unit="1/m^2")
         number("face_margin", self.face_margin, 0.0, unit="1/m^2")
         number("face_clearance", self.face_clearance, 0.0, 0.1, "m")
+        number("control_weight_scale", self.control_weight_scale, 0.0, unit="x the plan's",
+               above=True)
+        if self.contact_friction not in (None, "anitescu", "coulomb"):
+            raise InvalidInputError("mpc.contact_friction", f"must be 'anitescu', 'coulomb' "
+                                    f"or None (the plan's), got {self.contact_friction!r}")
         if isinstance(self.model_set, str) or not all(
                 isinstance(item, str) and "=" in item for item in self.model_set):
             raise InvalidInputError("mpc.model_set", f"must be a tuple of KEY=VALUE strings, "
@@ -318,6 +368,14 @@ def planner_model(plan: Plan, overrides: tuple[str, ...] = ()) -> tuple[Any, Any
                                 f"{plan.states.shape[1]}, {plan.controls.shape[1]}")
     cost = dynamics.task.make_cost(dynamics, plan.meta["goal"], cfg.cost, plan.horizon)
     return dynamics, cost, cfg
+
+
+def plan_config(plan: Plan) -> Any:
+    """The resolved configuration the plan was made with (its ``meta.config``)."""
+    from bilevel.config import resolve
+
+    check_plan(plan)
+    return resolve(plan.meta["config"])
 
 
 class FrictionEstimator:
@@ -714,7 +772,7 @@ class MPCController:
         plan = extended_plan(context.plan, s.extra_steps)  # the controller's problem
         options: dict[str, Any] = {"line_search_steps": s.line_search_steps}
         if self.model is None:
-            dynamics, cost, cfg = planner_model(plan, s.model_set)
+            dynamics, cost, cfg = planner_model(plan, s.model_overrides(plan_config(plan)))
             options = {**cfg.optimizer.options(), **options}
         else:
             dynamics, cost = self.model
