@@ -196,6 +196,39 @@ def test_face_margin_cost_penalizes_a_pad_past_the_face_end(task, model):
     assert np.all(np.linalg.eigvalsh(d.lxx) > -1e-9) and np.all(d.lu == 0)
 
 
+@pytest.mark.parametrize("model", ["point", "fdlc"])
+def test_kept_face_penalizes_going_around_the_corner(model):
+    from bilevel.validate.feedback import FaceMarginCost, plan_faces
+
+    dyn = make_dynamics(resolve({"contact_model": {"name": model}}))
+    lay = dyn.layout
+    x0 = np.array(dyn.x0, dtype=float)
+    a, b = lay.pusher
+    # the plan's points are on the left face (x = -HALF): the face runs along y, axis 1
+    plan = rollout_plan(np.zeros((1, dyn.nu)), model)
+    faces = plan_faces(plan, lay)
+    assert faces.shape == (2, lay.n_points) and np.all(faces == 1)
+    free = FaceMarginCost(lay, HALF, 0.0, 1e6, dyn.nu)
+    kept = FaceMarginCost(lay, HALF, 0.0, 1e6, dyn.nu, faces=faces)
+    u = np.zeros(dyn.nu)
+    assert kept.stage(x0, u, 0) == free.stage(x0, u, 0) == 0.0
+    # the points went around the lower-left corner onto the bottom face (y = -HALF)
+    x = x0.copy()
+    for i in range(lay.n_points):
+        x[a + 2 * i: a + 2 * i + 2] = [-0.004 + 0.001 * i, -HALF - RADIUS]
+    assert free.stage(x, u, 0) == 0.0  # on the bottom face, far from its ends
+    want = 1e6 * lay.n_points * RADIUS**2  # past the left face's end by the radius
+    assert kept.stage(x, u, 5) == pytest.approx(want, rel=1e-9)  # rows past K - 1: the last
+    d = kept.stage_derivatives(x, u, 1)
+    e = 1e-7
+    fd = np.array([(kept.stage(x + e * v, u, 1) - kept.stage(x - e * v, u, 1)) / (2 * e)
+                   for v in np.eye(x.size)])
+    np.testing.assert_allclose(d.lx, fd, rtol=1e-6, atol=1e-6 * np.max(np.abs(fd)))
+    with pytest.raises(InvalidInputError) as err:
+        FaceMarginCost(lay, HALF, 0.0, 1e6, dyn.nu, faces=np.full((2, lay.n_points), 2))
+    assert err.value.field == "faces"
+
+
 def test_mpc_settings_reject_bad_values():
     for kwargs, name in [({"iterations": 0}, "mpc.iterations"), ({"kappa": -1.0}, "mpc.kappa"),
                          ({"horizon": 0}, "mpc.horizon"),
@@ -214,6 +247,7 @@ def test_mpc_settings_reject_bad_values():
                          ({"extra_steps": -1}, "mpc.extra_steps"),
                          ({"extra_steps": 1.5}, "mpc.extra_steps"),
                          ({"contact_friction": "loose"}, "mpc.contact_friction"),
+                         ({"keep_face": "yes"}, "mpc.keep_face"),
                          ({"control_weight_scale": 0.0}, "mpc.control_weight_scale"),
                          ({"control_weight_scale": float("inf")}, "mpc.control_weight_scale")]:
         with pytest.raises(InvalidInputError) as err:
@@ -242,6 +276,28 @@ def test_friction_estimator_recovers_the_plants_friction():
     # a step in which nothing moved and nothing was predicted leaves it alone
     rest = plan.states[0]
     assert est.update(rest, np.zeros(2), 0, rest) == pytest.approx(1.3, abs=0.011)
+
+
+def test_friction_estimator_ignores_a_box_coasting_to_a_stop():
+    plan = turning_plan()
+    dyn = make_dynamics(resolve(plan.meta["config"]))
+    x, u = plan.states[5], np.array([0.3, 0.0])  # a small push after the turn
+    coasted = x.copy()
+    coasted[0] += math.radians(0.2)  # the box turned on by its momentum
+    est = FrictionEstimator(dyn)
+    est.scale = 1.3
+    # as the quasi-static model reads it: a small push that turned the box, low friction
+    assert FrictionEstimator(dyn).update(x, u, 5, coasted) < 1.0
+    # with the rates: 2 deg per step at the start, 0.2 at the end -> left alone
+    fast, slow = np.array([math.radians(2.0)]), np.array([math.radians(0.2)])
+    assert est.update(x, u, 5, coasted, rates=(fast, slow)) == 1.3
+    # steady sliding (the same speed at both ends) and starts from rest still update it
+    assert est.update(x, u, 5, coasted, rates=(fast, fast)) < 1.05
+    est.scale = 1.3
+    assert est.update(x, u, 5, coasted, rates=(np.zeros(1), slow)) < 1.05
+    # the rates as the estimator measures motion: yaw rate times the step
+    box = BoxState(np.zeros(2), 0.0, np.array([0.1, 0.0]), 2.0)
+    np.testing.assert_allclose(est.coasting_motion(box, 0.05), [0.1])
 
 
 # ----------------------------------------------------------------------------- MuJoCo

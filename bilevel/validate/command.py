@@ -148,6 +148,12 @@ def add_mpc_arguments(parser: argparse.ArgumentParser) -> None:
     mpc.add_argument("--mpc-face-clearance", type=float, default=None, metavar="M",
                      help="extra distance [m] from the face's end that --mpc-face-margin keeps "
                      "(default 0)")
+    mpc.add_argument("--mpc-keep-face", action="store_true",
+                     help="the face margin keeps the pad on the face the plan's point is at "
+                     "(going around a corner is penalized too)")
+    mpc.add_argument("--mpc-coasting-guard", action="store_true",
+                     help="the friction estimate ignores steps through which the box slowed "
+                     "to less than half its speed (coasting after a push)")
     mpc.add_argument("--mpc-extra-steps", type=int, default=None, metavar="K",
                      help="planner steps the controller keeps correcting after the plan's "
                      "last one (default 15); the execution runs T + K steps")
@@ -236,6 +242,10 @@ def mpc_settings(args: argparse.Namespace) -> Any:
     law = getattr(args, "mpc_contact_friction", None)
     if law is not None:
         changes["contact_friction"] = None if law == "plan" else law
+    if getattr(args, "mpc_coasting_guard", False):
+        changes["coasting_guard"] = True
+    if getattr(args, "mpc_keep_face", False):
+        changes["keep_face"] = True
     if getattr(args, "mpc_no_estimate", False):
         changes["estimate_friction"] = False
     if getattr(args, "mpc_cold_start", False):

@@ -111,6 +111,7 @@ from bilevel.validate.scenes import BoxState
 
 __all__ = ["FaceMarginCost", "FrictionEstimator", "HoldGoalCost", "MPCController",
            "MPCSettings", "Measurement", "check_plan", "extended_plan", "face_margin_cost",
+           "plan_config", "plan_faces",
            "measured_state", "planner_model", "touch_off_shift", "tracking_cost"]
 
 
@@ -160,6 +161,14 @@ class MPCSettings:
     face_clearance : float
         Extra distance [m] from the face's end that the face margin keeps, for a pad wider
         than its nominal width or a measured point that is off by the pad's compliance.
+    coasting_guard : bool
+        The friction estimate ignores a step through which the box slowed to less than half
+        its starting speed (coasting to a stop after a push): :class:`FrictionEstimator`
+        ``rates``.
+    keep_face : bool
+        The face margin measures along the face the plan's point is at (at the same step),
+        so that going around a corner onto another face is penalized too
+        (:class:`FaceMarginCost` ``faces``); else along whichever face the point is at.
     contact_friction : {"anitescu", "coulomb"} or None
         Contact law of the controller's model (``task.contact_friction``); None: the plan's.
         Default ``"anitescu"``: one program per step on the relaxed cone, which replans 1.6x
@@ -197,6 +206,8 @@ class MPCSettings:
     track_pusher: float = 0.0
     face_margin: float = 1e6
     face_clearance: float = 0.0
+    keep_face: bool = False
+    coasting_guard: bool = False
     contact_friction: str | None = "anitescu"
     control_weight_scale: float = 100.0
     model_set: tuple[str, ...] = ()
@@ -274,6 +285,10 @@ class MPCSettings:
         number("track_pusher", self.track_pusher, 0.0, unit="1/m^2")
         number("face_margin", self.face_margin, 0.0, unit="1/m^2")
         number("face_clearance", self.face_clearance, 0.0, 0.1, "m")
+        for name in ("keep_face", "coasting_guard"):
+            if not isinstance(getattr(self, name), (bool, np.bool_)):
+                raise InvalidInputError(f"mpc.{name}", f"must be true or false, got "
+                                        f"{getattr(self, name)!r}")
         number("control_weight_scale", self.control_weight_scale, 0.0, unit="x the plan's",
                above=True)
         if self.contact_friction not in (None, "anitescu", "coulomb"):
@@ -396,6 +411,13 @@ class FrictionEstimator:
     step that the current estimate explains (within ``tolerance`` rad), e.g. one in which
     nothing moved and nothing was predicted to, leaves it unchanged. Models are built once
     per scale rounded to ``resolution``.
+
+    Given ``rates`` (the motion that the box's measured rates at the step's start and at its
+    end would make over one step, in the units of :math:`\Delta`), a step through which the
+    box slowed to less than half its starting speed leaves the estimate unchanged too: it
+    is coasting to a stop, moved by its momentum from the previous push, which the
+    quasi-static model has no state for (it would read that motion, under a small push, as
+    low friction). Steady sliding and starts from rest still update it.
     """
 
     def __init__(self, dynamics: Any, low: float = 0.5, high: float = 2.0,
@@ -445,9 +467,24 @@ class FrictionEstimator:
             return math.inf
         return float(np.linalg.norm(self._motion(x, predicted) - observed))
 
-    def update(self, x: np.ndarray, u: np.ndarray, t: int, x_next: np.ndarray) -> float:
-        """Update the estimate from the step ``(x, u) -> x_next`` at time ``t``; returns it."""
+    def coasting_motion(self, box: BoxState, step: float) -> np.ndarray:
+        """The motion (as :meth:`update` measures it) that the box's rates in ``box`` make
+        over ``step`` seconds."""
+        out = [box.yaw_rate * step]
+        if self.base.layout.position is not None:
+            half = self.base.task.table.box_side / 2
+            out.extend(np.asarray(box.velocity, dtype=float) * step / half)
+        return np.asarray(out)
+
+    def update(self, x: np.ndarray, u: np.ndarray, t: int, x_next: np.ndarray,
+               rates: tuple[np.ndarray, np.ndarray] | None = None) -> float:
+        """Update the estimate from the step ``(x, u) -> x_next`` at time ``t``; returns it.
+        ``rates``: see the class docstring."""
         observed = self._motion(x, x_next)
+        if rates is not None:
+            start, end = (float(np.linalg.norm(r)) for r in rates)
+            if start > self.tolerance and end < 0.5 * start:
+                return self.scale  # coasting to a stop: momentum moved it, not the push
         if self._error(self.scale, x, u, t, observed) <= self.tolerance:
             return self.scale  # the current estimate explains the step (or nothing moved)
         logs = np.linspace(math.log(self.low), math.log(self.high), self.grid)
@@ -522,16 +559,30 @@ class FaceMarginCost:
     centred on them does not, and a replan that drives the point to the face's end slides
     the pad off the corner. No terminal term; Gauss-Newton Hessian
     :math:`2 w\, g g^\top` with ``g`` the gradient of the margin violation.
+
+    With ``faces`` (an int array (K, N): per stage ``t`` and point ``i`` the box-frame axis
+    along the face the plan's point is at, 0 for x and 1 for y; stages past ``K - 1`` use
+    row ``K - 1``) :math:`b_i` is the coordinate along *that* face, so that a point that
+    goes around a corner onto another face stays penalized (by its distance past the
+    plan's face's end) instead of starting afresh on the new face.
     """
 
     nonnegative = True
 
     def __init__(self, layout: Any, half_side: float, reach: float, weight: float,
-                 nu: int):
+                 nu: int, faces: np.ndarray | None = None):
         self.layout, self.half, self.reach = layout, float(half_side), float(reach)
         self.weight, self.nu = float(weight), int(nu)
+        if faces is not None:
+            faces = np.asarray(faces)
+            if faces.ndim != 2 or faces.shape[0] < 1 or faces.shape[1] != layout.n_points \
+                    or not np.isin(faces, (0, 1)).all():
+                raise InvalidInputError("faces", f"must be a (K >= 1, {layout.n_points}) "
+                                        f"array of 0 and 1, got {faces!r}")
+            faces = faces.astype(int)
+        self.faces = faces
 
-    def _violations(self, x: np.ndarray) -> list[tuple[float, np.ndarray]]:
+    def _violations(self, x: np.ndarray, t: int = 0) -> list[tuple[float, np.ndarray]]:
         lay = self.layout
         th = x[lay.yaw]
         c, s = math.cos(th), math.sin(th)
@@ -541,7 +592,10 @@ class FaceMarginCost:
         for i in range(lay.n_points):
             d = x[a + 2 * i: a + 2 * i + 2] - centre
             pb = np.array([c * d[0] + s * d[1], -s * d[0] + c * d[1]])
-            j = int(abs(pb[0]) < abs(pb[1])) ^ 1  # along the face: the smaller coordinate
+            if self.faces is None:
+                j = int(abs(pb[0]) < abs(pb[1])) ^ 1  # along the face: the smaller coordinate
+            else:
+                j = int(self.faces[min(t, self.faces.shape[0] - 1), i])
             v = abs(pb[j]) + self.reach - self.half
             if v <= 0:
                 continue
@@ -556,14 +610,14 @@ class FaceMarginCost:
         return out
 
     def stage(self, x: np.ndarray, u: np.ndarray, t: int) -> float:
-        return self.weight * float(sum(v * v for v, _ in self._violations(x)))
+        return self.weight * float(sum(v * v for v, _ in self._violations(x, t)))
 
     def stage_derivatives(self, x: np.ndarray, u: np.ndarray, t: int) -> Any:
         from bilevel.optimizers.base import StageDerivatives
 
         n = x.shape[0]
         lx, lxx = np.zeros(n), np.zeros((n, n))
-        for v, g in self._violations(x):
+        for v, g in self._violations(x, t):
             lx += 2 * self.weight * v * g
             lxx += 2 * self.weight * np.outer(g, g)
         return StageDerivatives(lx=lx, lu=np.zeros(self.nu), lxx=lxx,
@@ -578,17 +632,36 @@ class FaceMarginCost:
 
 
 def face_margin_cost(cost: Any, plan: Plan, layout: Any, pad_width: float,
-                     weight: float, clearance: float = 0.0) -> Any:
+                     weight: float, clearance: float = 0.0, keep_face: bool = False) -> Any:
     """``cost`` plus :class:`FaceMarginCost` for the plan's pusher on a pad of ``pad_width``
     (the nominal executed width: the controller does not know a perturbed one), kept
-    ``clearance`` [m] further from the face's end."""
+    ``clearance`` [m] further from the face's end; with ``keep_face`` on the faces that the
+    plan's points are at (:func:`plan_faces`)."""
     from bilevel.costs import SumCost
 
     offsets = _pad_offsets(plan)
     reach = max(0.0, pad_width / 2 - float(np.max(np.abs(offsets)))) + clearance
     margin = FaceMarginCost(layout, plan.task.box_side / 2, reach, weight,
-                            plan.controls.shape[1])
+                            plan.controls.shape[1],
+                            faces=plan_faces(plan, layout) if keep_face else None)
     return SumCost(cost, margin)
+
+
+def plan_faces(plan: Plan, layout: Any) -> np.ndarray:
+    """(T + 1, N): for every state of ``plan`` and point, the box-frame axis along the face
+    the point is at (0: x, 1: y), read as :class:`FaceMarginCost` reads it."""
+    a, _ = layout.pusher
+    out = np.empty((plan.states.shape[0], layout.n_points), dtype=int)
+    for t, x in enumerate(plan.states):
+        th = x[layout.yaw]
+        c, s = math.cos(th), math.sin(th)
+        centre = x[layout.position[0]:layout.position[1]] if layout.position is not None \
+            else np.zeros(2)
+        for i in range(layout.n_points):
+            d = x[a + 2 * i: a + 2 * i + 2] - centre
+            pb = (c * d[0] + s * d[1], -s * d[0] + c * d[1])
+            out[t, i] = int(abs(pb[0]) < abs(pb[1])) ^ 1
+    return out
 
 
 def _pad_offsets(plan: Plan) -> np.ndarray:
@@ -791,7 +864,7 @@ class MPCController:
         if s.face_margin > 0:  # a point pad (a sphere) reaches no further than the point
             width = self._pad_width if context.scene.pad.kind == "flat" else 0.0
             cost = face_margin_cost(cost, plan, dynamics.layout, width, s.face_margin,
-                                    s.face_clearance)
+                                    s.face_clearance, s.keep_face)
         if s.extra_steps:
             cost = HoldGoalCost(cost, context.plan.horizon)
         self._stage_models: dict[tuple[int, float, bool], Any] = {}
@@ -803,6 +876,7 @@ class MPCController:
         self.mpc.reset(plan.states[0], plan.controls)
         self.friction_scale: list[float] = []
         self._last: tuple[np.ndarray, np.ndarray, int] | None = None
+        self._coasting: np.ndarray | None = None
         self.dynamics = dynamics
         self.context = context
         self.measured, self.applied, self.predicted = [], [], []
@@ -875,7 +949,11 @@ class MPCController:
         x = m.x
         if self.estimator is not None:
             if self._last is not None:
-                scale = self.estimator.update(*self._last, x)
+                rates = None
+                if self.settings.coasting_guard and self._coasting is not None:
+                    rates = (self._coasting, self.estimator.coasting_motion(
+                        state.box, plan.task.time_step))
+                scale = self.estimator.update(*self._last, x, rates=rates)
                 model = self._model(scale)
                 if model is not dynamics:
                     mpc.dynamics = dynamics = model
@@ -907,6 +985,8 @@ class MPCController:
         else:
             self._hold = self._commands[-1].copy()
         self._last = (x, u, t)
+        if self.estimator is not None:
+            self._coasting = self.estimator.coasting_motion(state.box, plan.task.time_step)
         self.measured.append(x)
         self.applied.append(u)
         self.predicted.append(np.asarray(x_next, dtype=float))
