@@ -118,7 +118,7 @@ def add_mpc_arguments(parser: argparse.ArgumentParser) -> None:
                      "face margin, no extra steps); the other --mpc-* options apply on top")
     mpc.add_argument("--mpc-horizon", type=int, default=None, metavar="N",
                      help="receding window of N planner steps; 0 = shrinking to the plan's "
-                     "end (default 0)")
+                     "end (default 20)")
     mpc.add_argument("--mpc-kappa", type=float, default=None, metavar="KAPPA",
                      help="complementarity of the replans' Jacobians (default 1e-5)")
     mpc.add_argument("--mpc-stage", action="append", default=None, metavar="KAPPA[:EPS[:relaxed]]",
@@ -148,15 +148,15 @@ def add_mpc_arguments(parser: argparse.ArgumentParser) -> None:
     mpc.add_argument("--mpc-face-clearance", type=float, default=None, metavar="M",
                      help="extra distance [m] from the face's end that --mpc-face-margin keeps "
                      "(default 0)")
-    mpc.add_argument("--mpc-keep-face", action="store_true",
-                     help="the face margin keeps the pad on the face the plan's point is at "
-                     "(going around a corner is penalized too)")
+    mpc.add_argument("--mpc-keep-face", action=argparse.BooleanOptionalAction, default=None,
+                     help="the face margin keeps the pad on the face the plan's point is at, "
+                     "so that going around a corner is penalized too (default on)")
     mpc.add_argument("--mpc-coasting-guard", action="store_true",
                      help="the friction estimate ignores steps through which the box slowed "
                      "to less than half its speed (coasting after a push)")
     mpc.add_argument("--mpc-extra-steps", type=int, default=None, metavar="K",
                      help="planner steps the controller keeps correcting after the plan's "
-                     "last one (default 15); the execution runs T + K steps")
+                     "last one (default 25); the execution runs T + K steps")
     mpc.add_argument("--mpc-contact-friction", choices=("anitescu", "coulomb", "plan"),
                      default=None, help="contact law of the controller's one-step "
                      "predictions (default anitescu; plan: the plan's own)")
@@ -244,8 +244,8 @@ def mpc_settings(args: argparse.Namespace) -> Any:
         changes["contact_friction"] = None if law == "plan" else law
     if getattr(args, "mpc_coasting_guard", False):
         changes["coasting_guard"] = True
-    if getattr(args, "mpc_keep_face", False):
-        changes["keep_face"] = True
+    if getattr(args, "mpc_keep_face", None) is not None:
+        changes["keep_face"] = bool(args.mpc_keep_face)
     if getattr(args, "mpc_no_estimate", False):
         changes["estimate_friction"] = False
     if getattr(args, "mpc_cold_start", False):

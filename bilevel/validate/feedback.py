@@ -51,7 +51,7 @@ The controller's model (:class:`MPCSettings`)
 The plan's own model and cost (``meta.config``, optionally changed by ``model_set``), with
 the changes that the measurements on the box task asked for
 (``bilevel validate --controller mpc``, README "Closed loop"; every one is on by default,
-:meth:`MPCSettings.plain` turns the last four off):
+:meth:`MPCSettings.plain` turns all but the first two off and the window back to shrinking):
 
 - *Friction estimate* (``estimate_friction``, :class:`FrictionEstimator`): the box's
   support friction is re-identified after every step from the measured motion, and the
@@ -72,7 +72,9 @@ the changes that the measurements on the box task asked for
   end, where the moment arm is largest. The executed flat pad is wider than the point and
   then hangs over the corner, slides off and the box stops turning (most failed MPC trials
   of the point plans on the box task did this). A penalty on the pad's reach past the face's
-  end keeps it on the face.
+  end keeps it on the face; with ``keep_face`` measured along the face the plan's point is
+  at, so that going around a corner onto another face is penalized too (the point plans'
+  trials in which the pusher changed face succeeded in 24 of 53, the others in 134 of 147).
 - *Extra steps* (``extra_steps``, :class:`HoldGoalCost`): the controller keeps running for
   that many planner steps after the plan's last one, on the cost built for the longer
   horizon with the terminal term added to every added stage. Without them the shrinking
@@ -84,8 +86,13 @@ the changes that the measurements on the box task asked for
   or stalls; with the effort weighted 100 times the plan's, each pulse is small and the
   next replans add what it left (with 15 extra steps: 45 -> 74% of the box trials).
 - *Relaxed-cone predictions* (``contact_friction`` = ``"anitescu"``): one program per step
-  instead of Coulomb's fixed point, 1.6x faster replans, within the 50 ms planner step at
-  the median, and no fewer successes (74 -> 78.5%). The plans keep their own law.
+  instead of Coulomb's fixed point, 1.6x faster replans and no fewer successes (74 ->
+  78.5%). The plans keep their own law.
+- *Receding window* (``horizon`` = 20 planner steps, with ``extra_steps`` = 25): every
+  replan asks for the goal at most 20 steps ahead (the window's end takes the terminal
+  term), so the controller corrects early instead of leaving the goal to the last steps
+  of a long window, and each replan solves a shorter problem (84.5 -> 89% of the box
+  trials against the shrinking window with the same 25 steps, 35% fewer solves).
 
 Each replan is one iLQR stage at ``kappa`` = 1e-5 with 10 step lengths (the study's): with 4
 step lengths (the phase-1 default) a replan from a sticking box finds no acceptable step,
@@ -124,8 +131,8 @@ class MPCSettings:
     iterations : int
         iLQR iterations per replan (``MPC.max_iterations``), >= 1.
     horizon : int or None
-        Receding window of this many planner steps; None: shrinking window to the plan's
-        end ``T`` (module :mod:`bilevel.mpc`).
+        Receding window of this many planner steps (default 20); None: shrinking window to
+        the problem's end (module :mod:`bilevel.mpc`).
     kappa : float
         Complementarity of the replan's Jacobians (one iLQR stage), > 0 recommended.
     friction_smoothing : float
@@ -195,7 +202,7 @@ class MPCSettings:
     """
 
     iterations: int = 4
-    horizon: int | None = None
+    horizon: int | None = 20
     kappa: float = 1e-5
     friction_smoothing: float = 1e-3
     stages: tuple[tuple[float, float, bool], ...] = ()
@@ -206,20 +213,21 @@ class MPCSettings:
     track_pusher: float = 0.0
     face_margin: float = 1e6
     face_clearance: float = 0.0
-    keep_face: bool = False
+    keep_face: bool = True
     coasting_guard: bool = False
     contact_friction: str | None = "anitescu"
     control_weight_scale: float = 100.0
     model_set: tuple[str, ...] = ()
-    extra_steps: int = 15
+    extra_steps: int = 25
 
     @classmethod
     def plain(cls, **changes: Any) -> MPCSettings:
         """The controller before the defaults of 2026-12-22: the plan's own model and cost
-        (Coulomb's law, its effort weight), no face margin, no steps past the plan's end;
-        ``changes`` on top."""
-        base: dict[str, Any] = {"face_margin": 0.0, "contact_friction": None,
-                                "control_weight_scale": 1.0, "extra_steps": 0}
+        (Coulomb's law, its effort weight), shrinking window, no face margin, no steps past
+        the plan's end; ``changes`` on top."""
+        base: dict[str, Any] = {"horizon": None, "face_margin": 0.0, "keep_face": False,
+                                "contact_friction": None, "control_weight_scale": 1.0,
+                                "extra_steps": 0}
         return cls(**{**base, **changes})
 
     def model_overrides(self, config: Any) -> tuple[str, ...]:
