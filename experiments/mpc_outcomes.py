@@ -62,10 +62,12 @@ def pulse_ratios(predicted: np.ndarray, measured: np.ndarray) -> tuple[np.ndarra
     return got[forward] / want[forward], got[back] / want[back]
 
 
-def outcomes(directory: Path) -> dict[str, dict[str, int]]:
-    """``{trial file stem: {class: count}}`` plus ``"all"``, for one validation directory,
-    and ``"pulses"``: the quantiles (10, 50, 90 %) and counts of :func:`pulse_ratios`."""
-    files = sorted((directory / "trials").glob("*.npz"))
+def outcomes(directory: Path, controller: str | None = None) -> dict[str, dict[str, int]]:
+    """``{trial file stem: {class: count}}`` plus ``"all"``, for one validation directory
+    (only ``controller``'s trial files, ``RUN__CONTROLLER__PAD.npz``, if given), and
+    ``"pulses"``: the quantiles (10, 50, 90 %) and counts of :func:`pulse_ratios`."""
+    files = sorted(path for path in (directory / "trials").glob("*.npz")
+                   if controller is None or path.stem.split("__")[1:2] == [controller])
     if not files:
         raise SystemExit(f"{directory}: no trials/*.npz (a bilevel validate output directory?)")
     table: dict[str, dict[str, int]] = {}
@@ -104,8 +106,10 @@ def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     parser.add_argument("dirs", nargs="+", type=Path, help="bilevel validate output directories")
     parser.add_argument("--json", type=Path, help="also write the counts as JSON")
+    parser.add_argument("--controller", default=None,
+                        help="only this controller's trials (e.g. mpc; default all)")
     args = parser.parse_args(argv)
-    result = {str(d): outcomes(d) for d in args.dirs}
+    result = {str(d): outcomes(d, args.controller) for d in args.dirs}
     width = max(len(k) for t in result.values() for k in t)
     for directory, table in result.items():
         print(directory)

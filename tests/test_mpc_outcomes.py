@@ -51,5 +51,11 @@ def test_outcomes_of_a_validation_directory(mpc_outcomes, tmp_path):
     assert table["all"] == {"success": 1, "success after overshoot": 0, "overshoot": 0,
                             "turned back too far": 1, "short": 1}
     assert table["pulses"]["forward"] == {"count": 0, "q10": None, "median": None, "q90": None}
+    # another controller's file next to it: counted in all, left out for --controller mpc
+    np.savez(trials / "point_goal20__admittance__flat.npz", goal_deg=np.array(20.0),
+             yaw_deg=yaw[:1], final_yaw_deg=yaw[:1, -1])
+    assert sum(mpc_outcomes.outcomes(tmp_path)["all"].values()) == 4
+    assert mpc_outcomes.outcomes(tmp_path, "mpc")["all"] == table["all"]
+    assert sum(mpc_outcomes.outcomes(tmp_path, "admittance")["all"].values()) == 1
     with pytest.raises(SystemExit, match="no trials"):
         mpc_outcomes.outcomes(tmp_path / "missing")
