@@ -144,7 +144,7 @@ def add_mpc_arguments(parser: argparse.ArgumentParser) -> None:
                      "the replans' cost (default 0)")
     mpc.add_argument("--mpc-face-margin", type=float, default=None, metavar="W",
                      help="weight [1/m^2] of keeping the executed pad (nominal width) on the "
-                     "box's face in the controller's cost (default 1e6; 0: none)")
+                     "box's face in the controller's cost (default 1e8; 0: none)")
     mpc.add_argument("--mpc-face-clearance", type=float, default=None, metavar="M",
                      help="extra distance [m] from the face's end that --mpc-face-margin keeps "
                      "(default 0)")

@@ -75,6 +75,9 @@ the changes that the measurements on the box task asked for
   end keeps it on the face; with ``keep_face`` measured along the face the plan's point is
   at, so that going around a corner onto another face is penalized too (the point plans'
   trials in which the pusher changed face succeeded in 24 of 53, the others in 134 of 147).
+  The default weight, 1e8 /m^2 (1 per stage for 0.1 mm past the end), makes going around
+  the box cost more than the goal's last degrees: 89.75 -> 92.5% of the box trials against
+  1e6 (90% with 1e7).
 - *Extra steps* (``extra_steps``, :class:`HoldGoalCost`): the controller keeps running for
   that many planner steps after the plan's last one, on the cost built for the longer
   horizon with the terminal term added to every added stage. Without them the shrinking
@@ -211,7 +214,7 @@ class MPCSettings:
     warm_start: bool = True
     estimate_friction: bool = True
     track_pusher: float = 0.0
-    face_margin: float = 1e6
+    face_margin: float = 1e8
     face_clearance: float = 0.0
     keep_face: bool = True
     coasting_guard: bool = False
