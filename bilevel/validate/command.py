@@ -114,8 +114,9 @@ def add_mpc_arguments(parser: argparse.ArgumentParser) -> None:
                      help="iLQR iterations per replan (default 4)")
     mpc.add_argument("--mpc-plain", action="store_true",
                      help="start from the controller before the defaults of 2026-12-22 "
-                     "(MPCSettings.plain: the plan's own contact law and effort weight, no "
-                     "face margin, no extra steps); the other --mpc-* options apply on top")
+                     "(MPCSettings.plain: the plan's own contact law and effort weight, a "
+                     "shrinking window, no face margin, no extra steps); the other --mpc-* "
+                     "options apply on top")
     mpc.add_argument("--mpc-horizon", type=int, default=None, metavar="N",
                      help="receding window of N planner steps; 0 = shrinking to the plan's "
                      "end (default 20)")
