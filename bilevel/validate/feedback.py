@@ -460,14 +460,21 @@ class FrictionEstimator:
                                                     self.base.options)
         return self.models[key]
 
+    def _scaled(self, yaw: float, position: np.ndarray) -> np.ndarray:
+        """A yaw change and a position change as one motion: the position over the half
+        side (so both are angles); the yaw alone for a box that does not translate."""
+        out = [yaw]
+        if self.base.layout.position is not None:
+            out.extend(position / (self.base.task.table.box_side / 2))
+        return np.asarray(out)
+
     def _motion(self, x_prev: np.ndarray, x_next: np.ndarray) -> np.ndarray:
         layout = self.base.layout
-        out = [x_next[layout.yaw] - x_prev[layout.yaw]]
+        position = None
         if layout.position is not None:
             a, b = layout.position
-            half = self.base.task.table.box_side / 2
-            out.extend((x_next[a:b] - x_prev[a:b]) / half)
-        return np.asarray(out)
+            position = x_next[a:b] - x_prev[a:b]
+        return self._scaled(x_next[layout.yaw] - x_prev[layout.yaw], position)
 
     def _error(self, scale: float, x: np.ndarray, u: np.ndarray, t: int,
                observed: np.ndarray) -> float:
@@ -481,11 +488,7 @@ class FrictionEstimator:
     def coasting_motion(self, box: BoxState, step: float) -> np.ndarray:
         """The motion (as :meth:`update` measures it) that the box's rates in ``box`` make
         over ``step`` seconds."""
-        out = [box.yaw_rate * step]
-        if self.base.layout.position is not None:
-            half = self.base.task.table.box_side / 2
-            out.extend(np.asarray(box.velocity, dtype=float) * step / half)
-        return np.asarray(out)
+        return self._scaled(box.yaw_rate * step, np.asarray(box.velocity, dtype=float) * step)
 
     def update(self, x: np.ndarray, u: np.ndarray, t: int, x_next: np.ndarray,
                rates: tuple[np.ndarray, np.ndarray] | None = None) -> float:
@@ -595,16 +598,12 @@ class FaceMarginCost:
 
     def _violations(self, x: np.ndarray, t: int = 0) -> list[tuple[float, np.ndarray]]:
         lay = self.layout
-        th = x[lay.yaw]
-        c, s = math.cos(th), math.sin(th)
-        centre = x[lay.position[0]:lay.position[1]] if lay.position is not None else np.zeros(2)
+        c, s, points = _points_in_box_frame(x, lay)
         a, _ = lay.pusher
         out = []
-        for i in range(lay.n_points):
-            d = x[a + 2 * i: a + 2 * i + 2] - centre
-            pb = np.array([c * d[0] + s * d[1], -s * d[0] + c * d[1]])
+        for i, pb in enumerate(points):
             if self.faces is None:
-                j = int(abs(pb[0]) < abs(pb[1])) ^ 1  # along the face: the smaller coordinate
+                j = _face_axis(pb)
             else:
                 j = int(self.faces[min(t, self.faces.shape[0] - 1), i])
             v = abs(pb[j]) + self.reach - self.half
@@ -661,18 +660,27 @@ def face_margin_cost(cost: Any, plan: Plan, layout: Any, pad_width: float,
 def plan_faces(plan: Plan, layout: Any) -> np.ndarray:
     """(T + 1, N): for every state of ``plan`` and point, the box-frame axis along the face
     the point is at (0: x, 1: y), read as :class:`FaceMarginCost` reads it."""
-    a, _ = layout.pusher
-    out = np.empty((plan.states.shape[0], layout.n_points), dtype=int)
-    for t, x in enumerate(plan.states):
-        th = x[layout.yaw]
-        c, s = math.cos(th), math.sin(th)
-        centre = x[layout.position[0]:layout.position[1]] if layout.position is not None \
-            else np.zeros(2)
-        for i in range(layout.n_points):
-            d = x[a + 2 * i: a + 2 * i + 2] - centre
-            pb = (c * d[0] + s * d[1], -s * d[0] + c * d[1])
-            out[t, i] = int(abs(pb[0]) < abs(pb[1])) ^ 1
-    return out
+    return np.array([[_face_axis(pb) for pb in _points_in_box_frame(x, layout)[2]]
+                     for x in plan.states], dtype=int)
+
+
+def _points_in_box_frame(x: np.ndarray, layout: Any) -> tuple[float, float, np.ndarray]:
+    """``cos``, ``sin`` of the box's yaw in ``x`` and the pusher points in the box's frame,
+    :math:`R(\theta)^\top (p_i - c)` (N, 2), ``c`` the box centre (the origin for a box that
+    only yaws)."""
+    th = x[layout.yaw]
+    c, s = math.cos(th), math.sin(th)
+    centre = x[layout.position[0]:layout.position[1]] if layout.position is not None \
+        else np.zeros(2)
+    a, b = layout.pusher
+    d = x[a:b].reshape(-1, 2) - centre
+    return c, s, np.stack([c * d[:, 0] + s * d[:, 1], -s * d[:, 0] + c * d[:, 1]], axis=1)
+
+
+def _face_axis(pb: np.ndarray) -> int:
+    """The box-frame axis along the face a point ``pb`` (box frame) is at: the coordinate of
+    smaller magnitude (0: x, 1: y)."""
+    return int(abs(pb[0]) < abs(pb[1])) ^ 1
 
 
 def _pad_offsets(plan: Plan) -> np.ndarray:
@@ -959,17 +967,18 @@ class MPCController:
                            ctx.scene.box.side / 2)
         x = m.x
         if self.estimator is not None:
+            coasting = self.estimator.coasting_motion(state.box, plan.task.time_step) \
+                if self.settings.coasting_guard else None
             if self._last is not None:
-                rates = None
-                if self.settings.coasting_guard and self._coasting is not None:
-                    rates = (self._coasting, self.estimator.coasting_motion(
-                        state.box, plan.task.time_step))
+                rates = None if coasting is None or self._coasting is None \
+                    else (self._coasting, coasting)
                 scale = self.estimator.update(*self._last, x, rates=rates)
                 model = self._model(scale)
                 if model is not dynamics:
                     mpc.dynamics = dynamics = model
                     mpc.schedule = self._schedule(model)
             self.friction_scale.append(self.estimator.scale)
+            self._coasting = coasting  # the next step's starting rates
         u = mpc.control(x, t)
         window = mpc.plan
         if window is not None and window.states is not None:
@@ -996,8 +1005,6 @@ class MPCController:
         else:
             self._hold = self._commands[-1].copy()
         self._last = (x, u, t)
-        if self.estimator is not None:
-            self._coasting = self.estimator.coasting_motion(state.box, plan.task.time_step)
         self.measured.append(x)
         self.applied.append(u)
         self.predicted.append(np.asarray(x_next, dtype=float))
