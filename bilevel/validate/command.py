@@ -157,7 +157,7 @@ def add_mpc_arguments(parser: argparse.ArgumentParser) -> None:
                      "to less than half its speed (coasting after a push)")
     mpc.add_argument("--mpc-extra-steps", type=int, default=None, metavar="K",
                      help="planner steps the controller keeps correcting after the plan's "
-                     "last one (default 25); the execution runs T + K steps")
+                     "last one (default 35); the execution runs T + K steps")
     mpc.add_argument("--mpc-contact-friction", choices=("anitescu", "coulomb", "plan"),
                      default=None, help="contact law of the controller's one-step "
                      "predictions (default anitescu; plan: the plan's own)")

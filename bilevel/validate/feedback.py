@@ -83,7 +83,8 @@ the changes that the measurements on the box task asked for
   horizon with the terminal term added to every added stage. Without them the shrinking
   window leaves any correction to the last step (the terminal weight is what asks for the
   goal), whose outcome then decides the trial; with them the goal is asked for at every
-  added step, and reached and held where the pusher can.
+  added step, and reached and held where the pusher can. The default, 35 steps, lands
+  94.5% of the box trials against 92.5% with 25.
 - *Gentle pulses* (``control_weight_scale`` = 100): the replan's prediction of a pulse is
   off by 0.3-1.8x (10th-90th percentile) at the box's breakaway, so a large pulse overshoots
   or stalls; with the effort weighted 100 times the plan's, each pulse is small and the
@@ -201,7 +202,7 @@ class MPCSettings:
         the plan's last state as the added steps' reference of ``track_pusher`` and
         ``face_margin``. The execution runs
         ``T + extra_steps`` steps before it settles, the added ones with the trial's force
-        noise of steps ``0, 1, ...`` again.
+        noise of steps ``0, 1, ...`` again. Default 35.
     """
 
     iterations: int = 4
@@ -221,7 +222,7 @@ class MPCSettings:
     contact_friction: str | None = "anitescu"
     control_weight_scale: float = 100.0
     model_set: tuple[str, ...] = ()
-    extra_steps: int = 25
+    extra_steps: int = 35
 
     @classmethod
     def plain(cls, **changes: Any) -> MPCSettings:
