@@ -229,6 +229,24 @@ def test_kept_face_penalizes_going_around_the_corner(model):
     assert err.value.field == "faces"
 
 
+def test_replan_stages_are_the_contact_models_unless_given():
+    from bilevel.validate.feedback import REPLAN_STAGES
+
+    default = MPCSettings()
+    assert default.stages is None
+    assert default.for_model("point").stages == REPLAN_STAGES["point"]
+    assert default.for_model("point").stages[0][0] > default.kappa  # smoothed first
+    assert default.for_model("fdlc").stages == ()  # one stage at kappa
+    assert default.for_model("someone_elses_model").stages == ()
+    given = MPCSettings(stages=((1e-4, 0.0),))
+    assert given.for_model("point") is given
+    assert MPCSettings.plain().stages == ()  # the previous controller: one stage
+    with pytest.raises(InvalidInputError) as err:
+        MPCSettings(iterations=1)  # two stages need two iterations
+    assert err.value.field == "mpc.iterations"
+    assert MPCSettings(iterations=1, stages=()).iterations == 1
+
+
 def test_mpc_settings_reject_bad_values():
     for kwargs, name in [({"iterations": 0}, "mpc.iterations"), ({"kappa": -1.0}, "mpc.kappa"),
                          ({"horizon": 0}, "mpc.horizon"),
@@ -326,9 +344,12 @@ def test_the_default_controller_corrects_a_wrong_friction_that_open_loop_does_no
     assert abs(math.degrees(nominal.final_yaw) - goal) < 1.0  # the plan transfers
     open_loop = execute_plan(plan, "admittance", "flat", sample=stiff)
     assert math.degrees(open_loop.final_yaw) - goal < -3.0  # the push does not turn it
-    controller = MPCController()  # the defaults: relaxed-cone predictions, gentle, 15 more
+    controller = MPCController()  # the defaults: relaxed-cone predictions, gentle, 35 more
     closed = execute_plan(plan, "admittance", "flat", sample=stiff, policy=controller)
-    assert abs(math.degrees(closed.final_yaw) - goal) < 0.5
+    # within half the success tolerance (0.80 deg here; one stage at 1e-5 ends at 0.18)
+    assert abs(math.degrees(closed.final_yaw) - goal) < 1.0
+    # a point plan replans with the point's two stages: smoothed first, then 1e-5
+    assert [st.kappa for st in controller.mpc.schedule] == [1e-2, 1e-5]
     summary = closed.controller
     assert summary["friction_scale"][-1] == pytest.approx(1.3, abs=0.1)
     assert summary["timing"]["replans"] == plan.horizon + MPCSettings().extra_steps
@@ -570,6 +591,8 @@ def test_cli_parses_stages_and_face_options():
     own = mpc_settings(argparse.Namespace(mpc_contact_friction="plan",
                                           mpc_control_weight_scale=10.0))
     assert (own.contact_friction, own.control_weight_scale) == (None, 10.0)
+    one = mpc_settings(argparse.Namespace(mpc_kappa=1e-4))
+    assert (one.stages, one.kappa) == ((), 1e-4)  # one stage at that kappa
 
 
 def test_cli_mpc_options_and_errors(mujoco, tmp_path, capsys):

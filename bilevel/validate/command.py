@@ -121,12 +121,14 @@ def add_mpc_arguments(parser: argparse.ArgumentParser) -> None:
                      help="receding window of N planner steps; 0 = shrinking to the plan's "
                      "end (default 20)")
     mpc.add_argument("--mpc-kappa", type=float, default=None, metavar="KAPPA",
-                     help="complementarity of the replans' Jacobians (default 1e-5)")
+                     help="replan with one stage, Jacobians at complementarity KAPPA (default: "
+                     "the contact model's stages, --mpc-stage)")
     mpc.add_argument("--mpc-stage", action="append", default=None, metavar="KAPPA[:EPS[:relaxed]]",
                      help="a stage of every replan: Jacobians at KAPPA on the forward model "
                      "with support-friction smoothing EPS m/s (default 0, exact), on the "
                      "relaxed (Anitescu) contact cone if ':relaxed' is given; repeatable, "
-                     "in order; overrides --mpc-kappa")
+                     "in order; overrides --mpc-kappa (default: the contact model's, point "
+                     "1e-2 then 1e-5; FDLC and other models one stage at 1e-5)")
     mpc.add_argument("--mpc-line-search-steps", type=int, default=None, metavar="L",
                      help="step lengths tried per replan iteration (default 10)")
     mpc.add_argument("--mpc-time-limit", type=float, default=None, metavar="S",
@@ -240,6 +242,8 @@ def mpc_settings(args: argparse.Namespace) -> Any:
                 raise InvalidInputError("mpc.stages", f"expected KAPPA[:EPS[:relaxed]], got "
                                         f"{item!r}") from None
         changes["stages"] = tuple(parsed)
+    elif "kappa" in changes:
+        changes["stages"] = ()  # one stage at that kappa
     law = getattr(args, "mpc_contact_friction", None)
     if law is not None:
         changes["contact_friction"] = None if law == "plan" else law

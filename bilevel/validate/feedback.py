@@ -98,10 +98,17 @@ the changes that the measurements on the box task asked for
   of a long window, and each replan solves a shorter problem (84.5 -> 89% of the box
   trials against the shrinking window with the same 25 steps, 35% fewer solves).
 
-Each replan is one iLQR stage at ``kappa`` = 1e-5 with 10 step lengths (the study's): with 4
-step lengths (the phase-1 default) a replan from a sticking box finds no acceptable step,
-while the study's shortest steps accept a fraction of the huge Newton step that crosses
-the friction limit.
+- *Smoothed first stage for a point* (``stages``, :data:`REPLAN_STAGES`): a point plan's
+  replan splits its 4 iterations over two stages, as the planner's continuation:
+  Jacobians at ``kappa`` = 1e-2, then at 1e-5. A point's exact Jacobians vanish in
+  stiction (a replan from a sticking box sees no control that helps); the smoothed stage
+  sees through the friction limit: 92.5 -> 98% of the point trials (91 -> 96% on
+  other seeds). FDLC replans keep one stage at 1e-5 (a first stage at 1e-3 changed
+  nothing, at 1e-2 it let the two points drift along the face: 87%).
+
+Every stage tries 10 step lengths (the study's): with 4 (the phase-1 default) a replan
+from a sticking box finds no acceptable step, while the study's shortest steps accept a
+fraction of the huge Newton step that crosses the friction limit.
 """
 
 from __future__ import annotations
@@ -120,10 +127,23 @@ from bilevel.validate.execute import _commands, _pad_width
 from bilevel.validate.plans import Plan
 from bilevel.validate.scenes import BoxState
 
-__all__ = ["FaceMarginCost", "FrictionEstimator", "HoldGoalCost", "MPCController",
-           "MPCSettings", "Measurement", "check_plan", "extended_plan", "face_margin_cost",
-           "plan_config", "plan_faces",
-           "measured_state", "planner_model", "touch_off_shift", "tracking_cost"]
+__all__ = ["REPLAN_STAGES", "FaceMarginCost", "FrictionEstimator", "HoldGoalCost",
+           "MPCController", "MPCSettings", "Measurement", "check_plan", "extended_plan",
+           "face_margin_cost", "plan_config", "plan_faces", "measured_state", "planner_model",
+           "touch_off_shift", "tracking_cost"]
+
+
+#: Replan stages ``(kappa, eps, relaxed)`` per contact model, used where
+#: :attr:`MPCSettings.stages` is None; models not listed (FDLC, third parties) replan with
+#: one stage at :attr:`MPCSettings.kappa`. A point's exact Jacobians vanish in stiction (a
+#: replan from a sticking box sees no control that helps), so point plans replan as the
+#: planner continues, a smoothed stage at 1e-2 first, then 1e-5: 92.5 -> 98% of the point trials
+#: (seed 0, 200 trials), 91 -> 96% on 200 others (seed 1). FDLC gains nothing from a first
+#: stage at 1e-3 (96.5 -> 97% and 96.5 -> 96.5%) and loses with 1e-2 (87%: its two points
+#: drift along the face); README, "Closed loop".
+REPLAN_STAGES: dict[str, tuple[tuple[float, float, bool], ...]] = {
+    "point": ((1e-2, 0.0, False), (1e-5, 0.0, False)),
+}
 
 
 @dataclass(frozen=True)
@@ -138,18 +158,22 @@ class MPCSettings:
         Receding window of this many planner steps (default 20); None: shrinking window to
         the problem's end (module :mod:`bilevel.mpc`).
     kappa : float
-        Complementarity of the replan's Jacobians (one iLQR stage), > 0 recommended.
+        Complementarity of the replan's Jacobians where it is one iLQR stage (``stages``
+        empty, or None for a contact model without replan stages), > 0 recommended.
     friction_smoothing : float
         Support-friction smoothing of the controller's model (``eps`` of
         ``dynamics.smoothed``, m/s; 0 = the planner's exact model): below ``eps`` the
         support friction is viscous, so that a push under the friction limit predicts a
         small motion instead of none, and a replan from a sticking box sees that pushing
         harder helps.
-    stages : tuple of (kappa, eps) or (kappa, eps, relaxed)
+    stages : tuple of (kappa, eps) or (kappa, eps, relaxed), or None
         Replan stages: Jacobians at ``kappa`` on the controller's model, smoothed by
         ``eps > 0`` instead of ``friction_smoothing`` and, with ``relaxed``, on Anitescu's relaxed
         contact cone (``dynamics.relaxed()``; the planner's continuation); the stages follow
-        the friction estimate. Empty: one stage at ``kappa`` on the controller's model.
+        the friction estimate; the replan's ``iterations`` are split over them. Empty: one
+        stage at ``kappa``. None (the default): the plan's contact model's
+        (:data:`REPLAN_STAGES`: point 1e-2 then 1e-5; one stage at ``kappa`` for FDLC and
+        other models), :meth:`for_model`.
     line_search_steps : int
         Step lengths tried per iteration (the study's iLQR tries 10).
     time_limit : float or None
@@ -209,7 +233,7 @@ class MPCSettings:
     horizon: int | None = 20
     kappa: float = 1e-5
     friction_smoothing: float = 1e-3
-    stages: tuple[tuple[float, float, bool], ...] = ()
+    stages: tuple[tuple[float, float, bool], ...] | None = None
     line_search_steps: int = 10
     time_limit: float | None = None
     warm_start: bool = True
@@ -231,8 +255,15 @@ class MPCSettings:
         the plan's end; ``changes`` on top."""
         base: dict[str, Any] = {"horizon": None, "face_margin": 0.0, "keep_face": False,
                                 "contact_friction": None, "control_weight_scale": 1.0,
-                                "extra_steps": 0}
+                                "extra_steps": 0, "stages": ()}
         return cls(**{**base, **changes})
+
+    def for_model(self, model: str) -> MPCSettings:
+        """These settings with :attr:`stages` resolved for the contact model ``model`` (the
+        plan's ``model``): :data:`REPLAN_STAGES` where ``stages`` is None, else unchanged."""
+        if self.stages is not None:
+            return self
+        return dataclasses.replace(self, stages=REPLAN_STAGES.get(model, ()))
 
     def model_overrides(self, config: Any) -> tuple[str, ...]:
         """The ``KEY=VALUE`` changes of the plan's resolved configuration ``config`` that
@@ -278,22 +309,7 @@ class MPCSettings:
         number("kappa", self.kappa, 0.0, 1.0)
         if self.time_limit is not None:
             number("time_limit", self.time_limit, 0.0, unit="s; or None", above=True)
-        if isinstance(self.stages, str) or not all(
-                isinstance(st, (tuple, list)) and len(st) in (2, 3) for st in self.stages):
-            raise InvalidInputError("mpc.stages", f"must be a tuple of (kappa, eps) pairs or "
-                                    f"(kappa, eps, relaxed) triples, got {self.stages!r}")
-        for st in self.stages:
-            number("stages.kappa", st[0], 0.0, 1.0)
-            number("stages.eps", st[1], 0.0, 1.0, "m/s")
-            if len(st) == 3 and not isinstance(st[2], (bool, np.bool_)):
-                raise InvalidInputError("mpc.stages.relaxed", f"must be true or false, got "
-                                        f"{st[2]!r}")
-        object.__setattr__(self, "stages", tuple(
-            (float(st[0]), float(st[1]), bool(st[2]) if len(st) == 3 else False)
-            for st in self.stages))
-        if self.stages and self.iterations < len(self.stages):
-            raise InvalidInputError("mpc.iterations", f"must be >= the number of stages "
-                                    f"({len(self.stages)}), got {self.iterations}")
+        self._check_stages(number)
         number("track_pusher", self.track_pusher, 0.0, unit="1/m^2")
         number("face_margin", self.face_margin, 0.0, unit="1/m^2")
         number("face_clearance", self.face_clearance, 0.0, 0.1, "m")
@@ -311,6 +327,33 @@ class MPCSettings:
             raise InvalidInputError("mpc.model_set", f"must be a tuple of KEY=VALUE strings, "
                                     f"got {self.model_set!r}")
         object.__setattr__(self, "model_set", tuple(self.model_set))
+
+    def _check_stages(self, number: Any) -> None:
+        """Validate :attr:`stages` (``number`` as in ``__post_init__``), normalized to
+        ``(kappa, eps, relaxed)`` triples."""
+        if self.stages is None:
+            needed = max(len(st) for st in REPLAN_STAGES.values())
+            if self.iterations < needed:
+                raise InvalidInputError("mpc.iterations", f"must be >= {needed} with the "
+                                        f"contact models' replan stages (or one stage: "
+                                        f"stages=(), --mpc-kappa), got {self.iterations}")
+            return
+        if isinstance(self.stages, str) or not all(
+                isinstance(st, (tuple, list)) and len(st) in (2, 3) for st in self.stages):
+            raise InvalidInputError("mpc.stages", f"must be a tuple of (kappa, eps) pairs or "
+                                    f"(kappa, eps, relaxed) triples, got {self.stages!r}")
+        for st in self.stages:
+            number("stages.kappa", st[0], 0.0, 1.0)
+            number("stages.eps", st[1], 0.0, 1.0, "m/s")
+            if len(st) == 3 and not isinstance(st[2], (bool, np.bool_)):
+                raise InvalidInputError("mpc.stages.relaxed", f"must be true or false, got "
+                                        f"{st[2]!r}")
+        object.__setattr__(self, "stages", tuple(
+            (float(st[0]), float(st[1]), bool(st[2]) if len(st) == 3 else False)
+            for st in self.stages))
+        if self.stages and self.iterations < len(self.stages):
+            raise InvalidInputError("mpc.iterations", f"must be >= the number of stages "
+                                    f"({len(self.stages)}), got {self.iterations}")
 
     def as_dict(self) -> dict[str, Any]:
         return dataclasses.asdict(self)
@@ -847,7 +890,8 @@ class MPCController:
 
     def __init__(self, settings: MPCSettings | None = None,
                  model: tuple[Any, Any] | None = None):
-        self.settings = settings or MPCSettings()
+        self.requested = settings or MPCSettings()
+        self.settings = self.requested  # resolved for the plan's contact model at start
         self.model = model
         self.context: ExecutionContext | None = None
         self.mpc: MPC | None = None
@@ -861,7 +905,7 @@ class MPCController:
     # ------------------------------------------------------------------ loop hooks
     def start(self, context: ExecutionContext) -> None:
         """Bind to a scene and reset the MPC with the plan's controls as the warm start."""
-        s = self.settings
+        s = self.settings = self.requested.for_model(context.plan.model)
         plan = extended_plan(context.plan, s.extra_steps)  # the controller's problem
         options: dict[str, Any] = {"line_search_steps": s.line_search_steps}
         if self.model is None:

@@ -429,7 +429,9 @@ def validate_plans(
     tasks: list[Task] = []
     for p, c, pd in combos:
         base = _combo_key(p, c, pd)
-        settings_c = mpc if c in MPC_CONTROLLERS else None
+        # resolved per plan (the contact model's replan stages), so that a trial's key says
+        # what ran
+        settings_c = mpc.for_model(p.model) if c in MPC_CONTROLLERS else None
         # closed loop draws the perturbations of the open-loop trial with its interface
         paired = _combo_key(p, actuation_of(c), pd) if c in MPC_CONTROLLERS else None
         tasks.append(Task(f"{base}/nominal", TrialSpec(p, c, pd, sim, perturb, nominal=True,
