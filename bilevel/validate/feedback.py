@@ -97,7 +97,6 @@ the changes that the measurements on the box task asked for
   term), so the controller corrects early instead of leaving the goal to the last steps
   of a long window, and each replan solves a shorter problem (84.5 -> 89% of the box
   trials against the shrinking window with the same 25 steps, 35% fewer solves).
-
 - *Smoothed first stage for a point* (``stages``, :data:`REPLAN_STAGES`): a point plan's
   replan splits its 4 iterations over two stages, as the planner's continuation:
   Jacobians at ``kappa`` = 1e-2, then at 1e-5. A point's exact Jacobians vanish in
