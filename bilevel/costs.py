@@ -19,12 +19,13 @@ keeps the paper's 1/2 (Hessian ``w J' J``). The paper sums ``t = 1..T-1`` with c
 problem shifted by one). The ``t = 0`` state terms are constants (``x_0`` is fixed).
 
 Batched evaluation (optional, for the optimizer's hot loop): ``stage_derivatives_batch(xs,
-us)`` takes the stage states ``xs`` (T, nx) and controls ``us`` (T, nu) of ``t = 0..T-1``
-and returns a :class:`~bilevel.optimizers.base.StageDerivatives` whose fields carry a
-leading time axis (``lx`` (T, nx), ``lu`` (T, nu), ``lxx`` (T, nx, nx), ``luu`` (T, nu, nu),
-``lux`` (T, nu, nx)); ``stage_batch(xs, us)`` returns the (T,) values. The costs here
-implement both with the arithmetic of the per-step methods; a cost without them (a third
-party's) is evaluated step by step (:func:`stage_derivatives_batch`).
+us, start=0)`` takes the stage states ``xs`` (T, nx) and controls ``us`` (T, nu) of
+``t = start..start+T-1`` and returns a :class:`~bilevel.optimizers.base.StageDerivatives`
+whose fields carry a leading time axis (``lx`` (T, nx), ``lu`` (T, nu), ``lxx``
+(T, nx, nx), ``luu`` (T, nu, nu), ``lux`` (T, nu, nx)); ``stage_batch(xs, us, start=0)``
+returns the (T,) values. The costs here implement both with the arithmetic of the per-step
+methods; a cost without them (a third party's) is evaluated step by step
+(:func:`stage_derivatives_batch`).
 """
 
 from __future__ import annotations
@@ -176,35 +177,38 @@ class QuadraticCost:
             lx=self._2Q @ dx, lu=self._2R @ du, lxx=self._2Q, luu=self._2R, lux=self._lux
         )
 
-    def _refs(self, T: int) -> tuple[np.ndarray, np.ndarray | None]:
-        """``x_ref_t`` (T, nx) or (nx,) and ``u_ref_t`` (T, nu), (nu,) or None, t < T."""
+    def _refs(self, T: int, start: int = 0) -> tuple[np.ndarray, np.ndarray | None]:
+        """``x_ref_t`` (T, nx) or (nx,) and ``u_ref_t`` (T, nu), (nu,) or None, for
+        ``t = start..start+T-1``."""
+        end = start + T
         xr = self.x_goal
         if self.x_ref is not None:
-            if self.x_ref.shape[0] < T:
+            if self.x_ref.shape[0] < end:
                 raise InvalidInputError(
-                    "x_ref", f"has {self.x_ref.shape[0]} rows but stage t={T - 1} was requested"
+                    "x_ref", f"has {self.x_ref.shape[0]} rows but stage t={end - 1} was "
+                             "requested"
                 )
-            xr = self.x_ref[:T]
+            xr = self.x_ref[start:end]
         ur = self.u_ref
         if ur is not None and ur.ndim == 2:
-            if ur.shape[0] < T:
+            if ur.shape[0] < end:
                 raise InvalidInputError(
-                    "u_ref", f"has {ur.shape[0]} rows but stage t={T - 1} was requested"
+                    "u_ref", f"has {ur.shape[0]} rows but stage t={end - 1} was requested"
                 )
-            ur = ur[:T]
+            ur = ur[start:end]
         return xr, ur
 
-    def stage_batch(self, xs, us):
-        """(T,) stage values at ``xs`` (T, nx), ``us`` (T, nu)."""
-        xr, ur = self._refs(us.shape[0])
+    def stage_batch(self, xs, us, start=0):
+        """(T,) stage values at ``xs`` (T, nx), ``us`` (T, nu) of ``t = start..``."""
+        xr, ur = self._refs(us.shape[0], start)
         dx = xs - xr
         du = us if ur is None else us - ur
         return np.einsum("ti,ti->t", dx @ self.Q, dx) + np.einsum("ti,ti->t", du @ self.R, du)
 
-    def stage_derivatives_batch(self, xs, us):
+    def stage_derivatives_batch(self, xs, us, start=0):
         """Stacked :meth:`stage_derivatives` (module docstring)."""
         T = us.shape[0]
-        xr, ur = self._refs(T)
+        xr, ur = self._refs(T, start)
         dx = xs - xr
         du = us if ur is None else us - ur
         return StageDerivatives(
@@ -301,11 +305,11 @@ class SignedDistancePenalty:
             lx=lx, lu=np.zeros(nu), lxx=lxx, luu=np.zeros((nu, nu)), lux=np.zeros((nu, lx.size))
         )
 
-    def stage_batch(self, xs, us):
-        """(T,) stage values at ``xs`` (T, nx)."""
+    def stage_batch(self, xs, us, start=0):
+        """(T,) stage values at ``xs`` (T, nx) (the penalty does not depend on ``t``)."""
         return np.array([self._value(x) for x in xs])
 
-    def stage_derivatives_batch(self, xs, us):
+    def stage_derivatives_batch(self, xs, us, start=0):
         """Stacked :meth:`stage_derivatives`: ``phi`` and its Jacobian per state, then the
         products for all steps at once."""
         T, nx = xs.shape
@@ -368,16 +372,16 @@ class SumCost:
                 tot[k] = tot[k] + getattr(d, k)
         return StageDerivatives(**tot)
 
-    def stage_batch(self, xs, us):
+    def stage_batch(self, xs, us, start=0):
         """(T,) stage values: the parts' batches summed (per step for a part without one)."""
-        total = np.array(stage_batch(self.costs[0], xs, us), dtype=float)
+        total = np.array(stage_batch(self.costs[0], xs, us, start), dtype=float)
         for c in self.costs[1:]:
-            total = total + stage_batch(c, xs, us)
+            total = total + stage_batch(c, xs, us, start)
         return total
 
-    def stage_derivatives_batch(self, xs, us):
+    def stage_derivatives_batch(self, xs, us, start=0):
         """Stacked derivatives: the parts' batches summed in order."""
-        ds = [stage_derivatives_batch(c, xs, us) for c in self.costs]
+        ds = [stage_derivatives_batch(c, xs, us, start) for c in self.costs]
         tot = {k: np.array(getattr(ds[0], k), dtype=float) for k in _DERIV_FIELDS}
         for d in ds[1:]:
             for k in _DERIV_FIELDS:

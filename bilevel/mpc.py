@@ -82,7 +82,14 @@ import numpy as np
 
 from bilevel.errors import InvalidInputError, SolverError
 from bilevel.optimizers import get_optimizer
-from bilevel.optimizers.base import ContinuationStage, Cost, OptimizerResult, StageDerivatives
+from bilevel.optimizers.base import (
+    ContinuationStage,
+    Cost,
+    OptimizerResult,
+    StageDerivatives,
+    stage_batch,
+    stage_derivatives_batch,
+)
 
 __all__ = [
     "MPC",
@@ -226,6 +233,25 @@ class WindowCost:
 
     def stage_derivatives(self, x: np.ndarray, u: np.ndarray, t: int) -> StageDerivatives:
         return self.cost.stage_derivatives(x, u, self.absolute(t))
+
+    def _rows(self, T: int, start: int) -> int:
+        """The absolute time of window stage ``start``, after checking that the ``T``
+        stages from it lie in the window."""
+        if not (_is_int(start) and 0 <= start and start + T <= self.length):
+            raise InvalidInputError(
+                "t", f"window stages {start!r}..{start + T - 1!r} are not all in "
+                     f"[0, {self.length})"
+            )
+        return self.start + int(start)
+
+    def stage_batch(self, xs: np.ndarray, us: np.ndarray, start: int = 0) -> np.ndarray:
+        """(T,) :meth:`stage` at the window stages ``start..start+T-1``."""
+        return stage_batch(self.cost, xs, us, self._rows(us.shape[0], start))
+
+    def stage_derivatives_batch(self, xs: np.ndarray, us: np.ndarray,
+                                start: int = 0) -> StageDerivatives:
+        """Stacked :meth:`stage_derivatives` at the window stages ``start..start+T-1``."""
+        return stage_derivatives_batch(self.cost, xs, us, self._rows(us.shape[0], start))
 
     def terminal(self, x: np.ndarray) -> float:
         return self.cost.terminal(x)

@@ -311,6 +311,43 @@ def test_batched_costs_equal_the_per_step_costs(seed):
     assert info.value.field == "x_ref"
 
 
+def test_batches_from_a_later_stage_equal_the_per_step_costs():
+    """``start``: the rows are the stages ``start..``; a third party's batch without the
+    keyword serves ``start = 0`` only, later rows are evaluated step by step."""
+    from bilevel.costs import stage_batch, stage_derivatives_batch
+
+    rng = np.random.default_rng(5)
+    nx, nu, T, start = 3, 2, 4, 3
+    xs, us = rng.standard_normal((T, nx)), rng.standard_normal((T, nu))
+    quad = QuadraticCost(random_psd(rng, nx), random_psd(rng, nu), random_psd(rng, nx),
+                         rng.standard_normal(nx), u_ref=rng.standard_normal((T + start, nu)),
+                         x_ref=rng.standard_normal((T + start, nx)))
+    third = PerStepOnly(nx, nu, rng)
+    calls = []
+
+    class OldBatch(PerStepOnly):  # a batch method written before ``start`` existed
+        def stage_batch(self, xs, us):
+            calls.append(len(us))
+            return np.array([self.stage(xs[t], us[t], t) for t in range(len(us))])
+
+    old = OldBatch(nx, nu, np.random.default_rng(5))
+    for cost in (quad, third, SumCost(quad, third), old):
+        np.testing.assert_allclose(
+            stage_batch(cost, xs, us, start),
+            [cost.stage(xs[s], us[s], start + s) for s in range(T)], rtol=1e-12, atol=1e-12)
+        batch = stage_derivatives_batch(cost, xs, us, start)
+        for k in ("lx", "lu", "lxx", "luu", "lux"):
+            ref = np.stack([getattr(cost.stage_derivatives(xs[s], us[s], start + s), k)
+                            for s in range(T)])
+            np.testing.assert_allclose(getattr(batch, k), ref, rtol=1e-12, atol=1e-12)
+    assert calls == []  # start = 3: the old batch, which would read t = 0.., was not used
+    stage_batch(old, xs, us)
+    assert calls == [T]
+    with pytest.raises(InvalidInputError) as info:  # the reference rows end at start + T
+        stage_batch(quad, xs, us, start + 1)
+    assert info.value.field == "x_ref"
+
+
 @pytest.mark.parametrize("n_points", [1, 2])
 def test_box_cost_batch_is_bit_identical_to_the_per_step_path(n_points):
     """The optimizer's quadratize takes the batched path; on the box task it gives the

@@ -229,6 +229,88 @@ def test_kept_face_penalizes_going_around_the_corner(model):
     assert err.value.field == "faces"
 
 
+def _assert_batches_equal_per_step(cost, xs, us, start=0, exact=True):
+    """``stage_batch`` / ``stage_derivatives_batch`` from ``start`` against the per-step
+    methods at ``start + s``: bit for bit when ``exact`` (the rollouts' and quadratize's
+    numbers must not depend on which path ran), else to 1e-12."""
+    from bilevel.optimizers.base import stage_batch, stage_derivatives_batch
+
+    check = (np.testing.assert_array_equal if exact else
+             lambda a, b, err_msg="": np.testing.assert_allclose(a, b, rtol=1e-12, atol=1e-12,
+                                                                 err_msg=err_msg))
+    T = us.shape[0]
+    check(stage_batch(cost, xs, us, start),
+          np.array([cost.stage(xs[s], us[s], start + s) for s in range(T)]))
+    batch = stage_derivatives_batch(cost, xs, us, start)
+    for k in ("lx", "lu", "lxx", "luu", "lux"):
+        ref = np.stack([getattr(cost.stage_derivatives(xs[s], us[s], start + s), k)
+                        for s in range(T)])
+        check(getattr(batch, k), ref, err_msg=k)
+
+
+@pytest.mark.parametrize("task", ["box_rotation", "planar_push"])
+@pytest.mark.parametrize("model", ["point", "fdlc"])
+def test_face_margin_cost_paths_agree(task, model):
+    """The rollouts' scalar ``stage``, the per-step derivatives and the batches (free faces
+    and kept ones, stages past the faces' last row) give the same numbers; the states put
+    points on the face, past either end and around a corner."""
+    from bilevel.validate.feedback import FaceMarginCost
+
+    dyn = make_dynamics(resolve({"task": {"name": task}, "contact_model": {"name": model}}))
+    lay = dyn.layout
+    rng = np.random.default_rng(3)
+    T = 12
+    xs = np.tile(np.array(dyn.x0, dtype=float), (T, 1))
+    xs[:, lay.yaw] = rng.uniform(-0.8, 0.8, T)
+    if lay.position is not None:
+        xs[:, lay.position[0]:lay.position[1]] = rng.uniform(-0.01, 0.01, (T, 2))
+    a, b = lay.pusher
+    # box-frame points at the face (|b| ~ HALF + RADIUS) with random tangential coordinates
+    for t in range(T):
+        c, s = math.cos(xs[t, lay.yaw]), math.sin(xs[t, lay.yaw])
+        centre = xs[t, lay.position[0]:lay.position[1]] if lay.position is not None else 0.0
+        for i in range(lay.n_points):
+            pb = np.array([-(HALF + RADIUS), rng.uniform(-1.4, 1.4) * HALF])[::rng.choice([1, -1])]
+            xs[t, a + 2 * i: a + 2 * i + 2] = centre + np.array([c * pb[0] - s * pb[1],
+                                                                 s * pb[0] + c * pb[1]])
+    us = rng.standard_normal((T, dyn.nu))
+    faces = rng.integers(0, 2, (5, lay.n_points))
+    for cost in (FaceMarginCost(lay, HALF, 0.0025, 1e6, dyn.nu),
+                 FaceMarginCost(lay, HALF, 0.001, 1e6, dyn.nu, faces=faces)):
+        values = np.array([cost.stage(xs[t], us[t], t) for t in range(T)])
+        assert np.count_nonzero(values) >= 3
+        assert cost.faces is not None or np.count_nonzero(values == 0) >= 1
+        for t in range(T):  # the scalar stage against the violations the derivatives use
+            assert values[t] == cost.weight * float(sum(v * v for v, _ in
+                                                        cost._violations(xs[t], t)))
+        for start in (0, 3):
+            _assert_batches_equal_per_step(cost, xs, us, start, exact=lay.n_points <= 2)
+
+
+def test_hold_goal_and_window_batches_equal_their_per_step_stages():
+    """The MPC's cost wrappers batch with the window's offset: the rows before and after
+    the hold's start, inside a window that starts later."""
+    from bilevel.mpc import WindowCost
+    from bilevel.validate.feedback import HoldGoalCost, extended_plan, planner_model
+
+    plan = turning_plan()
+    T = plan.horizon
+    _, cost, _ = planner_model(extended_plan(plan, 6))
+    held = HoldGoalCost(cost, T)
+    rng = np.random.default_rng(0)
+    L = 5
+    xs = plan.states[-1] + 0.01 * rng.standard_normal((L, plan.states.shape[1]))
+    us = rng.standard_normal((L, plan.controls.shape[1]))
+    for start in (0, T - 2, T + 1):  # all before, across and all after the hold's start
+        _assert_batches_equal_per_step(held, xs, us, start)
+    window = WindowCost(held, T - 3, T + 6)
+    _assert_batches_equal_per_step(window, xs, us, 0)
+    _assert_batches_equal_per_step(window, xs[:4], us[:4], 5)
+    with pytest.raises(InvalidInputError) as err:  # rows past the window's end
+        _assert_batches_equal_per_step(window, xs, us, 5)
+    assert err.value.field == "t"
+
+
 def test_replan_stages_are_the_contact_models_unless_given():
     from bilevel.validate.feedback import REPLAN_STAGES
 

@@ -8,6 +8,8 @@ controls (T, nu). Time index ``t`` runs over 0..T-1 for stages; the terminal cos
 
 from __future__ import annotations
 
+import functools
+import inspect
 from dataclasses import dataclass, field
 from typing import Any, Protocol, runtime_checkable
 
@@ -52,11 +54,13 @@ class StageDerivatives:
 class Cost(Protocol):
     """Trajectory cost ``sum_t l(x_t, u_t, t) + l_T(x_T)``.
 
-    Optional, for speed: ``stage_batch(xs, us) -> (T,)`` and ``stage_derivatives_batch(xs,
-    us) -> StageDerivatives`` with a leading time axis on every field, for the stage states
-    ``xs`` (T, nx) and controls ``us`` (T, nu) of ``t = 0..T-1`` (see
-    :func:`stage_derivatives_batch`, which falls back to per-step calls). An optional
-    ``nonnegative = True`` promises every value is >= 0 (early rejection of rollouts).
+    Optional, for speed: ``stage_batch(xs, us, start=0) -> (T,)`` and
+    ``stage_derivatives_batch(xs, us, start=0) -> StageDerivatives`` with a leading time
+    axis on every field, for the stage states ``xs`` (T, nx) and controls ``us`` (T, nu) of
+    ``t = start..start+T-1`` (see :func:`stage_derivatives_batch`, which falls back to
+    per-step calls; a batch method without the ``start`` keyword is used for ``start = 0``
+    only). An optional ``nonnegative = True`` promises every value is >= 0 (early rejection
+    of rollouts).
     """
 
     def stage(self, x: np.ndarray, u: np.ndarray, t: int) -> float: ...
@@ -125,26 +129,48 @@ class OptimizerResult:
 _DERIV_FIELDS = ("lx", "lu", "lxx", "luu", "lux")
 
 
-def stage_batch(cost: Cost, xs: np.ndarray, us: np.ndarray) -> np.ndarray:
-    """(T,) stage values ``cost.stage(xs[t], us[t], t)``, batched when the cost can."""
-    batch = getattr(cost, "stage_batch", None)
-    if callable(batch):
+_TAKES_START: dict[Any, bool] = {}
+
+
+def _batch_method(cost: Cost, name: str, start: int) -> Any:
+    """``cost.<name>`` if it can evaluate the rows ``start..``: any batch method for
+    ``start = 0``, else only one that takes the ``start`` keyword (checked once per type)."""
+    batch = getattr(cost, name, None)
+    if not callable(batch):
+        return None
+    if start == 0:
+        return batch
+    key = (type(cost), name)
+    if key not in _TAKES_START:
+        try:
+            _TAKES_START[key] = "start" in inspect.signature(batch).parameters
+        except (TypeError, ValueError):  # no signature to read (a builtin, a C extension)
+            _TAKES_START[key] = False
+    return functools.partial(batch, start=start) if _TAKES_START[key] else None
+
+
+def stage_batch(cost: Cost, xs: np.ndarray, us: np.ndarray, start: int = 0) -> np.ndarray:
+    """(T,) stage values ``cost.stage(xs[s], us[s], start + s)``, batched when the cost can."""
+    batch = _batch_method(cost, "stage_batch", start)
+    if batch is not None:
         return np.asarray(batch(xs, us), dtype=float)
-    return np.array([cost.stage(xs[t], us[t], t) for t in range(us.shape[0])], dtype=float)
+    return np.array([cost.stage(xs[s], us[s], start + s) for s in range(us.shape[0])],
+                    dtype=float)
 
 
-def stage_derivatives_batch(cost: Cost, xs: np.ndarray, us: np.ndarray) -> StageDerivatives:
-    """Stacked ``cost.stage_derivatives(xs[t], us[t], t)`` for ``t < T`` (module docstring):
-    the cost's own ``stage_derivatives_batch`` if it has one, else step by step."""
-    batch = getattr(cost, "stage_derivatives_batch", None)
-    if callable(batch):
+def stage_derivatives_batch(cost: Cost, xs: np.ndarray, us: np.ndarray,
+                            start: int = 0) -> StageDerivatives:
+    """Stacked ``cost.stage_derivatives(xs[s], us[s], start + s)`` for ``s < T`` (module
+    docstring): the cost's own ``stage_derivatives_batch`` if it has one, else step by step."""
+    batch = _batch_method(cost, "stage_derivatives_batch", start)
+    if batch is not None:
         return batch(xs, us)
     T, nx = xs.shape
     nu = us.shape[1]
     out = {"lx": np.empty((T, nx)), "lu": np.empty((T, nu)), "lxx": np.empty((T, nx, nx)),
            "luu": np.empty((T, nu, nu)), "lux": np.empty((T, nu, nx))}
-    for t in range(T):
-        d = cost.stage_derivatives(xs[t], us[t], t)
+    for s in range(T):
+        d = cost.stage_derivatives(xs[s], us[s], start + s)
         for k in _DERIV_FIELDS:
-            out[k][t] = getattr(d, k)
+            out[k][s] = getattr(d, k)
     return StageDerivatives(**out)

@@ -394,6 +394,31 @@ class HoldGoalCost:
         lx, lxx = self.cost.terminal_derivatives(x)
         return dataclasses.replace(d, lx=d.lx + lx, lxx=d.lxx + lxx)
 
+    def stage_batch(self, xs: np.ndarray, us: np.ndarray, start: int = 0) -> np.ndarray:
+        """(T,) :meth:`stage` at the stages ``start..start+T-1``."""
+        from bilevel.optimizers.base import stage_batch
+
+        values = stage_batch(self.cost, xs, us, start)
+        for r in range(max(0, self.start - start), us.shape[0]):
+            values[r] = values[r] + self.cost.terminal(xs[r])
+        return values
+
+    def stage_derivatives_batch(self, xs: np.ndarray, us: np.ndarray, start: int = 0) -> Any:
+        """Stacked :meth:`stage_derivatives` at the stages ``start..start+T-1``: the wrapped
+        cost's batch, with the terminal derivatives added to the rows from ``self.start``."""
+        from bilevel.optimizers.base import stage_derivatives_batch
+
+        d = stage_derivatives_batch(self.cost, xs, us, start)
+        first = max(0, self.start - start)
+        if first >= us.shape[0]:
+            return d
+        lx, lxx = np.array(d.lx, dtype=float), np.array(d.lxx, dtype=float)
+        for r in range(first, us.shape[0]):
+            gx, hxx = self.cost.terminal_derivatives(xs[r])
+            lx[r] = lx[r] + gx
+            lxx[r] = lxx[r] + hxx
+        return dataclasses.replace(d, lx=lx, lxx=lxx)
+
     def terminal(self, x: np.ndarray) -> float:
         return self.cost.terminal(x)
 
@@ -639,16 +664,21 @@ class FaceMarginCost:
             faces = faces.astype(int)
         self.faces = faces
 
+    def _axis_row(self, t: int) -> np.ndarray | None:
+        """The faces' axes (N,) at stage ``t``, None without ``faces``."""
+        if self.faces is None:
+            return None
+        return self.faces[min(t, self.faces.shape[0] - 1)]
+
     def _violations(self, x: np.ndarray, t: int = 0) -> list[tuple[float, np.ndarray]]:
+        """``(v_i, dv_i/dx)`` of the points past the face's end (``v_i > 0``), in order."""
         lay = self.layout
         c, s, points = _points_in_box_frame(x, lay)
         a, _ = lay.pusher
+        axes = self._axis_row(t)
         out = []
         for i, pb in enumerate(points):
-            if self.faces is None:
-                j = _face_axis(pb)
-            else:
-                j = int(self.faces[min(t, self.faces.shape[0] - 1), i])
+            j = _face_axis(pb) if axes is None else int(axes[i])
             v = abs(pb[j]) + self.reach - self.half
             if v <= 0:
                 continue
@@ -663,7 +693,24 @@ class FaceMarginCost:
         return out
 
     def stage(self, x: np.ndarray, u: np.ndarray, t: int) -> float:
-        return self.weight * float(sum(v * v for v, _ in self._violations(x, t)))
+        # the arithmetic of _violations on Python floats (a rollout's hot loop)
+        lay = self.layout
+        values = x.tolist()
+        th = values[lay.yaw]
+        c, s = math.cos(th), math.sin(th)
+        cx, cy = (0.0, 0.0) if lay.position is None else values[lay.position[0]:
+                                                               lay.position[0] + 2]
+        a, _ = lay.pusher
+        axes = self._axis_row(t)
+        total = 0.0
+        for i in range(lay.n_points):
+            dx, dy = values[a + 2 * i] - cx, values[a + 2 * i + 1] - cy
+            b0, b1 = c * dx + s * dy, -s * dx + c * dy
+            j = int(abs(b0) < abs(b1)) ^ 1 if axes is None else axes[i]
+            v = abs(b0 if j == 0 else b1) + self.reach - self.half
+            if v > 0:
+                total += v * v
+        return self.weight * total
 
     def stage_derivatives(self, x: np.ndarray, u: np.ndarray, t: int) -> Any:
         from bilevel.optimizers.base import StageDerivatives
@@ -675,6 +722,57 @@ class FaceMarginCost:
             lxx += 2 * self.weight * np.outer(g, g)
         return StageDerivatives(lx=lx, lu=np.zeros(self.nu), lxx=lxx,
                                 luu=np.zeros((self.nu, self.nu)), lux=np.zeros((self.nu, n)))
+
+    def _batch_violations(self, xs: np.ndarray, start: int) -> tuple[np.ndarray, np.ndarray]:
+        """``v`` (T, N), zero where a point is on the face, and ``dv/dx`` (T, N, nx) (zero
+        there too) for the stages ``start..start+T-1``: :meth:`_violations` stacked."""
+        lay = self.layout
+        T, nx = xs.shape
+        n = lay.n_points
+        c, s = np.cos(xs[:, lay.yaw])[:, None], np.sin(xs[:, lay.yaw])[:, None]
+        a, b = lay.pusher
+        d = xs[:, a:b].reshape(T, n, 2)
+        if lay.position is not None:
+            d = d - xs[:, None, lay.position[0]:lay.position[1]]
+        b0, b1 = c * d[:, :, 0] + s * d[:, :, 1], -s * d[:, :, 0] + c * d[:, :, 1]
+        if self.faces is None:
+            along_x = np.abs(b0) < np.abs(b1)  # _face_axis: the smaller coordinate
+        else:
+            rows = np.minimum(np.arange(start, start + T), self.faces.shape[0] - 1)
+            along_x = self.faces[rows] == 0
+        bj = np.where(along_x, b0, b1)
+        v = np.abs(bj) + self.reach - self.half
+        active = v > 0
+        sign = np.where(bj >= 0, 1.0, -1.0) * active  # 0 where on the face: g = 0 there
+        r0 = sign * np.where(along_x, c, -s)  # sign * d pb_j / d p
+        r1 = sign * np.where(along_x, s, c)
+        g = np.zeros((T, n, nx))
+        g[:, :, lay.yaw] = sign * np.where(along_x, b1, -b0)
+        points = np.arange(n)
+        g[:, points, a + 2 * points] = r0
+        g[:, points, a + 2 * points + 1] = r1
+        if lay.position is not None:
+            g[:, :, lay.position[0]] = -r0
+            g[:, :, lay.position[0] + 1] = -r1
+        return np.where(active, v, 0.0), g
+
+    def stage_batch(self, xs: np.ndarray, us: np.ndarray, start: int = 0) -> np.ndarray:
+        """(T,) :meth:`stage` at the stages ``start..start+T-1``."""
+        v, _ = self._batch_violations(xs, start)
+        return self.weight * np.sum(v * v, axis=1)
+
+    def stage_derivatives_batch(self, xs: np.ndarray, us: np.ndarray, start: int = 0) -> Any:
+        """Stacked :meth:`stage_derivatives` at the stages ``start..start+T-1``."""
+        from bilevel.optimizers.base import StageDerivatives
+
+        T, nx = xs.shape
+        v, g = self._batch_violations(xs, start)
+        w2 = 2 * self.weight
+        lx = np.sum((w2 * v)[:, :, None] * g, axis=1)
+        lxx = np.sum(w2 * (g[:, :, :, None] * g[:, :, None, :]), axis=1)
+        return StageDerivatives(lx=lx, lu=np.zeros((T, self.nu)), lxx=lxx,
+                                luu=np.zeros((T, self.nu, self.nu)),
+                                lux=np.zeros((T, self.nu, nx)))
 
     def terminal(self, x: np.ndarray) -> float:
         return 0.0
