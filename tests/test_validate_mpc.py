@@ -312,15 +312,27 @@ def test_hold_goal_and_window_batches_equal_their_per_step_stages():
 
 
 def test_replan_stages_are_the_contact_models_unless_given():
-    from bilevel.validate.feedback import REPLAN_STAGES
+    from bilevel.validate.feedback import (
+        DEFAULT_REPLAN_ITERATIONS,
+        REPLAN_ITERATIONS,
+        REPLAN_STAGES,
+    )
 
     default = MPCSettings()
-    assert default.stages is None
+    assert default.stages is None and default.iterations is None
+    # iterations too: FDLC replans run more of them, the others the default
+    assert default.for_model("fdlc").iterations == REPLAN_ITERATIONS["fdlc"] == 6
+    assert default.for_model("point").iterations == DEFAULT_REPLAN_ITERATIONS == 4
+    assert default.for_model("someone_elses_model").iterations == DEFAULT_REPLAN_ITERATIONS
+    assert MPCSettings(iterations=3).for_model("fdlc").iterations == 3  # given: kept
+    assert MPCSettings.plain().iterations == 4  # the previous controller
+    resolved = default.for_model("fdlc")
+    assert resolved.for_model("fdlc") is resolved  # idempotent: trial keys say what ran
     assert default.for_model("point").stages == REPLAN_STAGES["point"]
     assert default.for_model("point").stages[0][0] > default.kappa  # smoothed first
     assert default.for_model("fdlc").stages == ()  # one stage at kappa
     assert default.for_model("someone_elses_model").stages == ()
-    given = MPCSettings(stages=((1e-4, 0.0),))
+    given = MPCSettings(iterations=4, stages=((1e-4, 0.0),))
     assert given.for_model("point") is given
     assert MPCSettings.plain().stages == ()  # the previous controller: one stage
     with pytest.raises(InvalidInputError) as err:

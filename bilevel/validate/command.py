@@ -111,7 +111,8 @@ def add_mpc_arguments(parser: argparse.ArgumentParser) -> None:
     """Add the ``--mpc-*`` options (read back by :func:`mpc_settings`) to ``parser``."""
     mpc = parser.add_argument_group("closed loop (--controller mpc, mpc-position)")
     mpc.add_argument("--mpc-iterations", type=int, default=None, metavar="K",
-                     help="iLQR iterations per replan (default 4)")
+                     help="iLQR iterations per replan (default: 6 for FDLC plans, 4 "
+                          "for the others)")
     mpc.add_argument("--mpc-plain", action="store_true",
                      help="start from the controller before the defaults of 2026-12-22 "
                      "(MPCSettings.plain: the plan's own contact law and effort weight, a "

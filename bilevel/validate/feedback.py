@@ -104,6 +104,11 @@ the changes that the measurements on the box task asked for
   sees through the friction limit: 92.5 -> 98% of the point trials (91 -> 96% on
   other seeds). FDLC replans keep one stage at 1e-5 (a first stage at 1e-3 changed
   nothing, at 1e-2 it let the two points drift along the face: 87%).
+- *Six iterations for FDLC* (``iterations``, :data:`REPLAN_ITERATIONS`): an FDLC plan's
+  replan runs 6 iLQR iterations instead of 4, 96.5 -> 98.5% of its trials (96.5 -> 98% on
+  other seeds), its mean errors 0.42-1.15 -> 0.31-0.46 deg; the point plans' do not gain
+  (98 -> 97%). Affordable since the cost's derivatives are batched (a replan of 4
+  iterations 43-44 -> 28-30 ms).
 
 Every stage tries 10 step lengths (the study's): with 4 (the phase-1 default) a replan
 from a sticking box finds no acceptable step, while the study's shortest steps accept a
@@ -126,10 +131,10 @@ from bilevel.validate.execute import _commands, _pad_width
 from bilevel.validate.plans import Plan
 from bilevel.validate.scenes import BoxState
 
-__all__ = ["REPLAN_STAGES", "FaceMarginCost", "FrictionEstimator", "HoldGoalCost",
-           "MPCController", "MPCSettings", "Measurement", "check_plan", "extended_plan",
-           "face_margin_cost", "plan_config", "plan_faces", "measured_state", "planner_model",
-           "touch_off_shift", "tracking_cost"]
+__all__ = ["DEFAULT_REPLAN_ITERATIONS", "REPLAN_ITERATIONS", "REPLAN_STAGES", "FaceMarginCost",
+           "FrictionEstimator", "HoldGoalCost", "MPCController", "MPCSettings", "Measurement",
+           "check_plan", "extended_plan", "face_margin_cost", "plan_config", "plan_faces",
+           "measured_state", "planner_model", "touch_off_shift", "tracking_cost"]
 
 
 #: Replan stages ``(kappa, eps, relaxed)`` per contact model, used where
@@ -144,6 +149,13 @@ REPLAN_STAGES: dict[str, tuple[tuple[float, float, bool], ...]] = {
     "point": ((1e-2, 0.0, False), (1e-5, 0.0, False)),
 }
 
+#: iLQR iterations per replan per contact model, used where :attr:`MPCSettings.iterations`
+#: is None; models not listed take :data:`DEFAULT_REPLAN_ITERATIONS`. FDLC plans land more
+#: trials with 6: 96.5 -> 98.5% (seed 0, 200 trials), 96.5 -> 98% (seed 1), mean errors
+#: 0.31-0.48 deg; point plans do not (98 -> 97%), and their replans are dearer (two stages).
+REPLAN_ITERATIONS: dict[str, int] = {"fdlc": 6}
+DEFAULT_REPLAN_ITERATIONS = 4
+
 
 @dataclass(frozen=True)
 class MPCSettings:
@@ -151,8 +163,10 @@ class MPCSettings:
 
     Attributes
     ----------
-    iterations : int
-        iLQR iterations per replan (``MPC.max_iterations``), >= 1.
+    iterations : int or None
+        iLQR iterations per replan (``MPC.max_iterations``), >= 1. None (the default): the
+        plan's contact model's (:data:`REPLAN_ITERATIONS`: 6 for FDLC, else
+        :data:`DEFAULT_REPLAN_ITERATIONS` = 4), :meth:`for_model`.
     horizon : int or None
         Receding window of this many planner steps (default 20); None: shrinking window to
         the problem's end (module :mod:`bilevel.mpc`).
@@ -228,7 +242,7 @@ class MPCSettings:
         noise of steps ``0, 1, ...`` again. Default 35.
     """
 
-    iterations: int = 4
+    iterations: int | None = None
     horizon: int | None = 20
     kappa: float = 1e-5
     friction_smoothing: float = 1e-3
@@ -252,17 +266,22 @@ class MPCSettings:
         """The controller before the defaults of 2026-12-22: the plan's own model and cost
         (Coulomb's law, its effort weight), shrinking window, no face margin, no steps past
         the plan's end; ``changes`` on top."""
-        base: dict[str, Any] = {"horizon": None, "face_margin": 0.0, "keep_face": False,
+        base: dict[str, Any] = {"iterations": 4, "horizon": None, "face_margin": 0.0,
+                                "keep_face": False,
                                 "contact_friction": None, "control_weight_scale": 1.0,
                                 "extra_steps": 0, "stages": ()}
         return cls(**{**base, **changes})
 
     def for_model(self, model: str) -> MPCSettings:
-        """These settings with :attr:`stages` resolved for the contact model ``model`` (the
-        plan's ``model``): :data:`REPLAN_STAGES` where ``stages`` is None, else unchanged."""
-        if self.stages is not None:
-            return self
-        return dataclasses.replace(self, stages=REPLAN_STAGES.get(model, ()))
+        """These settings with :attr:`iterations` and :attr:`stages` resolved for the
+        contact model ``model`` (the plan's ``model``): :data:`REPLAN_ITERATIONS` and
+        :data:`REPLAN_STAGES` where they are None, else unchanged."""
+        changes: dict[str, Any] = {}
+        if self.iterations is None:
+            changes["iterations"] = REPLAN_ITERATIONS.get(model, DEFAULT_REPLAN_ITERATIONS)
+        if self.stages is None:
+            changes["stages"] = REPLAN_STAGES.get(model, ())
+        return dataclasses.replace(self, **changes) if changes else self
 
     def model_overrides(self, config: Any) -> tuple[str, ...]:
         """The ``KEY=VALUE`` changes of the plan's resolved configuration ``config`` that
@@ -299,7 +318,8 @@ class MPCSettings:
                 raise InvalidInputError(f"mpc.{name}", f"must be a number {allowed}"
                                         f"{f' ({unit})' if unit else ''}, got {value!r}")
 
-        integer("iterations", self.iterations, 1)
+        if self.iterations is not None:
+            integer("iterations", self.iterations, 1)
         integer("extra_steps", self.extra_steps, 0)
         number("friction_smoothing", self.friction_smoothing, 0.0, 1.0, "m/s")
         integer("line_search_steps", self.line_search_steps, 1)
@@ -332,7 +352,7 @@ class MPCSettings:
         ``(kappa, eps, relaxed)`` triples."""
         if self.stages is None:
             needed = max(len(st) for st in REPLAN_STAGES.values())
-            if self.iterations < needed:
+            if self.iterations is not None and self.iterations < needed:
                 raise InvalidInputError("mpc.iterations", f"must be >= {needed} with the "
                                         f"contact models' replan stages (or one stage: "
                                         f"stages=(), --mpc-kappa), got {self.iterations}")
@@ -350,7 +370,7 @@ class MPCSettings:
         object.__setattr__(self, "stages", tuple(
             (float(st[0]), float(st[1]), bool(st[2]) if len(st) == 3 else False)
             for st in self.stages))
-        if self.stages and self.iterations < len(self.stages):
+        if self.stages and self.iterations is not None and self.iterations < len(self.stages):
             raise InvalidInputError("mpc.iterations", f"must be >= the number of stages "
                                     f"({len(self.stages)}), got {self.iterations}")
 
