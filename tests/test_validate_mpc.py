@@ -312,27 +312,31 @@ def test_hold_goal_and_window_batches_equal_their_per_step_stages():
 
 
 def test_replan_stages_are_the_contact_models_unless_given():
-    from bilevel.validate.feedback import (
-        DEFAULT_REPLAN_ITERATIONS,
-        REPLAN_ITERATIONS,
-        REPLAN_STAGES,
-    )
+    from bilevel.validate.feedback import GENERAL_DEFAULTS, MODEL_DEFAULTS
 
     default = MPCSettings()
     assert default.stages is None and default.iterations is None
-    # iterations too: FDLC replans run more of them, the others the default
-    assert default.for_model("fdlc").iterations == REPLAN_ITERATIONS["fdlc"] == 6
-    assert default.for_model("point").iterations == DEFAULT_REPLAN_ITERATIONS == 4
-    assert default.for_model("someone_elses_model").iterations == DEFAULT_REPLAN_ITERATIONS
+    assert default.control_weight_scale is None
+    # iterations and the effort weight too: FDLC replans run more iterations, point replans
+    # weigh effort less, the others take the general defaults
+    assert default.for_model("fdlc").iterations == MODEL_DEFAULTS["fdlc"]["iterations"] == 6
+    assert default.for_model("point").iterations == GENERAL_DEFAULTS["iterations"] == 4
+    assert default.for_model("someone_elses_model").iterations == 4
+    assert default.for_model("point").control_weight_scale == 25.0
+    assert default.for_model("fdlc").control_weight_scale == 100.0
+    assert default.for_model("someone_elses_model").control_weight_scale == 100.0
     assert MPCSettings(iterations=3).for_model("fdlc").iterations == 3  # given: kept
+    assert MPCSettings(control_weight_scale=7.0).for_model("point").control_weight_scale == 7.0
     assert MPCSettings.plain().iterations == 4  # the previous controller
-    resolved = default.for_model("fdlc")
-    assert resolved.for_model("fdlc") is resolved  # idempotent: trial keys say what ran
-    assert default.for_model("point").stages == REPLAN_STAGES["point"]
+    for model in ("point", "fdlc", "someone_elses_model"):
+        resolved = default.for_model(model)
+        assert all(getattr(resolved, name) is not None for name in GENERAL_DEFAULTS)
+        assert resolved.for_model(model) is resolved  # idempotent: trial keys say what ran
+    assert default.for_model("point").stages == MODEL_DEFAULTS["point"]["stages"]
     assert default.for_model("point").stages[0][0] > default.kappa  # smoothed first
     assert default.for_model("fdlc").stages == ()  # one stage at kappa
     assert default.for_model("someone_elses_model").stages == ()
-    given = MPCSettings(iterations=4, stages=((1e-4, 0.0),))
+    given = MPCSettings(iterations=4, stages=((1e-4, 0.0),), control_weight_scale=100.0)
     assert given.for_model("point") is given
     assert MPCSettings.plain().stages == ()  # the previous controller: one stage
     with pytest.raises(InvalidInputError) as err:
@@ -473,11 +477,17 @@ def test_the_controllers_model_overrides():
     plan = turning_plan()
     cfg = plan_config(plan)
     assert cfg.cost.control_weight == pytest.approx(1e-4)
-    assert MPCSettings().model_overrides(cfg) == ('task.contact_friction="anitescu"',
-                                                  "cost.control_weight=0.01")
+    assert MPCSettings().for_model("fdlc").model_overrides(cfg) == (
+        'task.contact_friction="anitescu"', "cost.control_weight=0.01")
+    # a point plan's replans weigh effort less (MODEL_DEFAULTS)
+    assert MPCSettings().for_model("point").model_overrides(cfg)[1] == \
+        "cost.control_weight=0.0025"
+    with pytest.raises(InvalidInputError) as err:  # the per-model default is not resolved
+        MPCSettings().model_overrides(cfg)
+    assert err.value.field == "mpc.control_weight_scale"
     assert MPCSettings.plain().model_overrides(cfg) == ()
     # model_set comes last, so that it wins
-    mine = MPCSettings(model_set=("cost.control_weight=1e-3",))
+    mine = MPCSettings(model_set=("cost.control_weight=1e-3",)).for_model(plan.model)
     dynamics, _, mine_cfg = planner_model(plan, mine.model_overrides(cfg))
     assert dynamics.options.contact_friction == "anitescu"
     assert mine_cfg.cost.control_weight == 1e-3

@@ -165,7 +165,8 @@ def add_mpc_arguments(parser: argparse.ArgumentParser) -> None:
                      default=None, help="contact law of the controller's one-step "
                      "predictions (default anitescu; plan: the plan's own)")
     mpc.add_argument("--mpc-control-weight-scale", type=float, default=None, metavar="S",
-                     help="the controller's effort weight as S times the plan's (default 100)")
+                     help="the controller's effort weight as S times the plan's (default: 25 for "
+                          "point plans, 100 for the others)")
     mpc.add_argument("--mpc-set", action="append", default=None, metavar="KEY=VALUE",
                      help="override a key of the plan's configuration for the controller's "
                      "model and cost (TOML value, as bilevel run --set), repeatable, e.g. "

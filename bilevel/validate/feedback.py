@@ -85,10 +85,13 @@ the changes that the measurements on the box task asked for
   goal), whose outcome then decides the trial; with them the goal is asked for at every
   added step, and reached and held where the pusher can. The default, 35 steps, lands
   94.5% of the box trials against 92.5% with 25.
-- *Gentle pulses* (``control_weight_scale`` = 100): the replan's prediction of a pulse is
-  off by 0.3-1.8x (10th-90th percentile) at the box's breakaway, so a large pulse overshoots
-  or stalls; with the effort weighted 100 times the plan's, each pulse is small and the
-  next replans add what it left (with 15 extra steps: 45 -> 74% of the box trials).
+- *Gentle pulses* (``control_weight_scale`` = 100, 25 for a point): the replan's
+  prediction of a pulse is off by 0.3-1.8x (10th-90th percentile) at the box's breakaway,
+  so a large pulse overshoots or stalls; with the effort weighted 100 times the plan's,
+  each pulse is small and the next replans add what it left (with 15 extra steps: 45 ->
+  74% of the box trials). With every other default in place, a point plan's replans do
+  best at 25 (98 -> 99.5% of its trials, mean errors 0.51-0.53 -> 0.32-0.46 deg; seed 1:
+  96 -> 98%), FDLC's at 100 (25: 98.5 -> 90.5%): :data:`MODEL_DEFAULTS`.
 - *Relaxed-cone predictions* (``contact_friction`` = ``"anitescu"``): one program per step
   instead of Coulomb's fixed point, 1.6x faster replans and no fewer successes (74 ->
   78.5%). The plans keep their own law.
@@ -97,14 +100,14 @@ the changes that the measurements on the box task asked for
   term), so the controller corrects early instead of leaving the goal to the last steps
   of a long window, and each replan solves a shorter problem (84.5 -> 89% of the box
   trials against the shrinking window with the same 25 steps, 35% fewer solves).
-- *Smoothed first stage for a point* (``stages``, :data:`REPLAN_STAGES`): a point plan's
+- *Smoothed first stage for a point* (``stages``, :data:`MODEL_DEFAULTS`): a point plan's
   replan splits its 4 iterations over two stages, as the planner's continuation:
   Jacobians at ``kappa`` = 1e-2, then at 1e-5. A point's exact Jacobians vanish in
   stiction (a replan from a sticking box sees no control that helps); the smoothed stage
   sees through the friction limit: 92.5 -> 98% of the point trials (91 -> 96% on
   other seeds). FDLC replans keep one stage at 1e-5 (a first stage at 1e-3 changed
   nothing, at 1e-2 it let the two points drift along the face: 87%).
-- *Six iterations for FDLC* (``iterations``, :data:`REPLAN_ITERATIONS`): an FDLC plan's
+- *Six iterations for FDLC* (``iterations``, :data:`MODEL_DEFAULTS`): an FDLC plan's
   replan runs 6 iLQR iterations instead of 4, 96.5 -> 98.5% of its trials (96.5 -> 98% on
   other seeds), its mean errors 0.42-1.15 -> 0.31-0.46 deg; the point plans' do not gain
   (98 -> 97%). Affordable since the cost's derivatives are batched (a replan of 4
@@ -131,30 +134,34 @@ from bilevel.validate.execute import _commands, _pad_width
 from bilevel.validate.plans import Plan
 from bilevel.validate.scenes import BoxState
 
-__all__ = ["DEFAULT_REPLAN_ITERATIONS", "REPLAN_ITERATIONS", "REPLAN_STAGES", "FaceMarginCost",
-           "FrictionEstimator", "HoldGoalCost", "MPCController", "MPCSettings", "Measurement",
-           "check_plan", "extended_plan", "face_margin_cost", "plan_config", "plan_faces",
-           "measured_state", "planner_model", "touch_off_shift", "tracking_cost"]
+__all__ = ["GENERAL_DEFAULTS", "MODEL_DEFAULTS", "FaceMarginCost", "FrictionEstimator",
+           "HoldGoalCost", "MPCController", "MPCSettings", "Measurement", "check_plan",
+           "extended_plan", "face_margin_cost", "plan_config", "plan_faces", "measured_state",
+           "planner_model", "touch_off_shift", "tracking_cost"]
 
 
-#: Replan stages ``(kappa, eps, relaxed)`` per contact model, used where
-#: :attr:`MPCSettings.stages` is None; models not listed (FDLC, third parties) replan with
-#: one stage at :attr:`MPCSettings.kappa`. A point's exact Jacobians vanish in stiction (a
-#: replan from a sticking box sees no control that helps), so point plans replan as the
-#: planner continues, a smoothed stage at 1e-2 first, then 1e-5: 92.5 -> 98% of the point trials
-#: (seed 0, 200 trials), 91 -> 96% on 200 others (seed 1). FDLC gains nothing from a first
-#: stage at 1e-3 (96.5 -> 97% and 96.5 -> 96.5%) and loses with 1e-2 (87%: its two points
-#: drift along the face); README, "Closed loop".
-REPLAN_STAGES: dict[str, tuple[tuple[float, float, bool], ...]] = {
-    "point": ((1e-2, 0.0, False), (1e-5, 0.0, False)),
+#: The controller's settings per contact model: every :class:`MPCSettings` field named here
+#: that is None is resolved by :meth:`MPCSettings.for_model` from the plan's model's entry,
+#: else from :data:`GENERAL_DEFAULTS` (FDLC's missing fields, third-party models). Each entry
+#: was chosen on the default study's trials (seed 0, 200 per model) and confirmed on 200
+#: others (seed 1); README, "Closed loop":
+#:
+#: - point ``stages``: a smoothed stage at kappa 1e-2 first, then 1e-5, as the planner
+#:   continues (a point's exact Jacobians vanish in stiction, so a replan from a sticking box
+#:   sees no control that helps): 92.5 -> 98% (seed 1: 91 -> 96%). FDLC gains nothing from
+#:   a first stage at 1e-3 and loses with 1e-2 (87%: its two points drift along the face).
+#: - FDLC ``iterations``: 6 instead of 4, 96.5 -> 98.5% (seed 1: 96.5 -> 98%), mean errors
+#:   0.42-1.15 -> 0.31-0.46 deg; the point plans do not gain (98 -> 97%).
+#: - point ``control_weight_scale``: 25 instead of 100, 98 -> 99.5% (seed 1: 96 -> 98%),
+#:   mean errors 0.51-0.53 -> 0.32-0.46 deg (50: 97%); FDLC loses with 25 (90.5%).
+MODEL_DEFAULTS: dict[str, dict[str, Any]] = {
+    "point": {"stages": ((1e-2, 0.0, False), (1e-5, 0.0, False)),
+              "control_weight_scale": 25.0},
+    "fdlc": {"iterations": 6},
 }
-
-#: iLQR iterations per replan per contact model, used where :attr:`MPCSettings.iterations`
-#: is None; models not listed take :data:`DEFAULT_REPLAN_ITERATIONS`. FDLC plans land more
-#: trials with 6: 96.5 -> 98.5% (seed 0, 200 trials), 96.5 -> 98% (seed 1), mean errors
-#: 0.31-0.48 deg; point plans do not (98 -> 97%), and their replans are dearer (two stages).
-REPLAN_ITERATIONS: dict[str, int] = {"fdlc": 6}
-DEFAULT_REPLAN_ITERATIONS = 4
+#: The resolved value of a None field for a model :data:`MODEL_DEFAULTS` does not set.
+GENERAL_DEFAULTS: dict[str, Any] = {"iterations": 4, "stages": (),
+                                    "control_weight_scale": 100.0}
 
 
 @dataclass(frozen=True)
@@ -165,8 +172,8 @@ class MPCSettings:
     ----------
     iterations : int or None
         iLQR iterations per replan (``MPC.max_iterations``), >= 1. None (the default): the
-        plan's contact model's (:data:`REPLAN_ITERATIONS`: 6 for FDLC, else
-        :data:`DEFAULT_REPLAN_ITERATIONS` = 4), :meth:`for_model`.
+        plan's contact model's (:data:`MODEL_DEFAULTS`: 6 for FDLC, else 4),
+        :meth:`for_model`.
     horizon : int or None
         Receding window of this many planner steps (default 20); None: shrinking window to
         the problem's end (module :mod:`bilevel.mpc`).
@@ -185,7 +192,7 @@ class MPCSettings:
         contact cone (``dynamics.relaxed()``; the planner's continuation); the stages follow
         the friction estimate; the replan's ``iterations`` are split over them. Empty: one
         stage at ``kappa``. None (the default): the plan's contact model's
-        (:data:`REPLAN_STAGES`: point 1e-2 then 1e-5; one stage at ``kappa`` for FDLC and
+        (:data:`MODEL_DEFAULTS`: point 1e-2 then 1e-5; one stage at ``kappa`` for FDLC and
         other models), :meth:`for_model`.
     line_search_steps : int
         Step lengths tried per iteration (the study's iLQR tries 10).
@@ -223,9 +230,11 @@ class MPCSettings:
         faster than Coulomb's fixed point and lands more trials (README, "Closed loop"). The
         plans stay whatever they were planned with; only the one-step predictions of the
         replans use this law, and the next measurement corrects their error.
-    control_weight_scale : float
+    control_weight_scale : float or None
         The controller's effort weight as a multiple of the plan's (``cost.control_weight``),
-        > 0. Default 100: small pulses, each corrected by the next replan.
+        > 0: small pulses, each corrected by the next replan. None (the default): the plan's
+        contact model's (:data:`MODEL_DEFAULTS`: 25 for a point, else 100),
+        :meth:`for_model`.
     model_set : tuple of str
         ``KEY=VALUE`` overrides (TOML values, as ``bilevel run --set``) of the plan's
         configuration for the controller's model and cost, e.g. ``cost.yaw_reference=true``
@@ -257,7 +266,7 @@ class MPCSettings:
     keep_face: bool = True
     coasting_guard: bool = False
     contact_friction: str | None = "anitescu"
-    control_weight_scale: float = 100.0
+    control_weight_scale: float | None = None
     model_set: tuple[str, ...] = ()
     extra_steps: int = 35
 
@@ -273,20 +282,22 @@ class MPCSettings:
         return cls(**{**base, **changes})
 
     def for_model(self, model: str) -> MPCSettings:
-        """These settings with :attr:`iterations` and :attr:`stages` resolved for the
-        contact model ``model`` (the plan's ``model``): :data:`REPLAN_ITERATIONS` and
-        :data:`REPLAN_STAGES` where they are None, else unchanged."""
-        changes: dict[str, Any] = {}
-        if self.iterations is None:
-            changes["iterations"] = REPLAN_ITERATIONS.get(model, DEFAULT_REPLAN_ITERATIONS)
-        if self.stages is None:
-            changes["stages"] = REPLAN_STAGES.get(model, ())
+        """These settings with every field of :data:`GENERAL_DEFAULTS` that is None
+        (``iterations``, ``stages``, ``control_weight_scale``) resolved for the contact model
+        ``model`` (the plan's ``model``): its :data:`MODEL_DEFAULTS` entry, else the general
+        default. Idempotent; the other fields are unchanged."""
+        own = MODEL_DEFAULTS.get(model, {})
+        changes = {name: own.get(name, default) for name, default in GENERAL_DEFAULTS.items()
+                   if getattr(self, name) is None}
         return dataclasses.replace(self, **changes) if changes else self
 
     def model_overrides(self, config: Any) -> tuple[str, ...]:
         """The ``KEY=VALUE`` changes of the plan's resolved configuration ``config`` that
         make the controller's model and cost: ``contact_friction``, the scaled effort weight,
         then ``model_set``."""
+        if self.control_weight_scale is None:
+            raise InvalidInputError("mpc.control_weight_scale", "unresolved (None): call "
+                                    "for_model(plan.model) first")
         out: list[str] = []
         if self.contact_friction is not None:
             out.append(f'task.contact_friction="{self.contact_friction}"')
@@ -336,8 +347,9 @@ class MPCSettings:
             if not isinstance(getattr(self, name), (bool, np.bool_)):
                 raise InvalidInputError(f"mpc.{name}", f"must be true or false, got "
                                         f"{getattr(self, name)!r}")
-        number("control_weight_scale", self.control_weight_scale, 0.0, unit="x the plan's",
-               above=True)
+        if self.control_weight_scale is not None:
+            number("control_weight_scale", self.control_weight_scale, 0.0,
+                   unit="x the plan's; or None", above=True)
         if self.contact_friction not in (None, "anitescu", "coulomb"):
             raise InvalidInputError("mpc.contact_friction", f"must be 'anitescu', 'coulomb' "
                                     f"or None (the plan's), got {self.contact_friction!r}")
@@ -351,7 +363,7 @@ class MPCSettings:
         """Validate :attr:`stages` (``number`` as in ``__post_init__``), normalized to
         ``(kappa, eps, relaxed)`` triples."""
         if self.stages is None:
-            needed = max(len(st) for st in REPLAN_STAGES.values())
+            needed = max(len(entry.get("stages", ())) for entry in MODEL_DEFAULTS.values())
             if self.iterations is not None and self.iterations < needed:
                 raise InvalidInputError("mpc.iterations", f"must be >= {needed} with the "
                                         f"contact models' replan stages (or one stage: "
