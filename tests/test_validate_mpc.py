@@ -312,7 +312,7 @@ def test_hold_goal_and_window_batches_equal_their_per_step_stages():
 
 
 def test_replan_stages_are_the_contact_models_unless_given():
-    from bilevel.validate.feedback import GENERAL_DEFAULTS, MODEL_DEFAULTS
+    from bilevel.validate.feedback import GENERAL_DEFAULTS, MODEL_DEFAULTS, TASK_MODEL_DEFAULTS
 
     default = MPCSettings()
     assert default.stages is None and default.iterations is None
@@ -322,16 +322,22 @@ def test_replan_stages_are_the_contact_models_unless_given():
     assert default.for_model("fdlc").iterations == MODEL_DEFAULTS["fdlc"]["iterations"] == 6
     assert default.for_model("point").iterations == GENERAL_DEFAULTS["iterations"] == 4
     assert default.for_model("someone_elses_model").iterations == 4
-    assert default.for_model("point").control_weight_scale == 25.0
-    assert default.for_model("fdlc").control_weight_scale == 100.0
+    # a box-task point plan weighs effort less; other tasks' point plans do not
+    assert default.for_model("point", "box_rotation").control_weight_scale == \
+        TASK_MODEL_DEFAULTS[("box_rotation", "point")]["control_weight_scale"] == 25.0
+    assert default.for_model("point", "planar_push").control_weight_scale == 100.0
+    assert default.for_model("point").control_weight_scale == 100.0
+    assert default.for_model("point", "box_rotation").stages == MODEL_DEFAULTS["point"]["stages"]
+    assert default.for_model("fdlc", "box_rotation").control_weight_scale == 100.0
     assert default.for_model("someone_elses_model").control_weight_scale == 100.0
     assert MPCSettings(iterations=3).for_model("fdlc").iterations == 3  # given: kept
     assert MPCSettings(control_weight_scale=7.0).for_model("point").control_weight_scale == 7.0
     assert MPCSettings.plain().iterations == 4  # the previous controller
     for model in ("point", "fdlc", "someone_elses_model"):
-        resolved = default.for_model(model)
+        resolved = default.for_model(model, "box_rotation")
         assert all(getattr(resolved, name) is not None for name in GENERAL_DEFAULTS)
-        assert resolved.for_model(model) is resolved  # idempotent: trial keys say what ran
+        # idempotent: trial keys say what ran
+        assert resolved.for_model(model, "box_rotation") is resolved
     assert default.for_model("point").stages == MODEL_DEFAULTS["point"]["stages"]
     assert default.for_model("point").stages[0][0] > default.kappa  # smoothed first
     assert default.for_model("fdlc").stages == ()  # one stage at kappa
@@ -480,14 +486,15 @@ def test_the_controllers_model_overrides():
     assert MPCSettings().for_model("fdlc").model_overrides(cfg) == (
         'task.contact_friction="anitescu"', "cost.control_weight=0.01")
     # a point plan's replans weigh effort less (MODEL_DEFAULTS)
-    assert MPCSettings().for_model("point").model_overrides(cfg)[1] == \
+    assert MPCSettings().for_model("point", "box_rotation").model_overrides(cfg)[1] == \
         "cost.control_weight=0.0025"
     with pytest.raises(InvalidInputError) as err:  # the per-model default is not resolved
         MPCSettings().model_overrides(cfg)
     assert err.value.field == "mpc.control_weight_scale"
     assert MPCSettings.plain().model_overrides(cfg) == ()
     # model_set comes last, so that it wins
-    mine = MPCSettings(model_set=("cost.control_weight=1e-3",)).for_model(plan.model)
+    mine = MPCSettings(model_set=("cost.control_weight=1e-3",)).for_model(plan.model,
+                                                                          plan.task_name)
     dynamics, _, mine_cfg = planner_model(plan, mine.model_overrides(cfg))
     assert dynamics.options.contact_friction == "anitescu"
     assert mine_cfg.cost.control_weight == 1e-3
@@ -731,4 +738,7 @@ def test_cli_mpc_options_and_errors(mujoco, tmp_path, capsys):
     assert doc["settings"]["mpc"]["horizon"] == 4
     assert doc["settings"]["mpc"]["extra_steps"] == 0
     assert doc["settings"]["mpc"]["contact_friction"] is None
+    # the plan's model's resolved settings say what ran (--mpc-plain: the morning's weight 1)
+    ran = doc["settings"]["mpc_by_plan"]["box_rotation/point"]
+    assert (ran["iterations"], ran["control_weight_scale"], ran["stages"]) == (2, 1.0, [])
     assert {r["controller"] for r in doc["runs"]} == {"admittance", "mpc"}

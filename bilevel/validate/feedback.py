@@ -85,13 +85,14 @@ the changes that the measurements on the box task asked for
   goal), whose outcome then decides the trial; with them the goal is asked for at every
   added step, and reached and held where the pusher can. The default, 35 steps, lands
   94.5% of the box trials against 92.5% with 25.
-- *Gentle pulses* (``control_weight_scale`` = 100, 25 for a point): the replan's
+- *Gentle pulses* (``control_weight_scale`` = 100, 25 for a box-task point): the replan's
   prediction of a pulse is off by 0.3-1.8x (10th-90th percentile) at the box's breakaway,
   so a large pulse overshoots or stalls; with the effort weighted 100 times the plan's,
   each pulse is small and the next replans add what it left (with 15 extra steps: 45 ->
-  74% of the box trials). With every other default in place, a point plan's replans do
-  best at 25 (98 -> 99.5% of its trials, mean errors 0.51-0.53 -> 0.32-0.46 deg; seed 1:
-  96 -> 98%), FDLC's at 100 (25: 98.5 -> 90.5%): :data:`MODEL_DEFAULTS`.
+  74% of the box trials). With every other default in place, a point plan's replans on the
+  box task do best at 25 (98 -> 99.5% of its trials, mean errors 0.51-0.53 -> 0.32-0.46
+  deg; seed 1: 96 -> 98%), FDLC's at 100 (25: 98.5 -> 90.5%), and the planar-push point
+  plans' at 100 too (25: their turn in place 52 -> 28%): :data:`TASK_MODEL_DEFAULTS`.
 - *Relaxed-cone predictions* (``contact_friction`` = ``"anitescu"``): one program per step
   instead of Coulomb's fixed point, 1.6x faster replans and no fewer successes (74 ->
   78.5%). The plans keep their own law.
@@ -134,7 +135,8 @@ from bilevel.validate.execute import _commands, _pad_width
 from bilevel.validate.plans import Plan
 from bilevel.validate.scenes import BoxState
 
-__all__ = ["GENERAL_DEFAULTS", "MODEL_DEFAULTS", "FaceMarginCost", "FrictionEstimator",
+__all__ = ["GENERAL_DEFAULTS", "MODEL_DEFAULTS", "TASK_MODEL_DEFAULTS", "FaceMarginCost",
+           "FrictionEstimator",
            "HoldGoalCost", "MPCController", "MPCSettings", "Measurement", "check_plan",
            "extended_plan", "face_margin_cost", "plan_config", "plan_faces", "measured_state",
            "planner_model", "touch_off_shift", "tracking_cost"]
@@ -152,12 +154,17 @@ __all__ = ["GENERAL_DEFAULTS", "MODEL_DEFAULTS", "FaceMarginCost", "FrictionEsti
 #:   a first stage at 1e-3 and loses with 1e-2 (87%: its two points drift along the face).
 #: - FDLC ``iterations``: 6 instead of 4, 96.5 -> 98.5% (seed 1: 96.5 -> 98%), mean errors
 #:   0.42-1.15 -> 0.31-0.46 deg; the point plans do not gain (98 -> 97%).
-#: - point ``control_weight_scale``: 25 instead of 100, 98 -> 99.5% (seed 1: 96 -> 98%),
-#:   mean errors 0.51-0.53 -> 0.32-0.46 deg (50: 97%); FDLC loses with 25 (90.5%).
 MODEL_DEFAULTS: dict[str, dict[str, Any]] = {
-    "point": {"stages": ((1e-2, 0.0, False), (1e-5, 0.0, False)),
-              "control_weight_scale": 25.0},
+    "point": {"stages": ((1e-2, 0.0, False), (1e-5, 0.0, False))},
     "fdlc": {"iterations": 6},
+}
+#: Entries for one task and contact model, over :data:`MODEL_DEFAULTS`:
+#:
+#: - box rotation, point ``control_weight_scale``: 25 instead of 100, 98 -> 99.5% (seed 1:
+#:   96 -> 98%), mean errors 0.51-0.53 -> 0.32-0.46 deg (50: 97%); FDLC loses with 25
+#:   (90.5%), and so do the planar-push point plans (their turn in place 52 -> 28%).
+TASK_MODEL_DEFAULTS: dict[tuple[str, str], dict[str, Any]] = {
+    ("box_rotation", "point"): {"control_weight_scale": 25.0},
 }
 #: The resolved value of a None field for a model :data:`MODEL_DEFAULTS` does not set.
 GENERAL_DEFAULTS: dict[str, Any] = {"iterations": 4, "stages": (),
@@ -233,8 +240,8 @@ class MPCSettings:
     control_weight_scale : float or None
         The controller's effort weight as a multiple of the plan's (``cost.control_weight``),
         > 0: small pulses, each corrected by the next replan. None (the default): the plan's
-        contact model's (:data:`MODEL_DEFAULTS`: 25 for a point, else 100),
-        :meth:`for_model`.
+        contact model's and task's (:data:`TASK_MODEL_DEFAULTS`: 25 for a point plan of the
+        box task, else 100), :meth:`for_model`.
     model_set : tuple of str
         ``KEY=VALUE`` overrides (TOML values, as ``bilevel run --set``) of the plan's
         configuration for the controller's model and cost, e.g. ``cost.yaw_reference=true``
@@ -281,12 +288,13 @@ class MPCSettings:
                                 "extra_steps": 0, "stages": ()}
         return cls(**{**base, **changes})
 
-    def for_model(self, model: str) -> MPCSettings:
+    def for_model(self, model: str, task: str | None = None) -> MPCSettings:
         """These settings with every field of :data:`GENERAL_DEFAULTS` that is None
         (``iterations``, ``stages``, ``control_weight_scale``) resolved for the contact model
-        ``model`` (the plan's ``model``): its :data:`MODEL_DEFAULTS` entry, else the general
-        default. Idempotent; the other fields are unchanged."""
-        own = MODEL_DEFAULTS.get(model, {})
+        ``model`` of a plan of ``task`` (the plan's ``model`` and ``task_name``): the
+        :data:`TASK_MODEL_DEFAULTS` entry, else the :data:`MODEL_DEFAULTS` entry, else the
+        general default. Idempotent; the other fields are unchanged."""
+        own = {**MODEL_DEFAULTS.get(model, {}), **TASK_MODEL_DEFAULTS.get((task, model), {})}
         changes = {name: own.get(name, default) for name, default in GENERAL_DEFAULTS.items()
                    if getattr(self, name) is None}
         return dataclasses.replace(self, **changes) if changes else self
@@ -297,7 +305,7 @@ class MPCSettings:
         then ``model_set``."""
         if self.control_weight_scale is None:
             raise InvalidInputError("mpc.control_weight_scale", "unresolved (None): call "
-                                    "for_model(plan.model) first")
+                                    "for_model(plan.model, plan.task_name) first")
         out: list[str] = []
         if self.contact_friction is not None:
             out.append(f'task.contact_friction="{self.contact_friction}"')
@@ -1034,7 +1042,8 @@ class MPCController:
     # ------------------------------------------------------------------ loop hooks
     def start(self, context: ExecutionContext) -> None:
         """Bind to a scene and reset the MPC with the plan's controls as the warm start."""
-        s = self.settings = self.requested.for_model(context.plan.model)
+        s = self.settings = self.requested.for_model(context.plan.model,
+                                                     context.plan.task_name)
         plan = extended_plan(context.plan, s.extra_steps)  # the controller's problem
         options: dict[str, Any] = {"line_search_steps": s.line_search_steps}
         if self.model is None:

@@ -431,7 +431,7 @@ def validate_plans(
         base = _combo_key(p, c, pd)
         # resolved per plan (the contact model's replan stages), so that a trial's key says
         # what ran
-        settings_c = mpc.for_model(p.model) if c in MPC_CONTROLLERS else None
+        settings_c = mpc.for_model(p.model, p.task_name) if c in MPC_CONTROLLERS else None
         # closed loop draws the perturbations of the open-loop trial with its interface
         paired = _combo_key(p, actuation_of(c), pd) if c in MPC_CONTROLLERS else None
         tasks.append(Task(f"{base}/nominal", TrialSpec(p, c, pd, sim, perturb, nominal=True,
@@ -510,6 +510,11 @@ def validate_plans(
         "trials": trials, "seed": seed,
         "controller": controllers[0] if len(controllers) == 1 else controllers, "pad": pad,
         **({"mpc": mpc.as_dict()} if mpc is not None else {}),
+        # what ran: the settings with each kind of plan's defaults (MPCSettings.for_model),
+        # keyed "task/model"
+        **({"mpc_by_plan": {f"{t}/{m}": mpc.for_model(m, t).as_dict()
+                            for t, m in sorted({(p.task_name, p.model) for p in plans})}}
+           if mpc is not None and any(c in MPC_CONTROLLERS for c in controllers) else {}),
         "success_threshold_deg": SUCCESS_DEG, "perturbations": perturb.as_dict(),
         **({"success_threshold_mm": SUCCESS_MM} if translating else {}),
         "sim": asdict(sim),
