@@ -117,16 +117,26 @@ class _Pattern:
         return sp.csc_matrix((self.values(dense), self.indices, self.indptr), shape=self.shape)
 
 
-def _upper_triangle(M: sp.csc_matrix) -> sp.csc_matrix:
+def _as_csc(M: Any) -> Any:
+    """``M`` as a float64 scipy CSC matrix or array: ``M`` itself when it is one (no copy;
+    converting a small matrix costs about as much as Clarabel's solve)."""
+    if sp.issparse(M) and M.format == "csc" and M.dtype == np.float64:
+        return M
+    return sp.csc_matrix(M, dtype=float)
+
+
+def _upper_triangle(M: Any) -> Any:
     """``sp.triu(M, format="csc")`` without the COO round trip (the same arrays: canonical
-    CSC, explicit zeros kept), which costs more than Clarabel on a small program."""
+    CSC, explicit zeros kept), which costs more than Clarabel on a small program. The index
+    arrays keep ``M``'s dtype: mixed ones send scipy's constructor down its slow path."""
     if not M.has_canonical_format:
         M = M.copy()
         M.sum_duplicates()
-    columns = np.repeat(np.arange(M.shape[1]), np.diff(M.indptr))
+    index = M.indices.dtype
+    columns = np.repeat(np.arange(M.shape[1], dtype=index), np.diff(M.indptr))
     keep = M.indices <= columns
-    indptr = np.concatenate([[0], np.cumsum(np.bincount(columns[keep],
-                                                        minlength=M.shape[1]))])
+    indptr = np.zeros(M.shape[1] + 1, dtype=index)
+    np.cumsum(np.bincount(columns[keep], minlength=M.shape[1]), out=indptr[1:])
     return sp.csc_matrix((M.data[keep], M.indices[keep], indptr), shape=M.shape)
 
 
@@ -200,8 +210,8 @@ class ClarabelBackend:
         """Update the kept solver, or build one (new structure, or new nonzeros); True when
         the kept solver was updated."""
         if program.is_sparse:  # sparse data: build from it directly, no dense detour
-            P = _upper_triangle(sp.csc_matrix(program.P, dtype=float))
-            A = sp.csc_matrix(program.A, dtype=float)
+            P = _upper_triangle(_as_csc(program.P))
+            A = _as_csc(program.A)
             self._solver = clarabel.DefaultSolver(
                 P, np.asarray(program.q, float), A, np.asarray(program.b, float),
                 _cones(program), self._settings)

@@ -112,7 +112,7 @@ the changes that the measurements on the box task asked for
   replan runs 6 iLQR iterations instead of 4, 96.5 -> 98.5% of its trials (96.5 -> 98% on
   other seeds), its mean errors 0.42-1.15 -> 0.31-0.46 deg; the point plans' do not gain
   (98 -> 97%). Affordable since the cost's derivatives are batched (a replan of 4
-  iterations 43-44 -> 28-30 ms).
+  iterations 42-54 -> 30-36 ms, timed interleaved with the code before).
 
 Every stage tries 10 step lengths (the study's): with 4 (the phase-1 default) a replan
 from a sticking box finds no acceptable step, while the study's shortest steps accept a
