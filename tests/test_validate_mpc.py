@@ -349,6 +349,12 @@ def test_replan_stages_are_the_contact_models_unless_given():
         MPCSettings(iterations=1)  # two stages need two iterations
     assert err.value.field == "mpc.iterations"
     assert MPCSettings(iterations=1, stages=()).iterations == 1
+    # five given stages and the point's default 4 iterations: refused once resolved
+    five = MPCSettings(stages=tuple((1e-5, 0.0) for _ in range(5)))
+    with pytest.raises(InvalidInputError) as err:
+        five.for_model("point")
+    assert err.value.field == "mpc.iterations"
+    assert five.for_model("fdlc").iterations == 6
 
 
 def test_mpc_settings_reject_bad_values():

@@ -136,10 +136,9 @@ from bilevel.validate.plans import Plan
 from bilevel.validate.scenes import BoxState
 
 __all__ = ["GENERAL_DEFAULTS", "MODEL_DEFAULTS", "TASK_MODEL_DEFAULTS", "FaceMarginCost",
-           "FrictionEstimator",
-           "HoldGoalCost", "MPCController", "MPCSettings", "Measurement", "check_plan",
-           "extended_plan", "face_margin_cost", "plan_config", "plan_faces", "measured_state",
-           "planner_model", "touch_off_shift", "tracking_cost"]
+           "FrictionEstimator", "HoldGoalCost", "MPCController", "MPCSettings", "Measurement",
+           "check_plan", "extended_plan", "face_margin_cost", "plan_config", "plan_faces",
+           "measured_state", "planner_model", "touch_off_shift", "tracking_cost"]
 
 
 #: The controller's settings per contact model: every :class:`MPCSettings` field named here
@@ -283,9 +282,8 @@ class MPCSettings:
         (Coulomb's law, its effort weight), shrinking window, no face margin, no steps past
         the plan's end; ``changes`` on top."""
         base: dict[str, Any] = {"iterations": 4, "horizon": None, "face_margin": 0.0,
-                                "keep_face": False,
-                                "contact_friction": None, "control_weight_scale": 1.0,
-                                "extra_steps": 0, "stages": ()}
+                                "keep_face": False, "contact_friction": None,
+                                "control_weight_scale": 1.0, "extra_steps": 0, "stages": ()}
         return cls(**{**base, **changes})
 
     def for_model(self, model: str, task: str | None = None) -> MPCSettings:
@@ -293,7 +291,8 @@ class MPCSettings:
         (``iterations``, ``stages``, ``control_weight_scale``) resolved for the contact model
         ``model`` of a plan of ``task`` (the plan's ``model`` and ``task_name``): the
         :data:`TASK_MODEL_DEFAULTS` entry, else the :data:`MODEL_DEFAULTS` entry, else the
-        general default. Idempotent; the other fields are unchanged."""
+        general default. Idempotent; the other fields are unchanged. Raises
+        :class:`InvalidInputError` where the resolved iterations are fewer than the stages."""
         own = {**MODEL_DEFAULTS.get(model, {}), **TASK_MODEL_DEFAULTS.get((task, model), {})}
         changes = {name: own.get(name, default) for name, default in GENERAL_DEFAULTS.items()
                    if getattr(self, name) is None}
@@ -438,7 +437,7 @@ class HoldGoalCost:
         """(T,) :meth:`stage` at the stages ``start..start+T-1``."""
         from bilevel.optimizers.base import stage_batch
 
-        values = stage_batch(self.cost, xs, us, start)
+        values = np.array(stage_batch(self.cost, xs, us, start), dtype=float)
         for r in range(max(0, self.start - start), us.shape[0]):
             values[r] = values[r] + self.cost.terminal(xs[r])
         return values
