@@ -734,7 +734,7 @@ class FaceMarginCost:
     def stage(self, x: np.ndarray, u: np.ndarray, t: int) -> float:
         # the arithmetic of _violations on Python floats (a rollout's hot loop)
         lay = self.layout
-        values = x.tolist()
+        values = (x if type(x) is np.ndarray else np.asarray(x, dtype=float)).tolist()
         th = values[lay.yaw]
         c, s = math.cos(th), math.sin(th)
         cx, cy = (0.0, 0.0) if lay.position is None else values[lay.position[0]:
