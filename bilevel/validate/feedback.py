@@ -710,29 +710,13 @@ class FaceMarginCost:
         return self.faces[min(t, self.faces.shape[0] - 1)]
 
     def _violations(self, x: np.ndarray, t: int = 0) -> list[tuple[float, np.ndarray]]:
-        """``(v_i, dv_i/dx)`` of the points past the face's end (``v_i > 0``), in order."""
-        lay = self.layout
-        c, s, points = _points_in_box_frame(x, lay)
-        a, _ = lay.pusher
-        axes = self._axis_row(t)
-        out = []
-        for i, pb in enumerate(points):
-            j = _face_axis(pb) if axes is None else int(axes[i])
-            v = abs(pb[j]) + self.reach - self.half
-            if v <= 0:
-                continue
-            sign = 1.0 if pb[j] >= 0 else -1.0
-            row = np.array([c, s]) if j == 0 else np.array([-s, c])  # d pb_j / d p
-            g = np.zeros(x.shape[0])
-            g[lay.yaw] = sign * (pb[1] if j == 0 else -pb[0])
-            g[a + 2 * i: a + 2 * i + 2] = sign * row
-            if lay.position is not None:
-                g[lay.position[0]:lay.position[1]] -= sign * row
-            out.append((v, g))
-        return out
+        """``(v_i, dv_i/dx)`` of the points past the face's end (``v_i > 0``), in order: one
+        row of :meth:`_batch_violations`."""
+        v, g = self._batch_violations(np.asarray(x, dtype=float)[None], t)
+        return [(float(v[0, i]), g[0, i]) for i in range(v.shape[1]) if v[0, i] > 0]
 
     def stage(self, x: np.ndarray, u: np.ndarray, t: int) -> float:
-        # the arithmetic of _violations on Python floats (a rollout's hot loop)
+        # the arithmetic of _batch_violations on Python floats (a rollout's hot loop)
         lay = self.layout
         values = (x if type(x) is np.ndarray else np.asarray(x, dtype=float)).tolist()
         th = values[lay.yaw]
@@ -754,17 +738,16 @@ class FaceMarginCost:
     def stage_derivatives(self, x: np.ndarray, u: np.ndarray, t: int) -> Any:
         from bilevel.optimizers.base import StageDerivatives
 
-        n = x.shape[0]
-        lx, lxx = np.zeros(n), np.zeros((n, n))
-        for v, g in self._violations(x, t):
-            lx += 2 * self.weight * v * g
-            lxx += 2 * self.weight * np.outer(g, g)
-        return StageDerivatives(lx=lx, lu=np.zeros(self.nu), lxx=lxx,
-                                luu=np.zeros((self.nu, self.nu)), lux=np.zeros((self.nu, n)))
+        d = self.stage_derivatives_batch(np.asarray(x, dtype=float)[None],
+                                         np.zeros((1, self.nu)), t)
+        return StageDerivatives(lx=d.lx[0], lu=d.lu[0], lxx=d.lxx[0], luu=d.luu[0],
+                                lux=d.lux[0])
 
     def _batch_violations(self, xs: np.ndarray, start: int) -> tuple[np.ndarray, np.ndarray]:
         """``v`` (T, N), zero where a point is on the face, and ``dv/dx`` (T, N, nx) (zero
-        there too) for the stages ``start..start+T-1``: :meth:`_violations` stacked."""
+        there too) for the stages ``start..start+T-1``. Gauss-Newton: ``v`` is
+        ``|b_j| + e - a/2``, its gradient ``sign(b_j) d b_j / dx`` (yaw, the point, minus the
+        box centre)."""
         lay = self.layout
         T, nx = xs.shape
         n = lay.n_points
